@@ -1,0 +1,358 @@
+"""The EMPC ACOPF formulation (docs: ../shared/docs/formulation.md), as CasADi expressions.
+
+``build_model(net, T, dt_h, owned)`` writes the problem for the buses in ``owned``: their
+resources, their balance equations (the state equation for P, the Q balance), the limits of
+the branch ends at them and copies of the voltage of every foreign bus they connect to. The
+centralized problem owns every bus; an ALADIN area owns its own. One code path writes both,
+so they cannot drift apart.
+
+Decision variables, per interval k = 0..T-1 (all p.u. on base_mva, angles in rad):
+``Vm, Va`` (local buses: owned, then copies), ``Pg, Qg`` (owned generators),
+``Pvg`` (owned participants' virtual generation; ``Qvg = tan_phi * Pvg``), and the bus
+energy state ``x[k+1]`` of the owned buses; ``x[0] = x0`` is a parameter.
+
+Constraints (paper eq. pbPm, pbQm, rlimits, flow limits):
+  Pg + Pvg + Pgs - Pds - P(V) - (x[k+1] - x[k]) / dT = 0     (P state equation)
+  Qg + Qvg       - Qds - Q(V)                      = 0        (Q balance)
+  (Pg[k] - Pg[k-1]) / dT in [R_min, R_max]  (k = 0 against the last applied set-point)
+  |S_end|^2 <= rate_a^2 at each owned branch end with a rating
+  Va_f - Va_t in [angmin, angmax] where the case sets angle limits
+Objective: sum_k sum_g c2 Pg^2 + c1[k] Pg + c0 + sum_dc A[k] Pvg^2 + B[k] Pvg + C[k]
+($/h with P in MW), divided by ``cost_scale``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+
+from solver.inputs import EmpcInputs
+from solver.network import Network, branch_admittances
+
+INF = np.inf
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where each quantity sits in the decision vector y (index arrays)."""
+
+    vm: np.ndarray  # (T, n_local)
+    va: np.ndarray  # (T, n_local)
+    pg: np.ndarray  # (T, n_gen_local)
+    qg: np.ndarray  # (T, n_gen_local)
+    pvg: np.ndarray  # (T, n_dc_local)
+    x: np.ndarray  # (T, n_owned): x[k+1]
+    n: int
+
+
+@dataclass(frozen=True)
+class ConstraintRows:
+    """Where each constraint family sits in g."""
+
+    p_balance: np.ndarray  # (T, n_owned)
+    q_balance: np.ndarray  # (T, n_owned)
+    ramp: np.ndarray  # (T, n_ramp_gens)
+    flow: np.ndarray  # (T, n_limited_ends)
+    angle: np.ndarray  # (T, n_angle_limited)
+    n: int
+
+
+@dataclass(frozen=True)
+class EmpcModel:
+    """The symbolic EMPC problem for a set of owned buses (all, or one area's)."""
+
+    net: Network
+    T: int
+    dt_h: float
+    cost_scale: float
+    owned: np.ndarray  # global bus indices owned, in order
+    local_buses: np.ndarray  # owned then copies (global indices)
+    gens: np.ndarray  # global generator indices owned
+    dcs: np.ndarray  # global participant indices owned
+    ramp_gens: np.ndarray  # positions in ``gens`` with a finite ramp limit
+    layout: Layout
+    rows: ConstraintRows
+    y: ca.SX
+    p: ca.SX
+    f: ca.SX
+    g: ca.SX
+    n_p: int
+    flow_rate_pu: np.ndarray  # (n_limited_ends,) rating of each limited end
+    angle_limits_rad: np.ndarray  # (n_angle_limited, 2)
+
+    @property
+    def copies(self) -> np.ndarray:
+        return self.local_buses[self.owned.size :]
+
+    # ------------------------------------------------------------------ numeric data
+
+    def params(self, inp: EmpcInputs) -> np.ndarray:
+        """The parameter vector p for these inputs (layout matches ``build_model``)."""
+        pfix, qfix = bus_fixed_injections_pu(self.net, inp)
+        c1 = generator_c1(self.net, inp)[:, self.gens]
+        x0 = np.asarray(inp.x0_pu_h, float)[self.owned]
+        pg_prev = np.nan_to_num(inp.pg_prev_mw[self.gens], nan=0.0) / self.net.base_mva
+        parts = [
+            pfix[:, self.owned].ravel(),
+            qfix[:, self.owned].ravel(),
+            c1.ravel(),
+            inp.bid_a[:, self.dcs].ravel(),
+            inp.bid_b[:, self.dcs].ravel(),
+            inp.bid_c[:, self.dcs].ravel(),
+            x0,
+            pg_prev,
+        ]
+        return np.concatenate(parts)
+
+    def bounds(self, inp: EmpcInputs) -> tuple[np.ndarray, np.ndarray]:
+        """Variable bounds lbx, ubx (copies are free: their owners bound them)."""
+        net, lay, base = self.net, self.layout, self.net.base_mva
+        lbx, ubx = np.full(lay.n, -INF), np.full(lay.n, INF)
+        n_own = self.owned.size
+        b = net.buses
+        lbx[lay.vm[:, :n_own]] = b.vmin_pu[self.owned]
+        ubx[lay.vm[:, :n_own]] = b.vmax_pu[self.owned]
+        lbx[lay.vm[:, n_own:]] = 0.0  # copies: only kept positive
+        ref = np.flatnonzero(self.owned == net.ref_bus)
+        if ref.size:
+            lbx[lay.va[:, ref[0]]] = 0.0
+            ubx[lay.va[:, ref[0]]] = 0.0
+        g = net.gens
+        lbx[lay.pg] = g.pmin_mw[self.gens] / base
+        ubx[lay.pg] = g.pmax_mw[self.gens] / base
+        lbx[lay.qg] = g.qmin_mvar[self.gens] / base
+        ubx[lay.qg] = g.qmax_mvar[self.gens] / base
+        lbx[lay.pvg] = 0.0
+        ubx[lay.pvg] = vg_max_mw(net, inp)[:, self.dcs] / base
+        lbx[lay.x] = b.energy_min_pu_h[self.owned]
+        ubx[lay.x] = b.energy_max_pu_h[self.owned]
+        return lbx, ubx
+
+    def g_bounds(self, inp: EmpcInputs) -> tuple[np.ndarray, np.ndarray]:
+        rows, lbg, ubg = self.rows, np.zeros(self.rows.n), np.zeros(self.rows.n)
+        g = self.net.gens
+        rg = self.gens[self.ramp_gens]
+        lbg[rows.ramp] = g.ramp_down_mw_per_h[rg] / self.net.base_mva
+        ubg[rows.ramp] = g.ramp_up_mw_per_h[rg] / self.net.base_mva
+        first = np.isnan(inp.pg_prev_mw[rg])  # no applied set-point yet: no k = 0 ramp
+        lbg[rows.ramp[0, first]] = -INF
+        ubg[rows.ramp[0, first]] = INF
+        lbg[rows.flow] = -INF
+        ubg[rows.flow] = self.flow_rate_pu**2
+        lbg[rows.angle] = self.angle_limits_rad[:, 0]
+        ubg[rows.angle] = self.angle_limits_rad[:, 1]
+        return lbg, ubg
+
+    def flat_start(self, inp: EmpcInputs) -> np.ndarray:
+        """A starting point: |V| = 1 (clipped to limits), angles 0, dispatch mid-range."""
+        lbx, ubx = self.bounds(inp)
+        y0 = np.zeros(self.layout.n)
+        y0[self.layout.vm] = 1.0
+        lo, hi = np.where(np.isfinite(lbx), lbx, -1e3), np.where(np.isfinite(ubx), ubx, 1e3)
+        y0 = np.clip(y0, lo, hi)
+        mid = (lo + hi) / 2
+        for idx in (self.layout.pg, self.layout.qg):
+            y0[idx] = mid[idx]
+        y0[self.layout.x] = np.clip(0.0, lo[self.layout.x], hi[self.layout.x])
+        return y0
+
+    def shift(self, y: np.ndarray) -> np.ndarray:
+        """Shift a solution one interval earlier (last interval repeated): the MPC warm start."""
+        out = y.copy()
+        lay = self.layout
+        for idx in (lay.vm, lay.va, lay.pg, lay.qg, lay.pvg, lay.x):
+            if idx.size and self.T > 1:
+                out[idx[:-1]] = y[idx[1:]]
+        return out
+
+
+def bus_fixed_injections_pu(net: Network, inp: EmpcInputs) -> tuple[np.ndarray, np.ndarray]:
+    """(T, n) fixed P and Q injections per bus in p.u.: solar minus stochastic demand."""
+    T, n, base = inp.T, net.n_bus, net.base_mva
+    pfix, qfix = np.zeros((T, n)), np.zeros((T, n))
+    np.add.at(pfix.T, net.loads.bus, -inp.load_p_mw.T)
+    np.add.at(qfix.T, net.loads.bus, -inp.load_q_mvar.T)
+    np.add.at(pfix.T, net.solar.bus, inp.solar_p_mw.T)
+    return pfix / base, qfix / base
+
+
+def generator_c1(net: Network, inp: EmpcInputs) -> np.ndarray:
+    """(T, n_gen) linear cost: the wholesale price for price-following generators."""
+    c1 = np.tile(net.gens.c1, (inp.T, 1))
+    pf = net.gens.price_following
+    c1[:, pf] = inp.price_usd_per_mwh[:, None]
+    return c1
+
+
+def vg_max_mw(net: Network, inp: EmpcInputs) -> np.ndarray:
+    """(T, n_dc) P_VG_max: a fraction of the participant's load forecast (paper: 20%)."""
+    d = net.demand
+    return np.maximum(inp.load_p_mw[:, d.load], 0.0) * d.vg_max_fraction
+
+
+def _col(a: np.ndarray) -> ca.DM:
+    return ca.DM(np.asarray(a, dtype=float).reshape(-1, 1))
+
+
+def _sparse_dm(m: sp.spmatrix) -> ca.DM:
+    m = sp.csc_matrix(m)
+    sparsity = ca.Sparsity(m.shape[0], m.shape[1], m.indptr.tolist(), m.indices.tolist())
+    return ca.DM(sparsity, m.data.tolist())
+
+
+def build_model(
+    net: Network,
+    T: int,
+    dt_h: float,
+    owned: np.ndarray | None = None,
+    cost_scale: float = 1.0,
+) -> EmpcModel:
+    """Build the EMPC problem for ``owned`` buses (default: all, the centralized problem)."""
+    n = net.n_bus
+    owned = np.arange(n) if owned is None else np.asarray(owned, dtype=int)
+    is_owned = np.zeros(n, bool)
+    is_owned[owned] = True
+    br = net.branches
+    touch = np.flatnonzero(is_owned[br.f] | is_owned[br.t])
+    far = np.r_[br.t[touch][is_owned[br.f[touch]]], br.f[touch][is_owned[br.t[touch]]]]
+    copies = np.unique(far[~is_owned[far]])
+    local = np.r_[owned, copies].astype(int)
+    loc = -np.ones(n, dtype=int)
+    loc[local] = np.arange(local.size)
+    n_loc, n_own = local.size, owned.size
+
+    gens = np.flatnonzero(is_owned[net.gens.bus])
+    dcs = np.flatnonzero(is_owned[net.demand.bus])
+    ng, nd = gens.size, dcs.size
+    finite_ramp = np.isfinite(net.gens.ramp_up_mw_per_h[gens]) | np.isfinite(
+        net.gens.ramp_down_mw_per_h[gens]
+    )
+    ramp_gens = np.flatnonzero(finite_ramp)
+
+    # Decision vector layout: per interval [Vm, Va, Pg, Qg, Pvg], then x[1..T].
+    per_k = 2 * n_loc + 2 * ng + nd
+    base_k = np.arange(T)[:, None] * per_k
+    vm = base_k + np.arange(n_loc)
+    va = base_k + n_loc + np.arange(n_loc)
+    pg = base_k + 2 * n_loc + np.arange(ng)
+    qg = base_k + 2 * n_loc + ng + np.arange(ng)
+    pvg = base_k + 2 * n_loc + 2 * ng + np.arange(nd)
+    x = T * per_k + np.arange(T)[:, None] * n_own + np.arange(n_own)
+    layout = Layout(vm=vm, va=va, pg=pg, qg=qg, pvg=pvg, x=x, n=T * per_k + T * n_own)
+
+    # Parameters: Pfix, Qfix (T x n_own), c1 (T x ng), bids A, B, C (T x nd), x0, pg_prev.
+    n_p = 2 * T * n_own + T * ng + 3 * T * nd + n_own + ng
+    y = ca.SX.sym("y", layout.n)
+    p = ca.SX.sym("p", n_p)
+    offs = np.cumsum([0, T * n_own, T * n_own, T * ng, T * nd, T * nd, T * nd, n_own, ng])
+
+    def pblock(i: int, shape: tuple[int, int]) -> ca.SX:
+        return ca.reshape(p[int(offs[i]) : int(offs[i + 1])], shape[1], shape[0]).T
+
+    pfix, qfix = pblock(0, (T, n_own)), pblock(1, (T, n_own))
+    c1, bid_a, bid_b, bid_c = (pblock(i, (T, m)) for i, m in ((2, ng), (3, nd), (4, nd), (5, nd)))
+    x0 = p[int(offs[6]) : int(offs[7])]
+    pg_prev = p[int(offs[7]) : int(offs[8])]
+
+    # Branch ends at owned buses: (branch, side) with side 0 = from, 1 = to.
+    yff, yft, ytf, ytt = branch_admittances(br)
+    ends_from = touch[is_owned[br.f[touch]]]
+    ends_to = touch[is_owned[br.t[touch]]]
+    end_br = np.r_[ends_from, ends_to]
+    end_side = np.r_[np.zeros(ends_from.size, int), np.ones(ends_to.size, int)]
+    # For the end at bus a (other end b): S_a = Vm_a^2 conj(Yaa) + Vm_a Vm_b conj(Yab) e^{j(th_a-th_b)}
+    y_self = np.where(end_side == 0, yff[end_br], ytt[end_br])
+    y_mut = np.where(end_side == 0, yft[end_br], ytf[end_br])
+    a_bus = np.where(end_side == 0, br.f[end_br], br.t[end_br])
+    b_bus = np.where(end_side == 0, br.t[end_br], br.f[end_br])
+    ia, ib = loc[a_bus], loc[b_bus]
+    # Incidence: owned bus (position in owned) <- end.
+    own_pos = -np.ones(n, dtype=int)
+    own_pos[owned] = np.arange(n_own)
+    inc = _sparse_dm(
+        sp.csr_matrix(
+            (np.ones(end_br.size), (own_pos[a_bus], np.arange(end_br.size))),
+            shape=(n_own, end_br.size),
+        )
+    )
+    gen_inc = _sparse_dm(
+        sp.csr_matrix((np.ones(ng), (own_pos[net.gens.bus[gens]], np.arange(ng))), (n_own, ng))
+    )
+    dc_inc = _sparse_dm(
+        sp.csr_matrix((np.ones(nd), (own_pos[net.demand.bus[dcs]], np.arange(nd))), (n_own, nd))
+    )
+    tan_phi = net.demand.tan_phi[dcs]
+    gsh = net.buses.gs_mw[owned] / net.base_mva
+    bsh = net.buses.bs_mvar[owned] / net.base_mva
+    rate = br.rate_a_mva[end_br] / net.base_mva
+    limited = np.flatnonzero(rate > 0)
+    ang_br = touch[is_owned[br.f[touch]]]  # the area owning the from bus imposes it
+    ang_lim = (br.angmin_deg[ang_br] > -360) | (br.angmax_deg[ang_br] < 360)
+    ang_br = ang_br[ang_lim]
+    angle_limits = np.deg2rad(np.c_[br.angmin_deg[ang_br], br.angmax_deg[ang_br]])
+
+    base = net.base_mva
+    ys_re, ys_im = _col(y_self.real), _col(y_self.imag)
+    ym_re, ym_im = _col(y_mut.real), _col(y_mut.imag)
+    gsh, bsh, tan_phi = _col(gsh), _col(bsh), _col(tan_phi)
+    c2, c0 = _col(net.gens.c2[gens]), _col(net.gens.c0[gens])
+    cost = 0
+    p_bal, q_bal, ramp, flow, angle = [], [], [], [], []
+    for k in range(T):
+        vmk, vak = y[vm[k].tolist()], y[va[k].tolist()]
+        pgk, qgk, pvgk = y[pg[k].tolist()], y[qg[k].tolist()], y[pvg[k].tolist()]
+        vma, vmb = vmk[ia.tolist()], vmk[ib.tolist()]
+        dth = vak[ia.tolist()] - vak[ib.tolist()]
+        vv = vma * vmb
+        p_end = vma**2 * ys_re + vv * (ym_re * ca.cos(dth) + ym_im * ca.sin(dth))
+        q_end = -(vma**2) * ys_im + vv * (ym_re * ca.sin(dth) - ym_im * ca.cos(dth))
+        vm_own = vmk[:n_own]
+        p_calc = ca.mtimes(inc, p_end) + gsh * vm_own**2
+        q_calc = ca.mtimes(inc, q_end) - bsh * vm_own**2
+        x_next = y[x[k].tolist()]
+        x_prev = x0 if k == 0 else y[x[k - 1].tolist()]
+        p_inj = ca.mtimes(gen_inc, pgk) + ca.mtimes(dc_inc, pvgk) + pfix[k, :].T
+        q_inj = ca.mtimes(gen_inc, qgk) + ca.mtimes(dc_inc, tan_phi * pvgk) + qfix[k, :].T
+        p_bal.append(p_inj - p_calc - (x_next - x_prev) / dt_h)
+        q_bal.append(q_inj - q_calc)
+        prev = pg_prev if k == 0 else y[pg[k - 1].tolist()]
+        ramp.append((pgk[ramp_gens.tolist()] - prev[ramp_gens.tolist()]) / dt_h)
+        flow.append(p_end[limited.tolist()] ** 2 + q_end[limited.tolist()] ** 2)
+        angle.append(vak[loc[br.f[ang_br]].tolist()] - vak[loc[br.t[ang_br]].tolist()])
+        pg_mw, pvg_mw = pgk * base, pvgk * base
+        cost += ca.sum1(c2 * pg_mw**2 + c1[k, :].T * pg_mw + c0)
+        cost += ca.sum1(bid_a[k, :].T * pvg_mw**2 + bid_b[k, :].T * pvg_mw + bid_c[k, :].T)
+
+    families = [p_bal, q_bal, ramp, flow, angle]
+    sizes = [n_own, n_own, ramp_gens.size, limited.size, ang_br.size]
+    # g ordered family-major: all P balances (k = 0..T-1), then all Q balances, ...
+    g = ca.vertcat(*[e for fam in families for e in fam])
+    starts = np.cumsum([0] + [T * s for s in sizes])
+    idx = [starts[i] + np.arange(T * s).reshape(T, s) for i, s in enumerate(sizes)]
+    rows = ConstraintRows(
+        p_balance=idx[0], q_balance=idx[1], ramp=idx[2], flow=idx[3], angle=idx[4],
+        n=int(starts[-1]),
+    )
+    return EmpcModel(
+        net=net,
+        T=T,
+        dt_h=dt_h,
+        cost_scale=cost_scale,
+        owned=owned,
+        local_buses=local,
+        gens=gens,
+        dcs=dcs,
+        ramp_gens=ramp_gens,
+        layout=layout,
+        rows=rows,
+        y=y,
+        p=p,
+        f=cost / cost_scale,
+        g=g,
+        n_p=n_p,
+        flow_rate_pu=rate[limited],
+        angle_limits_rad=angle_limits,
+    )

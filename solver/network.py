@@ -1,0 +1,251 @@
+"""The network model: plain data (numpy arrays in frozen dataclasses), no CasADi.
+
+Units: powers in MW / Mvar, impedances in p.u. on ``base_mva``, voltages in p.u., angles in
+degrees, energy-state limits in p.u.·h. Every element refers to buses by *index*
+(0..n-1); ``bus_ids`` keeps the case's own bus numbers for reports.
+
+The bus admittance matrix follows MATPOWER's ``makeYbus`` (taps, phase shifts, line
+charging, bus shunts).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+
+class CaseError(ValueError):
+    """A case (or profile) file that cannot be used; the message names the file and place."""
+
+
+@dataclass(frozen=True)
+class Buses:
+    ids: np.ndarray  # case bus numbers (int)
+    area: np.ndarray  # control area of each bus (int)
+    vmin_pu: np.ndarray
+    vmax_pu: np.ndarray
+    gs_mw: np.ndarray  # shunt conductance, MW consumed at 1 p.u.
+    bs_mvar: np.ndarray  # shunt susceptance, Mvar injected at 1 p.u.
+    energy_min_pu_h: np.ndarray  # bus energy-state limits x_min (paper eq. xlimits)
+    energy_max_pu_h: np.ndarray
+    base_kv: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.ids.size)
+
+
+@dataclass(frozen=True)
+class Branches:
+    f: np.ndarray  # from-bus index
+    t: np.ndarray  # to-bus index
+    r_pu: np.ndarray
+    x_pu: np.ndarray
+    b_pu: np.ndarray  # total line charging
+    rate_a_mva: np.ndarray  # 0 = no limit
+    tap: np.ndarray  # off-nominal ratio (1 for lines)
+    shift_deg: np.ndarray
+    angmin_deg: np.ndarray
+    angmax_deg: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.f.size)
+
+
+@dataclass(frozen=True)
+class Generators:
+    """Controllable generators G_C (the substation import, dispatchable DG)."""
+
+    ids: tuple[str, ...]
+    bus: np.ndarray
+    pmin_mw: np.ndarray
+    pmax_mw: np.ndarray
+    qmin_mvar: np.ndarray
+    qmax_mvar: np.ndarray
+    c2: np.ndarray  # $/MW^2h
+    c1: np.ndarray  # $/MWh (default; the price-following import gets the wholesale price)
+    c0: np.ndarray  # $/h
+    ramp_down_mw_per_h: np.ndarray  # R_min <= 0, -inf = no limit
+    ramp_up_mw_per_h: np.ndarray  # R_max >= 0, inf = no limit
+    price_following: np.ndarray  # bool: c1 follows the wholesale price profile
+
+    @property
+    def n(self) -> int:
+        return int(self.bus.size)
+
+
+@dataclass(frozen=True)
+class Loads:
+    """Stochastic demand D_S: nominal (peak) values; profiles scale them in time."""
+
+    ids: tuple[str, ...]
+    bus: np.ndarray
+    p_mw: np.ndarray
+    q_mvar: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.bus.size)
+
+
+@dataclass(frozen=True)
+class Solar:
+    """Stochastic generators G_S (PV): not dispatchable, forecast in the profiles."""
+
+    ids: tuple[str, ...]
+    bus: np.ndarray
+    p_max_mw: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.bus.size)
+
+
+@dataclass(frozen=True)
+class ControllableDemand:
+    """Controllable demand D_C: each participant can give up part of a load's demand.
+
+    Virtual generation P_VG = P_DC_hat - P_DC with 0 <= P_VG <= vg_max_fraction * P_DS_hat of
+    its load; Q_VG = tan_phi * P_VG (the load's power factor).
+    """
+
+    ids: tuple[str, ...]
+    load: np.ndarray  # index into Loads
+    bus: np.ndarray
+    vg_max_fraction: np.ndarray
+    tan_phi: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.bus.size)
+
+
+@dataclass(frozen=True)
+class Network:
+    name: str
+    base_mva: float
+    ref_bus: int  # index of the reference (slack) bus
+    buses: Buses
+    branches: Branches
+    gens: Generators
+    loads: Loads
+    solar: Solar
+    demand: ControllableDemand
+    source: str = field(default="", compare=False)
+
+    @property
+    def n_bus(self) -> int:
+        return self.buses.n
+
+    def bus_index(self, bus_id: int) -> int:
+        hits = np.flatnonzero(self.buses.ids == bus_id)
+        if hits.size == 0:
+            raise KeyError(f"no bus {bus_id} in {self.name}")
+        return int(hits[0])
+
+    def areas(self) -> dict[int, np.ndarray]:
+        """Area number -> indices of its buses, in area order."""
+        return {int(a): np.flatnonzero(self.buses.area == a) for a in np.unique(self.buses.area)}
+
+    def with_areas(self, area: np.ndarray) -> Network:
+        """The same network with another area map (one entry per bus)."""
+        from dataclasses import replace
+
+        area = np.asarray(area, dtype=int)
+        if area.shape != (self.n_bus,):
+            raise CaseError(f"area map has {area.size} entries for {self.n_bus} buses")
+        return replace(self, buses=replace(self.buses, area=area))
+
+
+def branch_admittances(br: Branches, base_mva: float = 1.0) -> tuple[np.ndarray, ...]:
+    """Per-branch Yff, Yft, Ytf, Ytt (complex p.u.), MATPOWER's makeYbus convention."""
+    ys = 1.0 / (br.r_pu + 1j * br.x_pu)
+    tap = br.tap * np.exp(1j * np.deg2rad(br.shift_deg))
+    ytt = ys + 1j * br.b_pu / 2
+    yff = ytt / (tap * np.conj(tap))
+    yft = -ys / np.conj(tap)
+    ytf = -ys / tap
+    return yff, yft, ytf, ytt
+
+
+def make_ybus(net: Network) -> tuple[sp.csr_matrix, sp.csr_matrix, sp.csr_matrix]:
+    """Ybus, Yf, Yt (sparse complex), as MATPOWER's makeYbus."""
+    n, br = net.n_bus, net.branches
+    yff, yft, ytf, ytt = branch_admittances(br)
+    rows = np.arange(br.n)
+    yf = sp.csr_matrix(
+        (np.r_[yff, yft], (np.r_[rows, rows], np.r_[br.f, br.t])), shape=(br.n, n)
+    )
+    yt = sp.csr_matrix(
+        (np.r_[ytf, ytt], (np.r_[rows, rows], np.r_[br.f, br.t])), shape=(br.n, n)
+    )
+    cf = sp.csr_matrix((np.ones(br.n), (rows, br.f)), shape=(br.n, n))
+    ct = sp.csr_matrix((np.ones(br.n), (rows, br.t)), shape=(br.n, n))
+    ysh = (net.buses.gs_mw + 1j * net.buses.bs_mvar) / net.base_mva
+    ybus = cf.T @ yf + ct.T @ yt + sp.diags(ysh)
+    return sp.csr_matrix(ybus), yf, yt
+
+
+def validate(net: Network, where: str) -> None:
+    """Structural checks every loader runs; raises CaseError naming ``where``."""
+    b, br = net.buses, net.branches
+    if b.n == 0:
+        raise CaseError(f"{where}: the case has no buses")
+    if not 0 <= net.ref_bus < b.n:
+        raise CaseError(f"{where}: no reference bus")
+    for name, arr in (
+        ("branch r", br.r_pu),
+        ("branch x", br.x_pu),
+        ("branch b", br.b_pu),
+        ("bus vmin", b.vmin_pu),
+        ("bus vmax", b.vmax_pu),
+        ("gen pmax", net.gens.pmax_mw),
+        ("gen pmin", net.gens.pmin_mw),
+        ("load p", net.loads.p_mw),
+        ("load q", net.loads.q_mvar),
+    ):
+        bad = np.flatnonzero(~np.isfinite(arr))
+        if bad.size:
+            raise CaseError(f"{where}: {name} of element {bad[0] + 1} is not a finite number")
+    zero = np.flatnonzero((br.r_pu == 0) & (br.x_pu == 0))
+    if zero.size:
+        k = zero[0]
+        raise CaseError(
+            f"{where}: branch {k + 1} ({b.ids[br.f[k]]}-{b.ids[br.t[k]]}) has zero impedance"
+        )
+    bad_v = np.flatnonzero(b.vmin_pu > b.vmax_pu)
+    if bad_v.size:
+        raise CaseError(f"{where}: bus {b.ids[bad_v[0]]} has vmin > vmax")
+    bad_g = np.flatnonzero(net.gens.pmin_mw > net.gens.pmax_mw)
+    if bad_g.size:
+        raise CaseError(f"{where}: generator {net.gens.ids[bad_g[0]]} has pmin > pmax")
+    islands = islanded_buses(net)
+    if islands.size:
+        ids = ", ".join(str(i) for i in b.ids[islands[:10]])
+        raise CaseError(f"{where}: buses not connected to the reference bus: {ids}")
+
+
+def islanded_buses(net: Network) -> np.ndarray:
+    """Indices of buses with no path to the reference bus."""
+    from scipy.sparse.csgraph import connected_components
+
+    n, br = net.n_bus, net.branches
+    adj = sp.coo_matrix((np.ones(br.n), (br.f, br.t)), shape=(n, n))
+    _, label = connected_components(adj, directed=False)
+    return np.flatnonzero(label != label[net.ref_bus])
+
+
+def branch_flows(
+    net: Network, vm_pu: np.ndarray, va_deg: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Branch flows (MW, Mvar) at the from and to ends for bus voltages (last axis = bus)."""
+    br = net.branches
+    v = vm_pu * np.exp(1j * np.deg2rad(va_deg))
+    yff, yft, ytf, ytt = branch_admittances(br)
+    vf, vt = v[..., br.f], v[..., br.t]
+    sf = vf * np.conj(yff * vf + yft * vt) * net.base_mva
+    st = vt * np.conj(ytf * vf + ytt * vt) * net.base_mva
+    return sf.real, sf.imag, st.real, st.imag
