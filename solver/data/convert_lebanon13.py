@@ -26,7 +26,7 @@ IMPORT = {
     "ramp_down_mw_per_h": 6.0,
     "price_following": True,
 }
-ENERGY_MAX_PU_H = 0.001  # 5 kWh at each non-substation bus; x_min = 0
+ENERGY_MAX_PU_H = 0.0002  # 1 kWh at each non-substation bus; x_min = 0
 VG_MAX_FRACTION = 0.2  # the paper: flexible demand up to 20% of the bus's demand
 
 

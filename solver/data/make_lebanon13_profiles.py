@@ -10,7 +10,8 @@ every value stands for the interval and is evaluated at its midpoint (+2.5 min).
 - Solar: pvlib Ineichen clear sky (Linke turbidity from pvlib's shipped file),
   Hay-Davies transposition to 30 deg south, SAPM cell temperature, PVWatts
   DC (14.08 % losses) and inverter (DC/AC 1.2, clips at 0.3 MW), times a
-  seeded clear-sky index from two coupled two-state Markov chains.
+  seeded clear-sky index: a two-state (clear/cloudy) Markov chain, reaching
+  PV2 one interval after PV1, Beta-distributed index when cloudy.
 - Price: SYNTHETIC ISO-NE-like summer-weekday real-time LMP (no package ships
   ISO-NE prices): hourly anchor shape + AR(1) noise + two short spikes, >= 0.
 - Bids of DC1..DC7 (virtual generation = demand given up): A*P^2 + B*P + C.
@@ -148,16 +149,14 @@ def clear_sky_index(n: int, rng: np.random.Generator) -> np.ndarray:
 
 def pv_ac(idx: pd.DatetimeIndex, kc: np.ndarray) -> tuple[pd.DataFrame, np.ndarray]:
     """AC output (MW) of both plants and the clear-sky POA (W/m2)."""
-    mid = idx + pd.Timedelta("150s")
-    loc = pvlib.location.Location(**SITE)
+    mid, loc = idx + pd.Timedelta("150s"), pvlib.location.Location(**SITE)
     cs = loc.get_clearsky(mid, model="ineichen")  # Linke turbidity lookup
     sp = loc.get_solarposition(mid)
     poa = irradiance.get_total_irradiance(
         TILT, AZIMUTH, sp["apparent_zenith"], sp["azimuth"], cs["dni"],
         cs["ghi"], cs["dhi"], dni_extra=irradiance.get_extra_radiation(mid),
         albedo=ALBEDO, model="haydavies")["poa_global"].fillna(0.0).to_numpy()
-    hrs = wall_hours(idx)
-    t_air = 20.5 + 7.0 * np.cos(2 * np.pi * (hrs - 15.0) / 24.0)  # degC, assumed
+    t_air = 20.5 + 7.0 * np.cos(2 * np.pi * (wall_hours(idx) - 15.0) / 24.0)  # degC
     pars = temperature.TEMPERATURE_MODEL_PARAMETERS["sapm"]["open_rack_glass_polymer"]
     loss = 1 - pvsystem.pvwatts_losses() / 100.0
     up = (sp["apparent_elevation"].to_numpy() > 0)
@@ -202,19 +201,19 @@ def build(date: str, seed: int) -> tuple[pd.DataFrame, dict[str, float]]:
                                     for s in np.random.SeedSequence(seed).spawn(4))
     shapes = load_shapes(bdew_day(date, ["h0", "g0", "g1", "g4"]), hours)
     kc = clear_sky_index(len(idx), r_pv)
-    pv, _ = pv_ac(idx, kc)
+    pv, poa = pv_ac(idx, kc)
     df = pd.concat([pd.DataFrame({"timestamp": [t.isoformat() for t in idx],
                                   "price_usd_per_mwh": price(hours, r_price)}),
                     loads_pq(shapes, r_load), pv, bids(hours, r_bid)], axis=1)
-    info = {"k_corr": float(np.corrcoef(kc.T)[0, 1]),
-            "cloudy_frac": float(np.mean(kc < 1.0))}
+    day = kc[poa > 0]  # sun-up intervals
+    info = {"k_corr": float(np.corrcoef(day.T)[0, 1]),
+            "cloudy_frac": float(np.mean(day < 1.0))}
     return df, info
 
 
 def check(df: pd.DataFrame, n_expected: int) -> None:
     """Sanity checks required of the file."""
-    total = df.filter(like="_p_mw").filter(like="load_").sum(axis=1)
-    pv = df.filter(like="pv_")
+    total, pv = df.filter(regex=r"^load_L\d_p_mw$").sum(axis=1), df.filter(like="pv_")
     assert len(df) == n_expected and not df.isna().any().any()
     assert round(total.max(), 6) == FEEDER_PEAK_MW
     assert (pv.to_numpy() >= 0).all() and (pv.to_numpy() <= PV_AC_MW).all()
@@ -233,20 +232,18 @@ def main() -> None:
     check(df, len(day_index(args.date)))
     out.parent.mkdir(parents=True, exist_ok=True)
     df.to_csv(out, index=False, float_format="%.6f", lineterminator="\n")
-    total = df.filter(regex=r"^load_L\d_p_mw$").sum(axis=1)
-    pr = df["price_usd_per_mwh"]
-    b = df.filter(like="_b_usd").to_numpy()
-    print(f"wrote {out} ({len(df)} rows); demandlib {demandlib.__version__}, pvlib "
-          f"{pvlib.__version__}, pandas {pd.__version__}, numpy {np.__version__}, scipy {scipy.__version__}")
+    total, pr = df.filter(regex=r"^load_L\d_p_mw$").sum(axis=1), df["price_usd_per_mwh"]
+    vers = {m.__name__: m.__version__ for m in (demandlib, pvlib, pd, np, scipy)}
+    print(f"wrote {out} ({len(df)} rows); versions {vers}")
     print(f"total load: max {total.max():.6f} MW at {df.timestamp[total.idxmax()]}, "
           f"min {total.min():.3f} MW, energy {total.sum() / 12:.2f} MWh")
     for c in df.filter(like="pv_"):
         print(f"{c}: max {df[c].max():.3f} MW, energy {df[c].sum() / 12:.3f} MWh")
-    print(f"clear-sky index: cloudy {info['cloudy_frac']:.0%} of intervals, "
+    print(f"clear-sky index (sun up): cloudy {info['cloudy_frac']:.0%} of intervals, "
           f"PV1/PV2 corr {info['k_corr']:.2f}")
     print(f"price: min {pr.min():.1f}, mean {pr.mean():.1f}, max {pr.max():.1f} $/MWh "
           f"(max at {df.timestamp[pr.idxmax()]})")
-    clear = (pr.to_numpy()[:, None] > b)
+    clear = pr.to_numpy()[:, None] > df.filter(like="_b_usd").to_numpy()
     print("intervals with price > B per DC:", clear.sum(axis=0).tolist(), "of", len(df))
 
 

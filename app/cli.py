@@ -1,0 +1,154 @@
+"""The ``dempc`` command: solve the EMPC ACOPF of a case from the command line."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from datetime import datetime
+from pathlib import Path
+from typing import Annotated
+from zoneinfo import ZoneInfo
+
+import numpy as np
+import typer
+
+from solver.cases import case_profiles_path, load_case
+from solver.inputs import Profiles, constant_profiles, read_profiles, window
+from solver.network import CaseError, Network
+from solver.results import EmpcResult
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help=(
+        "dempc-market: a transactive energy market for a Community Choice Aggregator. "
+        "Solves the economic MPC multi-period AC optimal power flow of a feeder "
+        "(centralized IPOPT, or distributed over control areas with ALADIN) and reports "
+        "dispatch, locational marginal prices and cleared demand response."
+    ),
+)
+log = logging.getLogger("dempc")
+LOCAL_TZ = ZoneInfo("America/New_York")
+
+
+@app.callback()
+def _root() -> None:
+    """dempc-market command line."""
+
+
+def _fail(message: str, code: int) -> None:
+    typer.echo(f"dempc: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def _start_index(start: str | None, prof: Profiles) -> int:
+    """Interval index of HH:MM (default: now, America/New_York) within the profile day."""
+    if start is None:
+        now = datetime.now(LOCAL_TZ)
+        minutes = now.hour * 60 + now.minute
+    else:
+        try:
+            hh, mm = start.split(":")
+            minutes = int(hh) * 60 + int(mm)
+            if not (0 <= int(hh) < 24 and 0 <= int(mm) < 60):
+                raise ValueError
+        except ValueError:
+            _fail(f"--start: expected HH:MM, got {start!r}", 2)
+    return int(minutes // prof.step_minutes) % prof.n
+
+
+def load_case_and_profiles(
+    case: str, profiles: Path | None, horizon: int, step_minutes: float | None
+) -> tuple[Network, Profiles]:
+    net = load_case(case)
+    path = profiles or case_profiles_path(case)
+    if path is not None:
+        prof = read_profiles(path, net)
+        if step_minutes is not None and abs(step_minutes - prof.step_minutes) > 1e-9:
+            raise CaseError(
+                f"{path}: profiles are in {prof.step_minutes:g}-minute steps, "
+                f"--step-minutes {step_minutes:g} asked"
+            )
+    else:
+        prof = constant_profiles(net, max(horizon, 1), step_minutes or 5.0)
+    return net, prof
+
+
+def _table(net: Network, res: EmpcResult, prof: Profiles, start: int) -> str:
+    lines = [
+        f"{net.name}: {res.method} EMPC ACOPF, {res.T} x {prof.step_minutes:g} min, "
+        f"status {res.status}, J = {res.objective:,.2f} $/h summed, "
+        f"{res.iterations} iterations, {res.solve_seconds:.3f} s",
+        "",
+        f"{'interval':<16}{'demand MW':>10}{'gen MW':>10}{'VG MW':>8}{'loss %':>8}"
+        f"{'min |V|':>9}{'LMP min':>9}{'LMP max':>9}",
+    ]
+    for k in range(res.T):
+        ts = prof.timestamps[(start + k) % prof.n] or f"k={k}"
+        label = ts[11:16] if len(ts) >= 16 else ts
+        lines.append(
+            f"{label:<16}{res.demand_mw[k]:>10.3f}{res.pg_mw[k].sum():>10.3f}"
+            f"{res.pvg_mw[k].sum():>8.3f}{res.loss_pct()[k]:>8.2f}{res.vm_pu[k].min():>9.4f}"
+            f"{res.lmp_usd_per_mwh[k].min():>9.2f}{res.lmp_usd_per_mwh[k].max():>9.2f}"
+        )
+    lines += ["", "first interval, per bus:", f"{'bus':>5}{'area':>6}{'|V| pu':>9}"
+              f"{'angle deg':>11}{'LMP $/MWh':>11}{'LMP_Q $/Mvarh':>15}"]
+    for i in range(net.n_bus):
+        lines.append(
+            f"{net.buses.ids[i]:>5}{net.buses.area[i]:>6}{res.vm_pu[0, i]:>9.4f}"
+            f"{res.va_deg[0, i]:>11.3f}{res.lmp_usd_per_mwh[0, i]:>11.2f}"
+            f"{res.lmp_q_usd_per_mvarh[0, i]:>15.2f}"
+        )
+    if net.demand.n:
+        lines += ["", "cleared demand response (virtual generation), first interval:"]
+        for d in range(net.demand.n):
+            lines.append(
+                f"  {net.demand.ids[d]:<6} bus {net.buses.ids[net.demand.bus[d]]:>3}: "
+                f"{res.pvg_mw[0, d] * 1000:8.1f} kW"
+            )
+    return "\n".join(lines)
+
+
+@app.command()
+def solve(
+    case: Annotated[str, typer.Argument(help="a .m (MATPOWER) or .json case, or 'lebanon13'")],
+    method: Annotated[str, typer.Option(help="centralized")] = "centralized",
+    horizon: Annotated[int, typer.Option("--horizon", "-T", min=1, help="intervals T")] = 5,
+    step_minutes: Annotated[
+        float | None, typer.Option(help="interval length (default: the profiles' step, or 5)")
+    ] = None,
+    profiles: Annotated[Path | None, typer.Option(help="profile CSV (default: the case's)")] = None,
+    start: Annotated[
+        str | None, typer.Option(help="HH:MM of the first interval (default: now, New York)")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+) -> None:
+    """Solve the EMPC ACOPF of CASE over the next T intervals and print the result."""
+    if method != "centralized":
+        _fail(f"--method: unknown method {method!r} (centralized)", 2)
+    try:
+        net, prof = load_case_and_profiles(case, profiles, horizon, step_minutes)
+    except CaseError as exc:
+        _fail(str(exc), 2)
+    from solver.centralized import CentralizedSolver
+
+    k0 = _start_index(start, prof) if prof.timestamps[0] else 0
+    inp = window(net, prof, k0, horizon)
+    res = CentralizedSolver(net, horizon, inp.dt_h).solve(inp)
+    if as_json:
+        typer.echo(json.dumps(res.to_dict(net)))
+    else:
+        typer.echo(_table(net, res, prof, k0))
+    if not res.ok:
+        _fail(f"the solve failed: {res.status} ({res.message})", 1)
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.WARNING, format="%(message)s", stream=sys.stderr)
+    np.set_printoptions(precision=4, suppress=True)
+    app()
+
+
+if __name__ == "__main__":
+    main()

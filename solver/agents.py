@@ -1,0 +1,299 @@
+"""Area agents for ALADIN / ADMM and the executors that run them.
+
+An :class:`AreaAgent` owns one control area's compiled local NLP (built from the same
+formulation code as the centralized problem) and its sensitivity functions; only numpy
+vectors and scipy sparse matrices travel between an agent and the coordinator, so an agent
+can live in this process (``serial``), in a worker process (``process``) or in a Ray actor
+(``ray``), and the iterates are the same on each.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+
+from solver.centralized import IpoptSettings, ipopt_status
+from solver.formulation import EmpcModel, build_model
+from solver.inputs import EmpcInputs
+from solver.network import Network
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """Everything an agent needs to build itself (picklable)."""
+
+    area: int
+    net: Network
+    buses: np.ndarray  # global bus indices the area owns
+    T: int
+    dt_h: float
+    cost_scale: float
+    ipopt: IpoptSettings
+
+
+@dataclass(frozen=True)
+class LocalStep:
+    """One local solve and the sensitivities at its solution."""
+
+    area: int
+    status: str
+    ipopt_message: str
+    iterations: int
+    seconds: float
+    y: np.ndarray
+    f: float  # scaled local objective f_i(y) (without the augmented terms)
+    grad: np.ndarray  # gradient of f_i
+    hess: sp.csc_matrix  # Hessian of the local Lagrangian f_i + kappa' h_i
+    jac_active: sp.csr_matrix  # Jacobian of the active constraints (rows of g, then bounds)
+    active_g: np.ndarray  # indices of active rows of g
+    active_x: np.ndarray  # indices of active variable bounds
+    lam_g: np.ndarray
+
+
+def _to_scipy(m: ca.DM) -> sp.csc_matrix:
+    m = ca.DM(m)
+    s = m.sparsity()
+    return sp.csc_matrix(
+        (np.asarray(m.nonzeros()), np.asarray(s.row()), np.asarray(s.colind())),
+        shape=(m.size1(), m.size2()),
+    )
+
+
+class AreaAgent:
+    """One control area: local NLP ``f_i + lam' A_i y + rho/2 ||y - z||^2_S`` and sensitivities."""
+
+    def __init__(self, spec: AgentSpec, consensus: sp.csr_matrix, sigma: np.ndarray) -> None:
+        self.spec = spec
+        m: EmpcModel = build_model(spec.net, spec.T, spec.dt_h, spec.buses, spec.cost_scale)
+        self.model = m
+        self.consensus = sp.csr_matrix(consensus)  # A_i restricted to the area's rows
+        n, mc = m.layout.n, consensus.shape[0]
+        lam = ca.SX.sym("lam", mc)
+        z = ca.SX.sym("z", n)
+        rho = ca.SX.sym("rho")
+        a_dm = ca.DM(ca.Sparsity(mc, n, self.consensus.tocsc().indptr.tolist(),
+                                 self.consensus.tocsc().indices.tolist()),
+                     self.consensus.tocsc().data.tolist())
+        dev = m.y - z
+        aug = m.f + ca.dot(lam, ca.mtimes(a_dm, m.y)) + rho / 2 * ca.sum1(ca.DM(sigma) * dev**2)
+        nlp = {"x": m.y, "p": ca.vertcat(m.p, lam, z, rho), "f": aug, "g": m.g}
+        ip = spec.ipopt
+        self._cold = ca.nlpsol(f"area{spec.area}", "ipopt", nlp, ip.options(warm=False))
+        self._warm = ca.nlpsol(f"area{spec.area}w", "ipopt", nlp, ip.options(warm=True))
+        kappa = ca.SX.sym("kappa", m.g.numel())
+        hess, _ = ca.hessian(m.f + ca.dot(kappa, m.g), m.y)
+        self._sens = ca.Function(
+            "sens", [m.y, m.p, kappa], [m.f, ca.gradient(m.f, m.y), ca.jacobian(m.g, m.y), hess]
+        )
+        self._p = np.zeros(m.n_p)
+        self._bounds: tuple[np.ndarray, ...] = ()
+        self._last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.active_tol = 1e-6
+
+    # -- per MPC step ---------------------------------------------------------------
+    def set_inputs(self, inp: EmpcInputs) -> np.ndarray:
+        """Take the step's data; returns the flat start of the local variables."""
+        m = self.model
+        self._p = m.params(inp)
+        self._bounds = (*m.bounds(inp), *m.g_bounds(inp))
+        self._last = None
+        return m.flat_start(inp)
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._bounds[0], self._bounds[1]
+
+    def shift(self, y: np.ndarray) -> np.ndarray:
+        return self.model.shift(y)
+
+    # -- per iteration --------------------------------------------------------------
+    def step(self, lam: np.ndarray, z: np.ndarray, rho: float) -> LocalStep:
+        lbx, ubx, lbg, ubg = self._bounds
+        args: dict[str, Any] = dict(
+            p=np.r_[self._p, lam, z, rho], lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg
+        )
+        t0 = time.perf_counter()
+        if self._last is not None:
+            y0, lg0, lx0 = self._last
+            solver = self._warm
+            args |= dict(x0=np.clip(y0, lbx, ubx), lam_g0=lg0, lam_x0=lx0)
+        else:
+            solver = self._cold
+            args |= dict(x0=np.clip(z, lbx, ubx))
+        sol = solver(**args)
+        stats = solver.stats()
+        status = ipopt_status(stats)
+        if status != "optimal" and self._last is not None:
+            solver = self._cold
+            sol = solver(**(args | dict(x0=np.clip(z, lbx, ubx))))
+            stats = solver.stats()
+            status = ipopt_status(stats)
+        seconds = time.perf_counter() - t0
+        y = np.asarray(sol["x"]).ravel()
+        lam_g = np.asarray(sol["lam_g"]).ravel()
+        lam_x = np.asarray(sol["lam_x"]).ravel()
+        self._last = (y, lam_g, lam_x)
+        f, grad, jac, hess = self._sens(y, self._p, lam_g)
+        jac_s = _to_scipy(jac).tocsr()
+        active_g, active_x = self._active_set(y, jac_s, lam_g, lam_x)
+        rows = [jac_s[active_g]]
+        if active_x.size:
+            rows.append(
+                sp.csr_matrix(
+                    (np.ones(active_x.size), (np.arange(active_x.size), active_x)),
+                    shape=(active_x.size, y.size),
+                )
+            )
+        return LocalStep(
+            area=self.spec.area,
+            status=status,
+            ipopt_message=str(stats.get("return_status", "")),
+            iterations=int(stats.get("iter_count", 0)),
+            seconds=seconds,
+            y=y,
+            f=float(f),
+            grad=np.asarray(grad).ravel(),
+            hess=_to_scipy(hess),
+            jac_active=sp.vstack(rows).tocsr(),
+            active_g=active_g,
+            active_x=active_x,
+            lam_g=lam_g,
+        )
+
+    def _active_set(
+        self, y: np.ndarray, jac: sp.csr_matrix, lam_g: np.ndarray, lam_x: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        lbx, ubx, lbg, ubg = self._bounds
+        tol = self.active_tol
+        g_val = self._g_fun(y)
+        eq = lbg == ubg
+        near = (g_val - lbg <= tol) | (ubg - g_val <= tol)
+        active_g = np.flatnonzero(eq | (near & (np.abs(lam_g) > 0)))
+        fixed = lbx == ubx
+        near_x = (y - lbx <= tol) | (ubx - y <= tol)
+        active_x = np.flatnonzero(fixed | near_x)
+        return active_g, active_x
+
+    def _g_fun(self, y: np.ndarray) -> np.ndarray:
+        if not hasattr(self, "_gf"):
+            self._gf = ca.Function("g", [self.model.y, self.model.p], [self.model.g])
+        return np.asarray(self._gf(y, self._p)).ravel()
+
+
+# ----------------------------------------------------------------------------- executors
+
+
+class SerialExecutor:
+    """Agents in this process, solved one after another."""
+
+    def __init__(self, builders: list[tuple[AgentSpec, sp.csr_matrix, np.ndarray]]) -> None:
+        self.agents = [AreaAgent(*b) for b in builders]
+
+    def call(self, method: str, args: list[tuple]) -> list[Any]:
+        return [getattr(a, method)(*x) for a, x in zip(self.agents, args, strict=True)]
+
+    def close(self) -> None:
+        self.agents = []
+
+
+def _worker(conn: Any, builder: tuple) -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    agent = AreaAgent(*builder)
+    conn.send("ready")
+    while True:
+        msg = conn.recv()
+        if msg is None:
+            break
+        method, args = msg
+        try:
+            conn.send(("ok", getattr(agent, method)(*args)))
+        except Exception as exc:  # reported to the coordinator, which raises it
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+    conn.close()
+
+
+class ProcessExecutor:
+    """One worker process per area (spawned), talking over pipes."""
+
+    def __init__(self, builders: list[tuple[AgentSpec, sp.csr_matrix, np.ndarray]]) -> None:
+        ctx = mp.get_context("spawn")
+        self.conns, self.procs = [], []
+        for b in builders:
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker, args=(child, b), daemon=True)
+            proc.start()
+            self.conns.append(parent)
+            self.procs.append(proc)
+        for c in self.conns:
+            c.recv()
+
+    def call(self, method: str, args: list[tuple]) -> list[Any]:
+        for c, a in zip(self.conns, args, strict=True):
+            c.send((method, a))
+        out = []
+        for c in self.conns:
+            kind, value = c.recv()
+            if kind == "error":
+                raise RuntimeError(f"area agent failed: {value}")
+            out.append(value)
+        return out
+
+    def close(self) -> None:
+        for c in self.conns:
+            try:
+                c.send(None)
+            except (BrokenPipeError, OSError):
+                pass
+        for p in self.procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.terminate()
+        self.conns, self.procs = [], []
+
+
+class RayExecutor:
+    """One Ray actor per area; a local Ray instance unless an address is given."""
+
+    def __init__(
+        self, builders: list[tuple[AgentSpec, sp.csr_matrix, np.ndarray]], address: str | None
+    ) -> None:
+        import ray
+
+        self.ray = ray
+        if not ray.is_initialized():
+            if address:
+                ray.init(address=address, log_to_driver=False)
+            else:
+                ray.init(num_cpus=max(2, os.cpu_count() or 2), include_dashboard=False,
+                         log_to_driver=False)
+        actor = ray.remote(num_cpus=0)(AreaAgent)
+        self.actors = [actor.remote(*b) for b in builders]
+
+    def call(self, method: str, args: list[tuple]) -> list[Any]:
+        refs = [getattr(a, method).remote(*x) for a, x in zip(self.actors, args, strict=True)]
+        return self.ray.get(refs)
+
+    def close(self) -> None:
+        for a in self.actors:
+            self.ray.kill(a)
+        self.actors = []
+
+
+def make_executor(
+    kind: str,
+    builders: list[tuple[AgentSpec, sp.csr_matrix, np.ndarray]],
+    ray_address: str | None = None,
+) -> SerialExecutor | ProcessExecutor | RayExecutor:
+    if kind == "serial":
+        return SerialExecutor(builders)
+    if kind == "process":
+        return ProcessExecutor(builders)
+    if kind == "ray":
+        return RayExecutor(builders, ray_address or os.environ.get("DEMPC_RAY_ADDRESS"))
+    raise ValueError(f"unknown executor {kind!r} (serial, process, ray)")
