@@ -90,7 +90,9 @@ class AreaAgent:
         kappa = ca.SX.sym("kappa", m.g.numel())
         hess, _ = ca.hessian(m.f + ca.dot(kappa, m.g), m.y)
         self._sens = ca.Function(
-            "sens", [m.y, m.p, kappa], [m.f, ca.gradient(m.f, m.y), ca.jacobian(m.g, m.y), hess]
+            "sens",
+            [m.y, m.p, kappa],
+            [m.f, ca.gradient(m.f, m.y), ca.jacobian(m.g, m.y), hess, m.g],
         )
         self._p = np.zeros(m.n_p)
         self._bounds: tuple[np.ndarray, ...] = ()
@@ -139,9 +141,9 @@ class AreaAgent:
         lam_g = np.asarray(sol["lam_g"]).ravel()
         lam_x = np.asarray(sol["lam_x"]).ravel()
         self._last = (y, lam_g, lam_x)
-        f, grad, jac, hess = self._sens(y, self._p, lam_g)
+        f, grad, jac, hess, g_val = self._sens(y, self._p, lam_g)
         jac_s = _to_scipy(jac).tocsr()
-        active_g, active_x = self._active_set(y, jac_s, lam_g, lam_x)
+        active_g, active_x = self._active_set(y, np.asarray(g_val).ravel())
         rows = [jac_s[active_g]]
         if active_x.size:
             rows.append(
@@ -166,24 +168,14 @@ class AreaAgent:
             lam_g=lam_g,
         )
 
-    def _active_set(
-        self, y: np.ndarray, jac: sp.csr_matrix, lam_g: np.ndarray, lam_x: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def _active_set(self, y: np.ndarray, g_val: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Equalities, inequalities at their bounds, variables at their bounds."""
         lbx, ubx, lbg, ubg = self._bounds
         tol = self.active_tol
-        g_val = self._g_fun(y)
-        eq = lbg == ubg
         near = (g_val - lbg <= tol) | (ubg - g_val <= tol)
-        active_g = np.flatnonzero(eq | (near & (np.abs(lam_g) > 0)))
-        fixed = lbx == ubx
-        near_x = (y - lbx <= tol) | (ubx - y <= tol)
-        active_x = np.flatnonzero(fixed | near_x)
-        return active_g, active_x
-
-    def _g_fun(self, y: np.ndarray) -> np.ndarray:
-        if not hasattr(self, "_gf"):
-            self._gf = ca.Function("g", [self.model.y, self.model.p], [self.model.g])
-        return np.asarray(self._gf(y, self._p)).ravel()
+        active_g = np.flatnonzero((lbg == ubg) | near)
+        at_bound = (lbx == ubx) | (y - lbx <= tol) | (ubx - y <= tol)
+        return active_g, np.flatnonzero(at_bound)
 
 
 # ----------------------------------------------------------------------------- executors

@@ -32,6 +32,8 @@ class IpoptSettings:
     max_iter: int = 500
     linear_solver: str = "mumps"
     print_level: int = 0
+    scaling: str = "gradient-based"  # IPOPT nlp_scaling_method
+    bound_relax: float = 0.0  # IPOPT bound_relax_factor: 0 keeps bounds exact (x limits are ~1e-4)
 
     def options(self, warm: bool) -> dict:
         opts = {
@@ -42,6 +44,8 @@ class IpoptSettings:
             "ipopt.sb": "yes",
             "print_time": False,
             "ipopt.mu_strategy": "adaptive",
+            "ipopt.nlp_scaling_method": self.scaling,
+            "ipopt.bound_relax_factor": self.bound_relax,
         }
         if warm:
             opts |= {

@@ -115,7 +115,7 @@ class EmpcModel:
         b = net.buses
         lbx[lay.vm[:, :n_own]] = b.vmin_pu[self.owned]
         ubx[lay.vm[:, :n_own]] = b.vmax_pu[self.owned]
-        lbx[lay.vm[:, n_own:]] = 0.0  # copies: only kept positive
+        lbx[lay.vm[:, n_own:]] = 0.0  # copies: only kept positive; their owners bound them
         ref = np.flatnonzero(self.owned == net.ref_bus)
         if ref.size:
             lbx[lay.va[:, ref[0]]] = 0.0
@@ -191,6 +191,11 @@ def vg_max_mw(net: Network, inp: EmpcInputs) -> np.ndarray:
     """(T, n_dc) P_VG_max: a fraction of the participant's load forecast (paper: 20%)."""
     d = net.demand
     return np.maximum(inp.load_p_mw[:, d.load], 0.0) * d.vg_max_fraction
+
+
+def _pick(v: ca.SX, idx: np.ndarray) -> ca.SX:
+    """Elements idx of a column (an empty column for no indices)."""
+    return v[idx.tolist()] if idx.size else ca.SX(0, 1)
 
 
 def _col(a: np.ndarray) -> ca.DM:
@@ -319,9 +324,9 @@ def build_model(
         p_bal.append(p_inj - p_calc - (x_next - x_prev) / dt_h)
         q_bal.append(q_inj - q_calc)
         prev = pg_prev if k == 0 else y[pg[k - 1].tolist()]
-        ramp.append((pgk[ramp_gens.tolist()] - prev[ramp_gens.tolist()]) / dt_h)
-        flow.append(p_end[limited.tolist()] ** 2 + q_end[limited.tolist()] ** 2)
-        angle.append(vak[loc[br.f[ang_br]].tolist()] - vak[loc[br.t[ang_br]].tolist()])
+        ramp.append((_pick(pgk, ramp_gens) - _pick(prev, ramp_gens)) / dt_h)
+        flow.append(_pick(p_end, limited) ** 2 + _pick(q_end, limited) ** 2)
+        angle.append(_pick(vak, loc[br.f[ang_br]]) - _pick(vak, loc[br.t[ang_br]]))
         pg_mw, pvg_mw = pgk * base, pvgk * base
         cost += ca.sum1(c2 * pg_mw**2 + c1[k, :].T * pg_mw + c0)
         cost += ca.sum1(bid_a[k, :].T * pvg_mw**2 + bid_b[k, :].T * pvg_mw + bid_c[k, :].T)
@@ -329,7 +334,7 @@ def build_model(
     families = [p_bal, q_bal, ramp, flow, angle]
     sizes = [n_own, n_own, ramp_gens.size, limited.size, ang_br.size]
     # g ordered family-major: all P balances (k = 0..T-1), then all Q balances, ...
-    g = ca.vertcat(*[e for fam in families for e in fam])
+    g = ca.densify(ca.vertcat(*[e for fam in families for e in fam]))
     starts = np.cumsum([0] + [T * s for s in sizes])
     idx = [starts[i] + np.arange(T * s).reshape(T, s) for i, s in enumerate(sizes)]
     rows = ConstraintRows(

@@ -1,0 +1,415 @@
+"""ALADIN: the EMPC ACOPF distributed over control areas (formulation note, ALADIN section).
+
+Each area agent solves its local NLP; the coordinator solves one sparse KKT system (the
+coordination QP) and updates the primal guesses z and the consensus multipliers lambda.
+What made it converge on meshed MATPOWER cases (``../shared/docs/aladin-notes.md``) is in
+the settings: the objective scaled to O(1) marginal costs, Hessians made positive definite
+per area only while the consensus violation is large, and prices taken from the
+coordinator's multipliers of the P state equations.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from solver.agents import AgentSpec, LocalStep, make_executor
+from solver.centralized import IpoptSettings
+from solver.formulation import EmpcModel, build_model
+from solver.inputs import EmpcInputs
+from solver.network import CaseError, Network
+from solver.results import EmpcResult, assemble
+
+log = logging.getLogger("dempc.aladin")
+
+
+@dataclass(frozen=True)
+class AladinSettings:
+    """The paper's schedule as defaults: rho 1e2 -> 1e5 (x1.5), mu 1e3 -> 1e5 (x2), full steps."""
+
+    rho0: float = 1e2
+    rho_max: float = 1e5
+    rho_factor: float = 1.5
+    mu0: float = 1e3
+    mu_max: float = 1e5
+    mu_factor: float = 2.0
+    eps: float = 1e-6  # stop: consensus violation (max abs, p.u./rad) <= eps ...
+    # ... and the dual residual rho ||y - z||_inf <= dual_eps (scaled cost units). With rho at
+    # 1e5, eps = 1e-6 would ask ||y - z|| <= 1e-11, below the local NLPs' accuracy.
+    dual_eps: float = 1e-4
+    max_iter: int = 50
+    alpha: tuple[float, float, float] = (1.0, 1.0, 1.0)  # a1 (y - z), a2 dy, a3 lambda
+    cost_scale: float | None = None  # None: baseMVA x mean marginal cost at mid dispatch
+    flip_until: float = 1e-3  # per-area eigenvalue flipping while consensus violation > this
+    hess_floor: float = 1e-4
+    active_tol: float = 1e-6
+    warm_penalties: str = "reset"  # across MPC steps: "reset" to rho0/mu0 or "keep"
+    # Local bounds kept exact (no IPOPT bound relaxation): the coordinator puts active
+    # variables exactly on their bounds, and a 1e-8 relaxation stalls consensus at 1e-8.
+    ipopt: IpoptSettings = field(
+        default_factory=lambda: IpoptSettings(tol=1e-10, bound_relax=0.0)
+    )
+
+
+@dataclass(frozen=True)
+class Partition:
+    """Areas, their buses, and the consensus rows between copies and owners."""
+
+    areas: tuple[int, ...]
+    buses: tuple[np.ndarray, ...]  # global bus indices per area
+    models: tuple[EmpcModel, ...]  # only used for layouts on the coordinator side
+    consensus: tuple[sp.csr_matrix, ...]  # A_i (n_cons x n_y_i)
+    cons_k: np.ndarray  # interval of each consensus row
+    cons_pair: np.ndarray  # (copy, quantity) pair id of each row
+    n_cons: int
+
+
+def check_area_map(net: Network, areas: dict[int, np.ndarray] | None = None) -> None:
+    """A clear error for a bad area map, before any solve."""
+    area = net.buses.area
+    if area.shape != (net.n_bus,):
+        raise CaseError(f"{net.name}: area map has {area.size} entries for {net.n_bus} buses")
+    if np.any(area <= 0):
+        k = int(np.flatnonzero(area <= 0)[0])
+        raise CaseError(f"{net.name}: bus {net.buses.ids[k]} has no area (area {area[k]})")
+    if len(np.unique(area)) < 2:
+        raise CaseError(f"{net.name}: distributed solve needs at least 2 areas, the map has 1")
+
+
+def partition(net: Network, T: int, dt_h: float, cost_scale: float) -> Partition:
+    check_area_map(net)
+    amap = net.areas()
+    areas = tuple(sorted(amap))
+    models = tuple(build_model(net, T, dt_h, amap[a], cost_scale) for a in areas)
+    owner = np.empty(net.n_bus, dtype=int)
+    pos_in_owner = np.empty(net.n_bus, dtype=int)
+    for i, a in enumerate(areas):
+        owner[amap[a]] = i
+        pos_in_owner[amap[a]] = np.arange(amap[a].size)
+    rows_i: list[list[int]] = [[] for _ in areas]
+    cols_i: list[list[int]] = [[] for _ in areas]
+    vals_i: list[list[float]] = [[] for _ in areas]
+    cons_k, cons_pair = [], []
+    r, pair = 0, 0
+    for i, m in enumerate(models):
+        n_own = m.owned.size
+        for c, bus in enumerate(m.copies):
+            o = owner[bus]
+            mo = models[o]
+            for q in ("vm", "va"):
+                mine, theirs = getattr(m.layout, q), getattr(mo.layout, q)
+                for k in range(T):
+                    rows_i[i].append(r)
+                    cols_i[i].append(int(mine[k, n_own + c]))
+                    vals_i[i].append(1.0)
+                    rows_i[o].append(r)
+                    cols_i[o].append(int(theirs[k, pos_in_owner[bus]]))
+                    vals_i[o].append(-1.0)
+                    cons_k.append(k)
+                    cons_pair.append(pair)
+                    r += 1
+                pair += 1
+    consensus = tuple(
+        sp.csr_matrix((vals_i[i], (rows_i[i], cols_i[i])), shape=(r, models[i].layout.n))
+        for i in range(len(areas))
+    )
+    return Partition(
+        areas=areas,
+        buses=tuple(amap[a] for a in areas),
+        models=models,
+        consensus=consensus,
+        cons_k=np.array(cons_k, dtype=int),
+        cons_pair=np.array(cons_pair, dtype=int),
+        n_cons=r,
+    )
+
+
+def auto_cost_scale(net: Network, inp: EmpcInputs) -> float:
+    """baseMVA x the mean marginal cost at mid dispatch ($/MWh): makes multipliers O(1)."""
+    g = net.gens
+    mid = np.clip((g.pmin_mw + g.pmax_mw) / 2, 0, None)
+    c1 = np.where(g.price_following, float(np.mean(inp.price_usd_per_mwh)), g.c1)
+    marginal = float(np.mean(np.abs(2 * g.c2 * mid + c1)))
+    return net.base_mva * max(marginal, 1.0)
+
+
+@dataclass(frozen=True)
+class AladinWarm:
+    z: tuple[np.ndarray, ...]
+    lam: np.ndarray
+    rho: float
+    mu: float
+
+
+def _flip(h: sp.csc_matrix, floor: float) -> sp.csc_matrix:
+    """Eigenvalues of a symmetric matrix mirrored and floored: a positive definite copy."""
+    dense = h.toarray()
+    dense = (dense + dense.T) / 2
+    w, v = sla.eigh(dense)
+    w = np.maximum(np.abs(w), floor)
+    return sp.csc_matrix((v * w) @ v.T)
+
+
+class AladinSolver:
+    """Compiled distributed EMPC: agents per area and the coordinator."""
+
+    method = "aladin"
+
+    def __init__(
+        self,
+        net: Network,
+        T: int,
+        dt_h: float,
+        settings: AladinSettings | None = None,
+        executor: str = "serial",
+        ray_address: str | None = None,
+        cost_scale: float | None = None,
+    ) -> None:
+        self.net, self.T, self.dt_h = net, T, dt_h
+        self.settings = s = settings or AladinSettings()
+        check_area_map(net)
+        self.cost_scale = cost_scale or s.cost_scale or _default_scale(net)
+        self.part = partition(net, T, dt_h, self.cost_scale)
+        p = self.part
+        self.rows_of = [np.unique(a.tocoo().row) for a in p.consensus]
+        self.sigma = [np.ones(m.layout.n) for m in p.models]
+        builders = [
+            (
+                AgentSpec(area, net, buses, T, dt_h, self.cost_scale, s.ipopt),
+                p.consensus[i][self.rows_of[i]],
+                self.sigma[i],
+            )
+            for i, (area, buses) in enumerate(zip(p.areas, p.buses, strict=True))
+        ]
+        self.executor_kind = executor
+        self.pool = make_executor(executor, builders, ray_address)
+
+    def close(self) -> None:
+        self.pool.close()
+
+    def __enter__(self) -> AladinSolver:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------------------
+    def solve(self, inp: EmpcInputs, warm: AladinWarm | EmpcResult | None = None) -> EmpcResult:
+        s, p = self.settings, self.part
+        if isinstance(warm, EmpcResult):
+            warm = warm.warm
+        t_start = time.perf_counter()
+        starts = self.pool.call("set_inputs", [(inp,) for _ in p.areas])
+        self._box = [m.bounds(inp) for m in p.models]
+        if warm is not None:
+            z = [zi.copy() for zi in warm.z]
+            lam = warm.lam.copy()
+            rho, mu = (warm.rho, warm.mu) if s.warm_penalties == "keep" else (s.rho0, s.mu0)
+        else:
+            z, lam, rho, mu = [np.asarray(x) for x in starts], np.zeros(p.n_cons), s.rho0, s.mu0
+        a_mats = p.consensus
+        history: list[dict[str, float]] = []
+        status, message = "max_iterations", ""
+        kappa: list[np.ndarray] = []
+        steps: list[LocalStep] = []
+        cons_viol = np.inf
+        dual_eps = s.dual_eps
+        it = 0
+        for it in range(1, s.max_iter + 1):
+            t0 = time.perf_counter()
+            args = [(lam[self.rows_of[i]], z[i], rho) for i in range(len(p.areas))]
+            steps = self.pool.call("step", args)
+            t_local = time.perf_counter() - t0
+            bad = [st for st in steps if st.status != "optimal"]
+            if bad:
+                st = bad[0]
+                status = "local_failure"
+                message = (
+                    f"area {st.area}: local NLP failed at iteration {it}: IPOPT "
+                    f"{st.ipopt_message} ({st.status})"
+                )
+                log.warning(message)
+                break
+            ys = [st.y for st in steps]
+            resid = sum(a @ y for a, y in zip(a_mats, ys, strict=True))
+            cons_viol = float(np.max(np.abs(resid))) if resid.size else 0.0
+            dual = rho * max(float(np.max(np.abs(y - zi))) for y, zi in zip(ys, z, strict=True))
+            t1 = time.perf_counter()
+            dy, lam_qp, kappa = self._coordinate(steps, ys, lam, mu, cons_viol)
+            t_qp = time.perf_counter() - t1
+            obj = sum(st.f for st in steps) * self.cost_scale
+            history.append(
+                dict(
+                    iteration=it, objective=obj, consensus_violation=cons_viol,
+                    dual_residual=dual, rho=rho, mu=mu,
+                    step_norm=float(max(np.max(np.abs(d)) for d in dy)),
+                    local_seconds=t_local, qp_seconds=t_qp,
+                    local_max_seconds=max(st.seconds for st in steps),
+                    communication_seconds=max(t_local - max(st.seconds for st in steps), 0.0),
+                )
+            )
+            log.info("aladin it %d obj %.8g cons %.2e dual %.2e", it, obj, cons_viol, dual)
+            if cons_viol <= s.eps and dual <= dual_eps:
+                status = "optimal"
+                break
+            a1, a2, a3 = s.alpha
+            z = [zi + a1 * (y - zi) + a2 * d for zi, y, d in zip(z, ys, dy, strict=True)]
+            lam = lam + a3 * (lam_qp - lam)
+            if rho < s.rho_max:
+                rho = min(rho * s.rho_factor, s.rho_max)
+            if mu < s.mu_max:
+                mu = min(mu * s.mu_factor, s.mu_max)
+        seconds = time.perf_counter() - t_start
+        return self._result(inp, steps, kappa, z, lam, rho, mu, status, message, it,
+                            seconds, cons_viol, tuple(history))
+
+    # ------------------------------------------------------------------------------
+    def _coordinate(
+        self, steps: list[LocalStep], ys: list[np.ndarray], lam: np.ndarray, mu: float,
+        cons_viol: float,
+    ) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray]]:
+        """The coordination QP as sparse KKT solves, with the variable bounds as a small
+        primal-dual active set (weakly active bounds switch here, not in the local steps).
+
+        min sum 1/2 dy' H dy + g' dy + lam' s + mu/2 |s|^2
+        s.t. sum A (y + dy) = s,  C dy = 0 (active rows of g),  dy_j = bound_j - y_j (active)
+        [H  A'  C'] [dy    ]   [-g           ]
+        [A -I/mu 0] [lam_qp] = [-A y - lam/mu]
+        [C  0   0 ] [kappa ]   [r            ]
+        """
+        s = self.settings
+        flip = cons_viol > s.flip_until
+        hs = [(_flip(st.hess, s.hess_floor) if flip else st.hess) for st in steps]
+        h = sp.block_diag(hs, format="csc")
+        a = sp.hstack(self.part.consensus, format="csc")
+        jg = sp.block_diag(
+            [st.jac_active[: st.active_g.size] for st in steps], format="csr"
+        )
+        g = np.concatenate([st.grad for st in steps])
+        y = np.concatenate(ys)
+        lo = np.concatenate([b[0] for b in self._box])
+        hi = np.concatenate([b[1] for b in self._box])
+        n, nc, ng_rows = h.shape[0], a.shape[0], jg.shape[0]
+        tol = s.active_tol
+        fixed = lo == hi
+        act_lo = fixed | (y - lo <= tol)
+        act_hi = ~act_lo & (hi - y <= tol)
+        for _round in range(30):
+            act = np.flatnonzero(act_lo | act_hi)
+            target = np.where(act_lo[act], lo[act], hi[act]) - y[act]
+            e = sp.csr_matrix((np.ones(act.size), (np.arange(act.size), act)), shape=(act.size, n))
+            c = sp.vstack([jg, e], format="csc")
+            rhs = np.r_[-g, -(a @ y) - lam / mu, np.zeros(ng_rows), target]
+            sol = self._kkt_solve(h, a, c, mu, rhs)
+            dy_all = sol[:n]
+            kb = sol[n + nc + ng_rows :]
+            new = y + dy_all
+            k_full = np.zeros(n)
+            k_full[act] = kb
+            drop_lo = act_lo & ~fixed & (k_full > 1e-12)
+            drop_hi = act_hi & (k_full < -1e-12)
+            add_lo = ~act_lo & ~act_hi & (new < lo - 1e-9)
+            add_hi = ~act_lo & ~act_hi & (new > hi + 1e-9)
+            if not (drop_lo.any() or drop_hi.any() or add_lo.any() or add_hi.any()):
+                break
+            log.debug("qp active set round %d: -%d +%d", _round, drop_lo.sum() + drop_hi.sum(),
+                      add_lo.sum() + add_hi.sum())
+            act_lo = (act_lo & ~drop_lo) | add_lo
+            act_hi = (act_hi & ~drop_hi) | add_hi
+        lam_qp = sol[n : n + nc]
+        kappa_g = sol[n + nc : n + nc + ng_rows]
+        sizes = np.cumsum([0] + [st.y.size for st in steps])
+        csz = np.cumsum([0] + [st.active_g.size for st in steps])
+        dy = [dy_all[sizes[i] : sizes[i + 1]] for i in range(len(steps))]
+        kappa = [kappa_g[csz[i] : csz[i + 1]] for i in range(len(steps))]
+        return dy, lam_qp, kappa
+
+    @staticmethod
+    def _kkt_solve(
+        h: sp.csc_matrix, a: sp.csc_matrix, c: sp.csc_matrix, mu: float, rhs: np.ndarray
+    ) -> np.ndarray:
+        """Solve the KKT system; regularize (delta I on H, -eps I on C) if it is singular."""
+        nc, na = a.shape[0], c.shape[0]
+        delta = 0.0
+        for _attempt in range(8):
+            reg_h = h + delta * sp.identity(h.shape[0], format="csc") if delta else h
+            kkt = sp.bmat(
+                [
+                    [reg_h, a.T, c.T],
+                    [a, -sp.identity(nc) / mu, None],
+                    [c, None, -1e-10 * sp.identity(na) if delta else None],
+                ],
+                format="csc",
+            )
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", spla.MatrixRankWarning)
+                try:
+                    sol = spla.spsolve(kkt, rhs)
+                    if np.all(np.isfinite(sol)):
+                        return sol
+                except (RuntimeError, spla.MatrixRankWarning):
+                    pass
+            delta = 1e-8 if delta == 0 else delta * 100
+        raise RuntimeError("the coordination QP's KKT system is singular")
+
+    def _result(
+        self, inp: EmpcInputs, steps: list[LocalStep], kappa: list[np.ndarray],
+        z: list[np.ndarray], lam: np.ndarray, rho: float, mu: float, status: str, message: str,
+        iterations: int, seconds: float, cons_viol: float, history: tuple[dict[str, float], ...],
+    ) -> EmpcResult:
+        net, T, p = self.net, self.T, self.part
+        n, ng, nd = net.n_bus, net.gens.n, net.demand.n
+        vm, va = np.ones((T, n)), np.zeros((T, n))
+        pg, qg, pvg = np.zeros((T, ng)), np.zeros((T, ng)), np.zeros((T, nd))
+        x = np.zeros((T, n))
+        lam_p, lam_q = np.full((T, n), np.nan), np.full((T, n), np.nan)
+        objective = np.nan
+        if steps and len(steps) == len(p.models):
+            objective = sum(st.f for st in steps) * self.cost_scale
+            for i, (m, st) in enumerate(zip(p.models, steps, strict=True)):
+                y, lay, own = st.y, m.layout, m.owned.size
+                vm[:, m.owned] = y[lay.vm[:, :own]]
+                va[:, m.owned] = y[lay.va[:, :own]]
+                pg[:, m.gens] = y[lay.pg]
+                qg[:, m.gens] = y[lay.qg]
+                pvg[:, m.dcs] = y[lay.pvg]
+                x[:, m.owned] = y[lay.x]
+                if kappa:
+                    pos = -np.ones(m.rows.n, dtype=int)
+                    pos[st.active_g] = np.arange(st.active_g.size)
+                    lam_p[:, m.owned] = kappa[i][pos[m.rows.p_balance]]
+                    lam_q[:, m.owned] = kappa[i][pos[m.rows.q_balance]]
+        return assemble(
+            net, inp, status=status, method=self.method, objective=objective,
+            iterations=iterations, solve_seconds=seconds, consensus_violation=cons_viol,
+            vm_pu=vm, va_rad=va, pg_pu=pg, qg_pu=qg, pvg_pu=pvg, x_pu_h=x,
+            lam_p=lam_p, lam_q=lam_q, cost_scale=self.cost_scale, history=history,
+            message=message, warm=AladinWarm(z=tuple(z), lam=lam, rho=rho, mu=mu),
+        )
+
+    def shifted(self, result: EmpcResult) -> AladinWarm:
+        """Warm start for the next MPC step: z and lambda moved one interval earlier."""
+        w: AladinWarm = result.warm
+        p = self.part
+        z = tuple(m.shift(zi) for m, zi in zip(p.models, w.z, strict=True))
+        lam = w.lam.copy()
+        if self.T > 1:
+            table = np.empty((self.T, p.cons_pair.max() + 1), dtype=int)
+            table[p.cons_k, p.cons_pair] = np.arange(p.n_cons)
+            lam[table[:-1]] = w.lam[table[1:]]
+        return AladinWarm(z=z, lam=lam, rho=w.rho, mu=w.mu)
+
+
+def _default_scale(net: Network) -> float:
+    """Cost scale from the network alone (price-following generators at $50/MWh)."""
+    g = net.gens
+    mid = np.clip((g.pmin_mw + g.pmax_mw) / 2, 0, None)
+    c1 = np.where(g.price_following, 50.0, g.c1)
+    return net.base_mva * max(float(np.mean(np.abs(2 * g.c2 * mid + c1))), 1.0)

@@ -1,0 +1,146 @@
+"""Shared fixtures and helpers for the solver tests.
+
+Helpers (plain functions, import them with ``from conftest import ...``):
+
+- ``write_case(tmp_path, text, suffix)``: write a case file and return its path;
+- ``run_cli(*args)``: run ``dempc`` in a subprocess, return the CompletedProcess;
+- ``two_bus_case(...)``: a small project-JSON case (as a dict) for hand-checkable solves;
+- ``solve(net, inputs)``: a centralized solve.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from solver.cases import load_case
+from solver.centralized import CentralizedSolver
+from solver.inputs import EmpcInputs
+from solver.network import Network
+from solver.results import EmpcResult
+
+TESTS_DIR = Path(__file__).resolve().parent
+REPO = TESTS_DIR.parent
+MATPOWER_DIR = TESTS_DIR / "data" / "matpower"
+LEBANON13_JSON = REPO / "solver" / "data" / "lebanon13" / "lebanon13.json"
+
+
+def matpower_path(name: str) -> Path:
+    """Path of one of the MATPOWER cases under tests/data/matpower (``case9`` ...)."""
+    path = MATPOWER_DIR / f"{name}.m"
+    assert path.is_file(), path
+    return path
+
+
+def write_case(tmp_path: Path, text: str, suffix: str, stem: str = "case") -> Path:
+    """Write ``text`` to ``tmp_path/<stem><suffix>`` (suffix ``.m`` or ``.json``)."""
+    if not suffix.startswith("."):
+        suffix = "." + suffix
+    path = Path(tmp_path) / f"{stem}{suffix}"
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def run_cli(*args: str | os.PathLike, timeout: float = 120) -> subprocess.CompletedProcess:
+    """Run ``dempc`` (``python -m app.cli``) from the repository root."""
+    return subprocess.run(
+        [sys.executable, "-m", "app.cli", *map(str, args)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def solve(net: Network, inputs: EmpcInputs, warm=None) -> EmpcResult:
+    return CentralizedSolver(net, inputs.T, inputs.dt_h).solve(inputs, warm=warm)
+
+
+_TWO_BUS = {
+    "format": "dempc-case",
+    "version": 1,
+    "name": "twobus",
+    "base_mva": 10.0,
+    "buses": [
+        {"id": 1, "type": "ref", "vmin_pu": 1.0, "vmax_pu": 1.0},
+        {"id": 2, "type": "pq", "vmin_pu": 0.9, "vmax_pu": 1.1},
+    ],
+    "branches": [{"from": 1, "to": 2, "r_pu": 0.001, "x_pu": 0.01}],
+    "generators": [
+        {
+            "id": "CHEAP",
+            "bus": 1,
+            "pmin_mw": 0.0,
+            "pmax_mw": 20.0,
+            "qmin_mvar": -20.0,
+            "qmax_mvar": 20.0,
+            "c1": 10.0,
+        },
+        {
+            "id": "EXP",
+            "bus": 2,
+            "pmin_mw": 0.0,
+            "pmax_mw": 20.0,
+            "qmin_mvar": -20.0,
+            "qmax_mvar": 20.0,
+            "c1": 50.0,
+        },
+    ],
+    "loads": [{"id": "L", "bus": 2, "p_mw": 8.0, "q_mvar": 0.0}],
+}
+
+
+def two_bus_case() -> dict:
+    """Bus 1 (ref, |V| = 1) with a cheap generator (10 $/MWh), bus 2 with an 8 MW load and an
+    expensive generator (50 $/MWh), one short line (r = 0.001, x = 0.01 p.u. on 10 MVA)."""
+    return copy.deepcopy(_TWO_BUS)
+
+
+def case_json(case: dict) -> str:
+    return json.dumps(case, indent=1)
+
+
+@pytest.fixture(scope="session")
+def case_path():
+    """``case_path("case9")`` -> the MATPOWER file; ``case_path("lebanon13")`` -> its JSON."""
+
+    def get(name: str) -> Path:
+        return LEBANON13_JSON if name == "lebanon13" else matpower_path(name)
+
+    return get
+
+
+@pytest.fixture(scope="session")
+def networks():
+    """A session-wide cache: ``networks(spec)`` loads a case once (spec: name or path)."""
+    cache: dict[str, Network] = {}
+
+    def get(spec: str | Path) -> Network:
+        key = str(spec)
+        if key not in cache:
+            if isinstance(spec, str) and spec.startswith("case") and "/" not in spec:
+                cache[key] = load_case(matpower_path(spec))
+            else:
+                cache[key] = load_case(spec)
+        return cache[key]
+
+    return get
+
+
+@pytest.fixture(scope="session")
+def lebanon13(networks) -> Network:
+    return networks("lebanon13")
+
+
+@pytest.fixture(scope="session")
+def lebanon13_profiles(lebanon13):
+    from solver.cases import case_profiles_path
+    from solver.inputs import read_profiles
+
+    return read_profiles(case_profiles_path("lebanon13"), lebanon13)
