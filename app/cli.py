@@ -113,7 +113,7 @@ def _table(net: Network, res: EmpcResult, prof: Profiles, start: int) -> str:
 @app.command()
 def solve(
     case: Annotated[str, typer.Argument(help="a .m (MATPOWER) or .json case, or 'lebanon13'")],
-    method: Annotated[str, typer.Option(help="centralized")] = "centralized",
+    method: Annotated[str, typer.Option(help="centralized or aladin")] = "centralized",
     horizon: Annotated[int, typer.Option("--horizon", "-T", min=1, help="intervals T")] = 5,
     step_minutes: Annotated[
         float | None, typer.Option(help="interval length (default: the profiles' step, or 5)")
@@ -123,19 +123,49 @@ def solve(
         str | None, typer.Option(help="HH:MM of the first interval (default: now, New York)")
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    executor: Annotated[
+        str, typer.Option(help="aladin area agents: serial, process or ray")
+    ] = "serial",
+    ray_address: Annotated[
+        str | None, typer.Option(help="existing Ray cluster (default: DEMPC_RAY_ADDRESS or local)")
+    ] = None,
+    max_iter: Annotated[int, typer.Option(help="aladin outer iteration limit", min=1)] = 50,
+    history: Annotated[Path | None, typer.Option(help="write aladin's history (.csv/.json)")] = None,
+    plot: Annotated[Path | None, typer.Option(help="aladin convergence plot (.png)")] = None,
 ) -> None:
     """Solve the EMPC ACOPF of CASE over the next T intervals and print the result."""
-    if method != "centralized":
-        _fail(f"--method: unknown method {method!r} (centralized)", 2)
+    if method not in ("centralized", "aladin"):
+        _fail(f"--method: unknown method {method!r} (centralized, aladin)", 2)
+    if executor not in ("serial", "process", "ray"):
+        _fail(f"--executor: unknown executor {executor!r} (serial, process, ray)", 2)
     try:
         net, prof = load_case_and_profiles(case, profiles, horizon, step_minutes)
+        if method == "aladin":
+            from solver.aladin import check_area_map
+
+            check_area_map(net)
     except CaseError as exc:
         _fail(str(exc), 2)
     from solver.centralized import CentralizedSolver
 
     k0 = _start_index(start, prof) if prof.timestamps[0] else 0
     inp = window(net, prof, k0, horizon)
-    res = CentralizedSolver(net, horizon, inp.dt_h).solve(inp)
+    if method == "aladin":
+        from dataclasses import replace
+
+        from solver.aladin import AladinSettings, AladinSolver
+        from solver.reports import plot_convergence, write_history
+
+        settings = replace(AladinSettings(), max_iter=max_iter)
+        with AladinSolver(net, horizon, inp.dt_h, settings, executor, ray_address) as solver:
+            res = solver.solve(inp)
+        if history:
+            write_history(res, history)
+        if plot:
+            ref = CentralizedSolver(net, horizon, inp.dt_h).solve(inp)
+            plot_convergence(res, plot, ref.objective if ref.ok else None)
+    else:
+        res = CentralizedSolver(net, horizon, inp.dt_h).solve(inp)
     if as_json:
         typer.echo(json.dumps(res.to_dict(net)))
     else:

@@ -4,8 +4,9 @@ Helpers (plain functions, import them with ``from conftest import ...``):
 
 - ``write_case(tmp_path, text, suffix)``: write a case file and return its path;
 - ``run_cli(*args)``: run ``dempc`` in a subprocess, return the CompletedProcess;
-- ``two_bus_case(...)``: a small project-JSON case (as a dict) for hand-checkable solves;
-- ``solve(net, inputs)``: a centralized solve.
+- ``two_bus_case()``: a small project-JSON case (as a dict) for hand-checkable solves,
+  ``case_json(case)`` its text;
+- ``matpower_path(name)``: a case under tests/data/matpower.
 """
 
 from __future__ import annotations
@@ -18,14 +19,14 @@ import sys
 from pathlib import Path
 
 import pytest
+from hypothesis.configuration import set_hypothesis_home_dir
 
 from solver.cases import load_case
-from solver.centralized import CentralizedSolver
-from solver.inputs import EmpcInputs
 from solver.network import Network
-from solver.results import EmpcResult
 
 TESTS_DIR = Path(__file__).resolve().parent
+# Hypothesis' example database and caches under tests/.hypothesis (it git-ignores itself).
+set_hypothesis_home_dir(TESTS_DIR / ".hypothesis")
 REPO = TESTS_DIR.parent
 MATPOWER_DIR = TESTS_DIR / "data" / "matpower"
 LEBANON13_JSON = REPO / "solver" / "data" / "lebanon13" / "lebanon13.json"
@@ -56,10 +57,6 @@ def run_cli(*args: str | os.PathLike, timeout: float = 120) -> subprocess.Comple
         text=True,
         timeout=timeout,
     )
-
-
-def solve(net: Network, inputs: EmpcInputs, warm=None) -> EmpcResult:
-    return CentralizedSolver(net, inputs.T, inputs.dt_h).solve(inputs, warm=warm)
 
 
 _TWO_BUS = {

@@ -85,7 +85,7 @@ def test_binding_ramp_down_limit(tmp_path):
     np.testing.assert_allclose(res.lmp_usd_per_mwh[:, 0], 10.0, atol=1e-4)
 
 
-# ----------------------------------------------------------------------------- (b), (e) energy state
+# ---------------------------------------------------------------------------- (b), (e) energy state
 
 X_MAX = 0.01  # p.u.h on 10 MVA = 0.1 MWh = 1.2 MW for one 5-min interval
 PRICES = np.array([10.0, 20.0, 80.0, 100.0])
