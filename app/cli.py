@@ -130,7 +130,7 @@ def solve(
         str | None, typer.Option(help="existing Ray cluster (default: DEMPC_RAY_ADDRESS or local)")
     ] = None,
     max_iter: Annotated[int, typer.Option(help="aladin outer iteration limit", min=1)] = 50,
-    history: Annotated[Path | None, typer.Option(help="write aladin's history (.csv/.json)")] = None,
+    history: Annotated[Path | None, typer.Option(help="aladin history (.csv/.json)")] = None,
     plot: Annotated[Path | None, typer.Option(help="aladin convergence plot (.png)")] = None,
 ) -> None:
     """Solve the EMPC ACOPF of CASE over the next T intervals and print the result."""

@@ -99,8 +99,8 @@ def _read_matrices(text: str, where: str) -> tuple[dict[str, list[tuple[int, lis
                 raise CaseError(
                     f"{where}:{lineno}: mpc.{current}: not a number in {chunk.strip()!r}"
                 ) from None
-            if any(math.isnan(v) for v in values):
-                raise CaseError(f"{where}:{lineno}: mpc.{current}: NaN value")
+            if not all(math.isfinite(v) for v in values):
+                raise CaseError(f"{where}:{lineno}: mpc.{current}: not a finite number (NaN/Inf)")
             matrices[current].append((lineno, values))
         if end:
             current = None
@@ -137,8 +137,8 @@ def parse_matpower(text: str, where: str = "<case>") -> Network:
         base_mva = float(scalars["baseMVA"])
     except (KeyError, ValueError):
         raise CaseError(f"{where}: no numeric mpc.baseMVA") from None
-    if not base_mva > 0:
-        raise CaseError(f"{where}: mpc.baseMVA must be positive")
+    if not (math.isfinite(base_mva) and base_mva > 0):
+        raise CaseError(f"{where}: mpc.baseMVA must be a positive finite number")
     bus, bus_lines = _matrix(mats, "bus", where, _MIN_COLS["bus"])
     gen, gen_lines = _matrix(mats, "gen", where, _MIN_COLS["gen"])
     branch, br_lines = _matrix(mats, "branch", where, _MIN_COLS["branch"])
@@ -392,6 +392,8 @@ class CaseIn(_Strict):
 
 
 def _loc(loc: tuple) -> str:
+    if not loc:
+        return "(top level)"
     out = ""
     for part in loc:
         out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
@@ -403,12 +405,17 @@ def parse_case_json(text: str, where: str = "<case>") -> Network:
         raw = json.loads(text)
     except json.JSONDecodeError as exc:
         raise CaseError(f"{where}:{exc.lineno}: invalid JSON: {exc.msg}") from None
+    except RecursionError:
+        raise CaseError(f"{where}: invalid JSON: nested too deeply") from None
     try:
         case = CaseIn.model_validate(raw)
     except ValidationError as exc:
         err = exc.errors()[0]
         raise CaseError(f"{where}: {_loc(err['loc'])}: {err['msg']}") from None
-    return _case_to_network(case, where)
+    try:
+        return _case_to_network(case, where)
+    except OverflowError:
+        raise CaseError(f"{where}: an integer field (bus id or area) is out of range") from None
 
 
 def _case_to_network(case: CaseIn, where: str) -> Network:

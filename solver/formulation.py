@@ -268,7 +268,7 @@ def build_model(
     ends_to = touch[is_owned[br.t[touch]]]
     end_br = np.r_[ends_from, ends_to]
     end_side = np.r_[np.zeros(ends_from.size, int), np.ones(ends_to.size, int)]
-    # For the end at bus a (other end b): S_a = Vm_a^2 conj(Yaa) + Vm_a Vm_b conj(Yab) e^{j(th_a-th_b)}
+    # End at bus a (far end b): S_a = Vm_a^2 conj(Yaa) + Vm_a Vm_b conj(Yab) e^{j(th_a - th_b)}
     y_self = np.where(end_side == 0, yff[end_br], ytt[end_br])
     y_mut = np.where(end_side == 0, yft[end_br], ytf[end_br])
     a_bus = np.where(end_side == 0, br.f[end_br], br.t[end_br])

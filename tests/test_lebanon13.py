@@ -206,3 +206,17 @@ def test_cli_bad_options_exit_2(args, word):
     proc = run_cli("solve", "lebanon13", *args)
     assert proc.returncode == 2
     assert word in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_peak_losses_without_solar_are_in_the_papers_band(peak):
+    """Without the PV output (the paper's 4-6 % band is for the feeder's own load flow)."""
+    net, _, _, inp, _ = peak
+    from dataclasses import replace
+
+    from solver.centralized import CentralizedSolver
+
+    dark = replace(inp, solar_p_mw=np.zeros_like(inp.solar_p_mw))
+    res = CentralizedSolver(net, inp.T, inp.dt_h).solve(dark)
+    assert res.ok
+    share = res.losses_mw[0] / res.demand_mw[0]
+    assert 0.04 <= share <= 0.06

@@ -1,0 +1,91 @@
+"""ALADIN against the centralized solve (the independent reference), executors, failures."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from solver.aladin import AladinSettings, AladinSolver, check_area_map
+from solver.cases import case_profiles_path, load_case
+from solver.centralized import CentralizedSolver
+from solver.inputs import peak_index, read_profiles, window
+from solver.network import CaseError
+
+
+@pytest.fixture(scope="module")
+def peak():
+    net = load_case("lebanon13")
+    prof = read_profiles(case_profiles_path("lebanon13"), net)
+    inp = window(net, prof, peak_index(prof), 5)
+    ref = CentralizedSolver(net, 5, inp.dt_h).solve(inp)
+    assert ref.ok
+    return net, inp, ref
+
+
+def test_lebanon13_two_areas_matches_centralized(peak):
+    net, inp, ref = peak
+    with AladinSolver(net, 5, inp.dt_h) as solver:
+        res = solver.solve(inp)
+    assert res.status == "optimal", res.message
+    assert res.iterations <= 20
+    assert abs(res.objective - ref.objective) / abs(ref.objective) <= 1e-6
+    assert res.consensus_violation <= 1e-6
+    assert np.max(np.abs(res.lmp_usd_per_mwh - ref.lmp_usd_per_mwh)) <= 0.01
+    assert np.max(np.abs(res.pg_mw - ref.pg_mw)) <= 1e-4
+    # Both areas own buses and the tie line 4-5 is the only coupling.
+    assert sorted(np.unique(net.buses.area).tolist()) == [1, 2]
+    hist = res.history
+    assert len(hist) == res.iterations
+    assert hist[-1]["consensus_violation"] == pytest.approx(res.consensus_violation)
+    assert {"objective", "dual_residual", "rho", "mu", "qp_seconds"} <= set(hist[0])
+
+
+def test_process_executor_gives_the_same_iterates(peak):
+    net, inp, _ = peak
+    settings = replace(AladinSettings(), max_iter=4)
+    with AladinSolver(net, 5, inp.dt_h, settings, "serial") as s1:
+        a = s1.solve(inp)
+    with AladinSolver(net, 5, inp.dt_h, settings, "process") as s2:
+        b = s2.solve(inp)
+    assert a.iterations == b.iterations == 4
+    for ha, hb in zip(a.history, b.history, strict=True):
+        assert ha["objective"] == pytest.approx(hb["objective"], rel=1e-12, abs=1e-12)
+        assert ha["consensus_violation"] == pytest.approx(hb["consensus_violation"], rel=1e-9)
+    np.testing.assert_allclose(a.vm_pu, b.vm_pu, rtol=0, atol=1e-12)
+
+
+def test_iteration_limit_is_reported(peak):
+    net, inp, _ = peak
+    with AladinSolver(net, 5, inp.dt_h, replace(AladinSettings(), max_iter=2)) as solver:
+        res = solver.solve(inp)
+    assert res.status == "max_iterations"
+    assert res.iterations == 2
+    assert res.consensus_violation > 1e-6
+
+
+def test_infeasible_area_is_reported_with_area_and_iteration(peak):
+    net, inp, _ = peak
+    # Area 2's loads far beyond what the tie line and its resources can carry.
+    big = inp.load_p_mw.copy()
+    area2 = net.buses.area[net.loads.bus] == 2
+    big[:, area2] *= 40
+    bad = replace(inp, load_p_mw=big)
+    with AladinSolver(net, 5, inp.dt_h, replace(AladinSettings(), max_iter=5)) as solver:
+        res = solver.solve(bad)
+    assert res.status != "optimal"
+    assert res.status == "local_failure"
+    assert "area" in res.message and "iteration" in res.message and "IPOPT" in res.message
+
+
+def test_bad_area_maps_are_clear_errors():
+    net = load_case("lebanon13")
+    with pytest.raises(CaseError, match="at least 2 areas"):
+        check_area_map(net.with_areas(np.ones(net.n_bus, dtype=int)))
+    area = net.buses.area.copy()
+    area[3] = 0
+    with pytest.raises(CaseError, match="bus 3 has no area"):
+        check_area_map(net.with_areas(area))
+    with pytest.raises(CaseError, match="entries"):
+        net.with_areas(np.ones(3, dtype=int))
