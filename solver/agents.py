@@ -34,7 +34,6 @@ class AgentSpec:
     buses: np.ndarray  # global bus indices the area owns
     T: int
     dt_h: float
-    cost_scale: float
     ipopt: IpoptSettings
 
 
@@ -48,8 +47,8 @@ class LocalStep:
     iterations: int
     seconds: float
     y: np.ndarray
-    f: float  # scaled local objective f_i(y) (without the augmented terms)
-    grad: np.ndarray  # gradient of f_i
+    f: float  # local objective f_i(y) in $/h (without the augmented terms)
+    grad: np.ndarray  # gradient of the scaled f_i
     hess: sp.csc_matrix  # Hessian of the local Lagrangian f_i + kappa' h_i
     jac_active: sp.csr_matrix  # Jacobian of the active constraints (rows of g, then bounds)
     active_g: np.ndarray  # indices of active rows of g
@@ -71,28 +70,33 @@ class AreaAgent:
 
     def __init__(self, spec: AgentSpec, consensus: sp.csr_matrix, sigma: np.ndarray) -> None:
         self.spec = spec
-        m: EmpcModel = build_model(spec.net, spec.T, spec.dt_h, spec.buses, spec.cost_scale)
+        # Costs in $/h; the coordinator's cost scale enters as the parameter w = 1 / scale.
+        m: EmpcModel = build_model(spec.net, spec.T, spec.dt_h, spec.buses)
         self.model = m
         self.consensus = sp.csr_matrix(consensus)  # A_i restricted to the area's rows
         n, mc = m.layout.n, consensus.shape[0]
         lam = ca.SX.sym("lam", mc)
         z = ca.SX.sym("z", n)
         rho = ca.SX.sym("rho")
+        w = ca.SX.sym("w")
+        f_scaled = w * m.f
         a_dm = ca.DM(ca.Sparsity(mc, n, self.consensus.tocsc().indptr.tolist(),
                                  self.consensus.tocsc().indices.tolist()),
                      self.consensus.tocsc().data.tolist())
         dev = m.y - z
-        aug = m.f + ca.dot(lam, ca.mtimes(a_dm, m.y)) + rho / 2 * ca.sum1(ca.DM(sigma) * dev**2)
-        nlp = {"x": m.y, "p": ca.vertcat(m.p, lam, z, rho), "f": aug, "g": m.g}
+        aug = f_scaled + ca.dot(lam, ca.mtimes(a_dm, m.y)) + rho / 2 * ca.sum1(
+            ca.DM(sigma) * dev**2
+        )
+        nlp = {"x": m.y, "p": ca.vertcat(m.p, w, lam, z, rho), "f": aug, "g": m.g}
         ip = spec.ipopt
         self._cold = ca.nlpsol(f"area{spec.area}", "ipopt", nlp, ip.options(warm=False))
         self._warm = ca.nlpsol(f"area{spec.area}w", "ipopt", nlp, ip.options(warm=True))
         kappa = ca.SX.sym("kappa", m.g.numel())
-        hess, _ = ca.hessian(m.f + ca.dot(kappa, m.g), m.y)
+        hess, _ = ca.hessian(f_scaled + ca.dot(kappa, m.g), m.y)
         self._sens = ca.Function(
             "sens",
-            [m.y, m.p, kappa],
-            [m.f, ca.gradient(m.f, m.y), ca.jacobian(m.g, m.y), hess, m.g],
+            [m.y, ca.vertcat(m.p, w), kappa],
+            [m.f, ca.gradient(f_scaled, m.y), ca.jacobian(m.g, m.y), hess, m.g],
         )
         self._p = np.zeros(m.n_p)
         self._bounds: tuple[np.ndarray, ...] = ()
@@ -100,10 +104,10 @@ class AreaAgent:
         self.active_tol = 1e-6
 
     # -- per MPC step ---------------------------------------------------------------
-    def set_inputs(self, inp: EmpcInputs) -> np.ndarray:
-        """Take the step's data; returns the flat start of the local variables."""
+    def set_inputs(self, inp: EmpcInputs, cost_scale: float) -> np.ndarray:
+        """Take the step's data and cost scale; returns the flat start of the local variables."""
         m = self.model
-        self._p = m.params(inp)
+        self._p = np.r_[m.params(inp), 1.0 / cost_scale]
         self._bounds = (*m.bounds(inp), *m.g_bounds(inp))
         self._last = None
         return m.flat_start(inp)

@@ -43,10 +43,11 @@ class AladinSettings:
     eps: float = 1e-6  # stop: consensus violation (max abs, p.u./rad) <= eps ...
     # ... and the dual residual rho ||y - z||_inf <= dual_eps (scaled cost units). With rho at
     # 1e5, eps = 1e-6 would ask ||y - z|| <= 1e-11, below the local NLPs' accuracy.
-    dual_eps: float = 1e-4
+    dual_eps: float = 1e-6
+    step_eps: float = 1e-7  # ... or the QP step ||dy||_inf <= step_eps
     max_iter: int = 50
     alpha: tuple[float, float, float] = (1.0, 1.0, 1.0)  # a1 (y - z), a2 dy, a3 lambda
-    cost_scale: float | None = None  # None: baseMVA x mean marginal cost at mid dispatch
+    cost_scale: float | None = None  # None: per solve, baseMVA x mean marginal cost
     flip_until: float = 1e-3  # per-area eigenvalue flipping while consensus violation > this
     hess_floor: float = 1e-4
     active_tol: float = 1e-6
@@ -83,11 +84,11 @@ def check_area_map(net: Network, areas: dict[int, np.ndarray] | None = None) -> 
         raise CaseError(f"{net.name}: distributed solve needs at least 2 areas, the map has 1")
 
 
-def partition(net: Network, T: int, dt_h: float, cost_scale: float) -> Partition:
+def partition(net: Network, T: int, dt_h: float) -> Partition:
     check_area_map(net)
     amap = net.areas()
     areas = tuple(sorted(amap))
-    models = tuple(build_model(net, T, dt_h, amap[a], cost_scale) for a in areas)
+    models = tuple(build_model(net, T, dt_h, amap[a]) for a in areas)
     owner = np.empty(net.n_bus, dtype=int)
     pos_in_owner = np.empty(net.n_bus, dtype=int)
     for i, a in enumerate(areas):
@@ -146,6 +147,7 @@ class AladinWarm:
     lam: np.ndarray
     rho: float
     mu: float
+    cost_scale: float
 
 
 def _flip(h: sp.csc_matrix, floor: float) -> sp.csc_matrix:
@@ -175,14 +177,15 @@ class AladinSolver:
         self.net, self.T, self.dt_h = net, T, dt_h
         self.settings = s = settings or AladinSettings()
         check_area_map(net)
-        self.cost_scale = cost_scale or s.cost_scale or _default_scale(net)
-        self.part = partition(net, T, dt_h, self.cost_scale)
+        self.fixed_scale = cost_scale or s.cost_scale
+        self.cost_scale = self.fixed_scale or _default_scale(net)
+        self.part = partition(net, T, dt_h)
         p = self.part
         self.rows_of = [np.unique(a.tocoo().row) for a in p.consensus]
         self.sigma = [np.ones(m.layout.n) for m in p.models]
         builders = [
             (
-                AgentSpec(area, net, buses, T, dt_h, self.cost_scale, s.ipopt),
+                AgentSpec(area, net, buses, T, dt_h, s.ipopt),
                 p.consensus[i][self.rows_of[i]],
                 self.sigma[i],
             )
@@ -206,11 +209,12 @@ class AladinSolver:
         if isinstance(warm, EmpcResult):
             warm = warm.warm
         t_start = time.perf_counter()
-        starts = self.pool.call("set_inputs", [(inp,) for _ in p.areas])
+        self.cost_scale = self.fixed_scale or auto_cost_scale(self.net, inp)
+        starts = self.pool.call("set_inputs", [(inp, self.cost_scale) for _ in p.areas])
         self._box = [m.bounds(inp) for m in p.models]
         if warm is not None:
             z = [zi.copy() for zi in warm.z]
-            lam = warm.lam.copy()
+            lam = warm.lam * (warm.cost_scale / self.cost_scale)  # same prices, new scale
             rho, mu = (warm.rho, warm.mu) if s.warm_penalties == "keep" else (s.rho0, s.mu0)
         else:
             z, lam, rho, mu = [np.asarray(x) for x in starts], np.zeros(p.n_cons), s.rho0, s.mu0
@@ -244,7 +248,7 @@ class AladinSolver:
             t1 = time.perf_counter()
             dy, lam_qp, kappa = self._coordinate(steps, ys, lam, mu, cons_viol)
             t_qp = time.perf_counter() - t1
-            obj = sum(st.f for st in steps) * self.cost_scale
+            obj = sum(st.f for st in steps)
             history.append(
                 dict(
                     iteration=it, objective=obj, consensus_violation=cons_viol,
@@ -256,7 +260,11 @@ class AladinSolver:
                 )
             )
             log.info("aladin it %d obj %.8g cons %.2e dual %.2e", it, obj, cons_viol, dual)
-            if cons_viol <= s.eps and dual <= dual_eps:
+            step_norm = history[-1]["step_norm"]
+            # Converged: consensus, and either the dual residual or the coordinator's Newton
+            # step (which goes to 0 at a KKT point even when rho |y - z| stalls at rho x the
+            # local solvers' accuracy).
+            if cons_viol <= s.eps and (dual <= dual_eps or step_norm <= s.step_eps):
                 status = "optimal"
                 break
             a1, a2, a3 = s.alpha
@@ -372,7 +380,7 @@ class AladinSolver:
         lam_p, lam_q = np.full((T, n), np.nan), np.full((T, n), np.nan)
         objective = np.nan
         if steps and len(steps) == len(p.models):
-            objective = sum(st.f for st in steps) * self.cost_scale
+            objective = sum(st.f for st in steps)
             for i, (m, st) in enumerate(zip(p.models, steps, strict=True)):
                 y, lay, own = st.y, m.layout, m.owned.size
                 vm[:, m.owned] = y[lay.vm[:, :own]]
@@ -391,7 +399,8 @@ class AladinSolver:
             iterations=iterations, solve_seconds=seconds, consensus_violation=cons_viol,
             vm_pu=vm, va_rad=va, pg_pu=pg, qg_pu=qg, pvg_pu=pvg, x_pu_h=x,
             lam_p=lam_p, lam_q=lam_q, cost_scale=self.cost_scale, history=history,
-            message=message, warm=AladinWarm(z=tuple(z), lam=lam, rho=rho, mu=mu),
+            message=message,
+            warm=AladinWarm(z=tuple(z), lam=lam, rho=rho, mu=mu, cost_scale=self.cost_scale),
         )
 
     def shifted(self, result: EmpcResult) -> AladinWarm:
@@ -404,7 +413,7 @@ class AladinSolver:
             table = np.empty((self.T, p.cons_pair.max() + 1), dtype=int)
             table[p.cons_k, p.cons_pair] = np.arange(p.n_cons)
             lam[table[:-1]] = w.lam[table[1:]]
-        return AladinWarm(z=z, lam=lam, rho=w.rho, mu=w.mu)
+        return AladinWarm(z=z, lam=lam, rho=w.rho, mu=w.mu, cost_scale=w.cost_scale)
 
 
 def _default_scale(net: Network) -> float:
