@@ -48,7 +48,7 @@ class AladinSettings:
     max_iter: int = 50
     alpha: tuple[float, float, float] = (1.0, 1.0, 1.0)  # a1 (y - z), a2 dy, a3 lambda
     cost_scale: float | None = None  # None: per solve, baseMVA x mean marginal cost
-    flip_until: float = 1e-3  # per-area eigenvalue flipping while consensus violation > this
+    flip_until: float = 1e-5  # per-area eigenvalue flipping while consensus violation > this
     hess_floor: float = 1e-4
     active_tol: float = 1e-6
     warm_penalties: str = "reset"  # across MPC steps: "reset" to rho0/mu0 or "keep"

@@ -29,14 +29,16 @@ def peak():
     return _case(96)
 
 
-@pytest.mark.parametrize("k", [96, 216], ids=["08:00", "18:00 price spike, VG cleared"])
+@pytest.mark.parametrize(
+    "k", [None, 96, 216], ids=["12:25 peak", "08:00", "18:00 price spike, VG cleared"]
+)
 def test_lebanon13_two_areas_matches_centralized(k):
     _check_matches_centralized(*_case(k))
 
 
-@pytest.mark.xfail(strict=True, reason="known: ALADIN stalls at the 12:25 peak (issue [2/5])")
-def test_lebanon13_two_areas_at_the_peak():
-    _check_matches_centralized(*_case(None))
+@pytest.mark.xfail(strict=True, reason="known: ALADIN diverges at 09:00 (issue [2/5])")
+def test_lebanon13_two_areas_at_nine():
+    _check_matches_centralized(*_case(108))
 
 
 def _check_matches_centralized(net, inp, ref):
