@@ -35,6 +35,7 @@ class AgentSpec:
     T: int
     dt_h: float
     ipopt: IpoptSettings
+    active_tol: float
 
 
 @dataclass(frozen=True)
@@ -50,9 +51,9 @@ class LocalStep:
     f: float  # local objective f_i(y) in $/h (without the augmented terms)
     grad: np.ndarray  # gradient of the scaled f_i
     hess: sp.csc_matrix  # Hessian of the local Lagrangian f_i + kappa' h_i
-    jac_active: sp.csr_matrix  # Jacobian of the active constraints (rows of g, then bounds)
+    jac_active: sp.csr_matrix  # Jacobian of the active rows of g (the coordinator handles
+    # the variable bounds as its own active set)
     active_g: np.ndarray  # indices of active rows of g
-    active_x: np.ndarray  # indices of active variable bounds
     lam_g: np.ndarray
 
 
@@ -101,7 +102,6 @@ class AreaAgent:
         self._p = np.zeros(m.n_p)
         self._bounds: tuple[np.ndarray, ...] = ()
         self._last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-        self.active_tol = 1e-6
 
     # -- per MPC step ---------------------------------------------------------------
     def set_inputs(self, inp: EmpcInputs, cost_scale: float) -> np.ndarray:
@@ -147,15 +147,7 @@ class AreaAgent:
         self._last = (y, lam_g, lam_x)
         f, grad, jac, hess, g_val = self._sens(y, self._p, lam_g)
         jac_s = _to_scipy(jac).tocsr()
-        active_g, active_x = self._active_set(y, np.asarray(g_val).ravel())
-        rows = [jac_s[active_g]]
-        if active_x.size:
-            rows.append(
-                sp.csr_matrix(
-                    (np.ones(active_x.size), (np.arange(active_x.size), active_x)),
-                    shape=(active_x.size, y.size),
-                )
-            )
+        active_g = self._active_rows(np.asarray(g_val).ravel())
         return LocalStep(
             area=self.spec.area,
             status=status,
@@ -166,20 +158,17 @@ class AreaAgent:
             f=float(f),
             grad=np.asarray(grad).ravel(),
             hess=_to_scipy(hess),
-            jac_active=sp.vstack(rows).tocsr(),
+            jac_active=jac_s[active_g],
             active_g=active_g,
-            active_x=active_x,
             lam_g=lam_g,
         )
 
-    def _active_set(self, y: np.ndarray, g_val: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Equalities, inequalities at their bounds, variables at their bounds."""
-        lbx, ubx, lbg, ubg = self._bounds
-        tol = self.active_tol
+    def _active_rows(self, g_val: np.ndarray) -> np.ndarray:
+        """Equalities and inequalities within ``active_tol`` of a bound."""
+        _, _, lbg, ubg = self._bounds
+        tol = self.spec.active_tol
         near = (g_val - lbg <= tol) | (ubg - g_val <= tol)
-        active_g = np.flatnonzero((lbg == ubg) | near)
-        at_bound = (lbx == ubx) | (y - lbx <= tol) | (ubx - y <= tol)
-        return active_g, np.flatnonzero(at_bound)
+        return np.flatnonzero((lbg == ubg) | near)
 
 
 # ----------------------------------------------------------------------------- executors

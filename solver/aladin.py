@@ -178,14 +178,14 @@ class AladinSolver:
         self.settings = s = settings or AladinSettings()
         check_area_map(net)
         self.fixed_scale = cost_scale or s.cost_scale
-        self.cost_scale = self.fixed_scale or _default_scale(net)
+        self.cost_scale = self.fixed_scale or 1.0  # set per solve unless fixed
         self.part = partition(net, T, dt_h)
         p = self.part
         self.rows_of = [np.unique(a.tocoo().row) for a in p.consensus]
         self.sigma = [np.ones(m.layout.n) for m in p.models]
         builders = [
             (
-                AgentSpec(area, net, buses, T, dt_h, s.ipopt),
+                AgentSpec(area, net, buses, T, dt_h, s.ipopt, s.active_tol),
                 p.consensus[i][self.rows_of[i]],
                 self.sigma[i],
             )
@@ -298,7 +298,7 @@ class AladinSolver:
         h = sp.block_diag(hs, format="csc")
         a = sp.hstack(self.part.consensus, format="csc")
         jg = sp.block_diag(
-            [st.jac_active[: st.active_g.size] for st in steps], format="csr"
+            [st.jac_active for st in steps], format="csr"
         )
         g = np.concatenate([st.grad for st in steps])
         y = np.concatenate(ys)
@@ -415,10 +415,3 @@ class AladinSolver:
             lam[table[:-1]] = w.lam[table[1:]]
         return AladinWarm(z=z, lam=lam, rho=w.rho, mu=w.mu, cost_scale=w.cost_scale)
 
-
-def _default_scale(net: Network) -> float:
-    """Cost scale from the network alone (price-following generators at $50/MWh)."""
-    g = net.gens
-    mid = np.clip((g.pmin_mw + g.pmax_mw) / 2, 0, None)
-    c1 = np.where(g.price_following, 50.0, g.c1)
-    return net.base_mva * max(float(np.mean(np.abs(2 * g.c2 * mid + c1))), 1.0)
