@@ -35,7 +35,6 @@ class AgentSpec:
     T: int
     dt_h: float
     ipopt: IpoptSettings
-    active_tol: float
 
 
 @dataclass(frozen=True)
@@ -51,9 +50,9 @@ class LocalStep:
     f: float  # local objective f_i(y) in $/h (without the augmented terms)
     grad: np.ndarray  # gradient of the scaled f_i
     hess: sp.csc_matrix  # Hessian of the local Lagrangian f_i + kappa' h_i
-    jac_active: sp.csr_matrix  # Jacobian of the active rows of g (the coordinator handles
-    # the variable bounds as its own active set)
-    active_g: np.ndarray  # indices of active rows of g
+    jac: sp.csr_matrix  # Jacobian of the constraints g (the coordinator picks the active
+    # rows and bounds itself)
+    g: np.ndarray  # constraint values g(y)
     lam_g: np.ndarray
 
 
@@ -147,7 +146,6 @@ class AreaAgent:
         self._last = (y, lam_g, lam_x)
         f, grad, jac, hess, g_val = self._sens(y, self._p, lam_g)
         jac_s = _to_scipy(jac).tocsr()
-        active_g = self._active_rows(np.asarray(g_val).ravel())
         return LocalStep(
             area=self.spec.area,
             status=status,
@@ -158,17 +156,10 @@ class AreaAgent:
             f=float(f),
             grad=np.asarray(grad).ravel(),
             hess=_to_scipy(hess),
-            jac_active=jac_s[active_g],
-            active_g=active_g,
+            jac=jac_s,
+            g=np.asarray(g_val).ravel(),
             lam_g=lam_g,
         )
-
-    def _active_rows(self, g_val: np.ndarray) -> np.ndarray:
-        """Equalities and inequalities within ``active_tol`` of a bound."""
-        _, _, lbg, ubg = self._bounds
-        tol = self.spec.active_tol
-        near = (g_val - lbg <= tol) | (ubg - g_val <= tol)
-        return np.flatnonzero((lbg == ubg) | near)
 
 
 # ----------------------------------------------------------------------------- executors

@@ -51,6 +51,7 @@ class AladinSettings:
     flip_until: float = 1e-5  # per-area eigenvalue flipping while consensus violation > this
     hess_floor: float = 1e-4
     active_tol: float = 1e-6
+    qp_max_rounds: int = 500  # active-set changes in one coordination QP
     warm_penalties: str = "reset"  # across MPC steps: "reset" to rho0/mu0 or "keep"
     # Local bounds kept exact (no IPOPT bound relaxation): the coordinator puts active
     # variables exactly on their bounds, and a 1e-8 relaxation stalls consensus at 1e-8.
@@ -185,7 +186,7 @@ class AladinSolver:
         self.sigma = [np.ones(m.layout.n) for m in p.models]
         builders = [
             (
-                AgentSpec(area, net, buses, T, dt_h, s.ipopt, s.active_tol),
+                AgentSpec(area, net, buses, T, dt_h, s.ipopt),
                 p.consensus[i][self.rows_of[i]],
                 self.sigma[i],
             )
@@ -212,6 +213,7 @@ class AladinSolver:
         self.cost_scale = self.fixed_scale or auto_cost_scale(self.net, inp)
         starts = self.pool.call("set_inputs", [(inp, self.cost_scale) for _ in p.areas])
         self._box = [m.bounds(inp) for m in p.models]
+        self._gbox = [m.g_bounds(inp) for m in p.models]
         if warm is not None:
             z = [zi.copy() for zi in warm.z]
             lam = warm.lam * (warm.cost_scale / self.cost_scale)  # same prices, new scale
@@ -283,61 +285,95 @@ class AladinSolver:
         self, steps: list[LocalStep], ys: list[np.ndarray], lam: np.ndarray, mu: float,
         cons_viol: float,
     ) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray]]:
-        """The coordination QP as sparse KKT solves, with the variable bounds as a small
-        primal-dual active set (weakly active bounds switch here, not in the local steps).
+        """The coordination QP, solved by a primal active-set method over sparse KKT systems.
 
         min sum 1/2 dy' H dy + g' dy + lam' s + mu/2 |s|^2
-        s.t. sum A (y + dy) = s,  C dy = 0 (active rows of g),  dy_j = bound_j - y_j (active)
-        [H  A'  C'] [dy    ]   [-g           ]
-        [A -I/mu 0] [lam_qp] = [-A y - lam/mu]
-        [C  0   0 ] [kappa ]   [r            ]
+        s.t. sum A (y + dy) = s                    (consensus, slack s)
+             J_eq dy = b_eq - h(y)                 (equality rows of the local problems)
+             l <= M dy <= u,  M = [J_ineq; I]      (linearized inequalities and the bounds)
+        Each round solves, for the working set W of rows of M held at a limit,
+        [H  A'     C'] [dy    ]   [-g           ]
+        [A  -I/mu  0 ] [lam_qp] = [-A y - lam/mu]      C = [J_eq; M_W]
+        [C  0      0 ] [kappa ]   [r            ]
+        then steps to the first blocking row (added to W) or drops the row of W whose
+        multiplier has the wrong sign (Nocedal & Wright, Alg. 16.3). W starts from the rows
+        within ``active_tol`` of a limit at the local solutions; weakly active limits (the
+        bus energy state, Q limits, the two ends of a congested line) switch here, where the
+        coupled problem decides, and dy never steps through a limit.
         """
         s = self.settings
         flip = cons_viol > s.flip_until
         hs = [(_flip(st.hess, s.hess_floor) if flip else st.hess) for st in steps]
         h = sp.block_diag(hs, format="csc")
         a = sp.hstack(self.part.consensus, format="csc")
-        jg = sp.block_diag(
-            [st.jac_active for st in steps], format="csr"
-        )
-        g = np.concatenate([st.grad for st in steps])
+        jac = sp.block_diag([st.jac for st in steps], format="csr")
+        grad = np.concatenate([st.grad for st in steps])
         y = np.concatenate(ys)
+        gv = np.concatenate([st.g for st in steps])
+        lbg = np.concatenate([b[0] for b in self._gbox])
+        ubg = np.concatenate([b[1] for b in self._gbox])
         lo = np.concatenate([b[0] for b in self._box])
         hi = np.concatenate([b[1] for b in self._box])
-        n, nc, ng_rows = h.shape[0], a.shape[0], jg.shape[0]
+        n, nc, n_g = h.shape[0], a.shape[0], jac.shape[0]
+        eq = np.flatnonzero(lbg == ubg)
+        ineq = np.flatnonzero(lbg != ubg)
+        j_eq = jac[eq]
+        m_rows = sp.vstack([jac[ineq], sp.identity(n, format="csr")], format="csr")
+        m_lo = np.r_[lbg[ineq] - gv[ineq], lo - y]
+        m_hi = np.r_[ubg[ineq] - gv[ineq], hi - y]
+        fixed = m_lo == m_hi
         tol = s.active_tol
-        fixed = lo == hi
-        act_lo = fixed | (y - lo <= tol)
-        act_hi = ~act_lo & (hi - y <= tol)
-        for _round in range(30):
-            act = np.flatnonzero(act_lo | act_hi)
-            target = np.where(act_lo[act], lo[act], hi[act]) - y[act]
-            e = sp.csr_matrix((np.ones(act.size), (np.arange(act.size), act)), shape=(act.size, n))
-            c = sp.vstack([jg, e], format="csc")
-            rhs = np.r_[-g, -(a @ y) - lam / mu, np.zeros(ng_rows), target]
-            sol = self._kkt_solve(h, a, c, mu, rhs)
-            dy_all = sol[:n]
-            kb = sol[n + nc + ng_rows :]
-            new = y + dy_all
-            k_full = np.zeros(n)
-            k_full[act] = kb
-            drop_lo = act_lo & ~fixed & (k_full > 1e-12)
-            drop_hi = act_hi & (k_full < -1e-12)
-            add_lo = ~act_lo & ~act_hi & (new < lo - 1e-9)
-            add_hi = ~act_lo & ~act_hi & (new > hi + 1e-9)
-            if not (drop_lo.any() or drop_hi.any() or add_lo.any() or add_hi.any()):
+        work_lo = fixed | (m_lo >= -tol)
+        work_hi = ~work_lo & (m_hi <= tol)
+        dy = np.zeros(n)
+        sol = np.zeros(0)
+        base = n + nc + eq.size  # where the working rows' multipliers start in sol
+        for _round in range(s.qp_max_rounds):
+            act = np.flatnonzero(work_lo | work_hi)
+            used = act
+            c = sp.vstack([j_eq, m_rows[act]], format="csc")
+            r = np.r_[lbg[eq] - gv[eq], np.where(work_lo[act], m_lo[act], m_hi[act])]
+            sol = self._kkt_solve(h, a, c, mu, np.r_[-grad, -(a @ y) - lam / mu, r])
+            p = sol[:n] - dy
+            free = ~(work_lo | work_hi)
+            v, mp = m_rows @ dy, m_rows @ p
+            # Ratio test on the rows not in W; a row blocks only if the full step would cross
+            # its limit by more than round-off (else degenerate rows cycle: drop, re-add).
+            feas = 1e-10
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t_lo = np.where(free & (mp < 0) & (v + mp < m_lo - feas), (m_lo - v) / mp, np.inf)
+                t_hi = np.where(free & (mp > 0) & (v + mp > m_hi + feas), (m_hi - v) / mp, np.inf)
+            t_block = float(min(t_lo.min(initial=np.inf), t_hi.min(initial=np.inf)))
+            if t_block < 1.0:  # a blocking row: step to it and hold it
+                t_block = max(t_block, 0.0)
+                dy = dy + t_block * p
+                work_lo |= t_lo <= t_block * (1 + 1e-12) + 1e-15
+                work_hi |= t_hi <= t_block * (1 + 1e-12) + 1e-15
+                continue
+            dy = dy + p
+            k_m = np.zeros(m_rows.shape[0])
+            k_m[act] = sol[base:]
+            # Wrong-sign multipliers (Lagrangian f + kappa' c: kappa <= 0 at a lower limit).
+            wrong = np.where(work_lo & ~fixed, k_m, 0.0) - np.where(work_hi, k_m, 0.0)
+            j = int(np.argmax(wrong))
+            if wrong[j] <= 1e-12:
                 break
-            log.debug("qp active set round %d: -%d +%d", _round, drop_lo.sum() + drop_hi.sum(),
-                      add_lo.sum() + add_hi.sum())
-            act_lo = (act_lo & ~drop_lo) | add_lo
-            act_hi = (act_hi & ~drop_hi) | add_hi
-        lam_qp = sol[n : n + nc]
-        kappa_g = sol[n + nc : n + nc + ng_rows]
+            work_lo[j] = work_hi[j] = False
+        if _round == s.qp_max_rounds - 1:
+            log.warning("coordination QP: active set not settled in %d rounds", s.qp_max_rounds)
+        log.debug("coordination QP: %d active-set rounds", _round + 1)
+        lam_qp = lam + mu * (a @ (y + dy))  # the QP multipliers of the consensus rows
+        kappa_g = np.zeros(n_g)
+        kappa_g[eq] = sol[n + nc : base]
+        act = used
+        k_act = sol[base:]
+        in_g = act < ineq.size
+        kappa_g[ineq[act[in_g]]] = k_act[in_g]
         sizes = np.cumsum([0] + [st.y.size for st in steps])
-        csz = np.cumsum([0] + [st.active_g.size for st in steps])
-        dy = [dy_all[sizes[i] : sizes[i + 1]] for i in range(len(steps))]
-        kappa = [kappa_g[csz[i] : csz[i + 1]] for i in range(len(steps))]
-        return dy, lam_qp, kappa
+        gsz = np.cumsum([0] + [st.g.size for st in steps])
+        dys = [dy[sizes[i] : sizes[i + 1]] for i in range(len(steps))]
+        kappa = [kappa_g[gsz[i] : gsz[i + 1]] for i in range(len(steps))]
+        return dys, lam_qp, kappa
 
     @staticmethod
     def _kkt_solve(
@@ -390,10 +426,8 @@ class AladinSolver:
                 pvg[:, m.dcs] = y[lay.pvg]
                 x[:, m.owned] = y[lay.x]
                 if kappa:
-                    pos = -np.ones(m.rows.n, dtype=int)
-                    pos[st.active_g] = np.arange(st.active_g.size)
-                    lam_p[:, m.owned] = kappa[i][pos[m.rows.p_balance]]
-                    lam_q[:, m.owned] = kappa[i][pos[m.rows.q_balance]]
+                    lam_p[:, m.owned] = kappa[i][m.rows.p_balance]
+                    lam_q[:, m.owned] = kappa[i][m.rows.q_balance]
         return assemble(
             net, inp, status=status, method=self.method, objective=objective,
             iterations=iterations, solve_seconds=seconds, consensus_violation=cons_viol,

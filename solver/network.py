@@ -249,3 +249,45 @@ def branch_flows(
     sf = vf * np.conj(yff * vf + yft * vt) * net.base_mva
     st = vt * np.conj(ytf * vf + ytt * vt) * net.base_mva
     return sf.real, sf.imag, st.real, st.imag
+
+
+def graph_areas(net: Network, k: int) -> np.ndarray:
+    """A k-way split of the bus graph into connected, balanced control areas (1..k).
+
+    Recursive spectral bisection: the largest area is cut at the median of the Fiedler
+    vector of its (unweighted) graph Laplacian; buses a cut leaves disconnected join the
+    neighbouring area they touch most. For cases whose ``BUS_AREA`` is a single area.
+    """
+    from scipy.sparse.csgraph import connected_components, laplacian
+
+    n, br = net.n_bus, net.branches
+    if not 2 <= k <= n:
+        raise CaseError(f"{net.name}: cannot split {n} buses into {k} areas")
+    adj = sp.coo_matrix((np.ones(br.n), (br.f, br.t)), shape=(n, n)).tocsr()
+    adj = ((adj + adj.T) > 0).astype(float)
+    area = np.zeros(n, dtype=int)
+    for new in range(1, k):
+        sizes = np.bincount(area, minlength=new)
+        big = int(np.argmax(sizes))
+        idx = np.flatnonzero(area == big)
+        sub = adj[idx][:, idx]
+        lap = laplacian(sub).toarray()
+        _, vecs = np.linalg.eigh(lap)
+        fiedler = vecs[:, 1]
+        order = np.argsort(fiedler, kind="stable")
+        half = order[idx.size // 2 :]
+        area[idx[half]] = new
+        # Keep both halves connected: stray components join their best-connected neighbour.
+        for part in (big, new):
+            members = np.flatnonzero(area == part)
+            _, label = connected_components(adj[members][:, members], directed=False)
+            keep = np.argmax(np.bincount(label))
+            for comp in np.unique(label):
+                if comp == keep:
+                    continue
+                stray = members[label == comp]
+                touch = adj[stray].tocoo()
+                neigh = area[touch.col]
+                neigh = neigh[neigh != part]
+                area[stray] = np.bincount(neigh).argmax() if neigh.size else part
+    return area + 1

@@ -6,12 +6,15 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
+from conftest import matpower_path
+from scipy.sparse.csgraph import connected_components
 
 from solver.aladin import AladinSettings, AladinSolver, check_area_map
 from solver.cases import case_profiles_path, load_case
 from solver.centralized import CentralizedSolver
-from solver.inputs import peak_index, read_profiles, window
-from solver.network import CaseError
+from solver.inputs import constant_profiles, peak_index, read_profiles, window
+from solver.network import CaseError, graph_areas
 
 
 def _case(k: int | None):
@@ -25,37 +28,70 @@ def _case(k: int | None):
 
 @pytest.fixture(scope="module")
 def peak():
-    """08:00, the morning ramp (the day's 12:25 peak itself is the xfail below)."""
+    """08:00, the morning ramp."""
     return _case(96)
 
 
 @pytest.mark.parametrize(
-    "k", [None, 96, 216], ids=["12:25 peak", "08:00", "18:00 price spike, VG cleared"]
+    "k",
+    [None, 96, 108, 216],
+    ids=["12:25 peak", "08:00", "09:00 (diverged before the QP's active set)",
+         "18:00 price spike, VG cleared"],
 )
 def test_lebanon13_two_areas_matches_centralized(k):
-    _check_matches_centralized(*_case(k))
-
-
-@pytest.mark.xfail(strict=True, reason="known: ALADIN diverges at 09:00 (issue [2/5])")
-def test_lebanon13_two_areas_at_nine():
-    _check_matches_centralized(*_case(108))
-
-
-def _check_matches_centralized(net, inp, ref):
-    with AladinSolver(net, 5, inp.dt_h) as solver:
-        res = solver.solve(inp)
-    assert res.status == "optimal", res.message
-    assert res.iterations <= 20
-    assert abs(res.objective - ref.objective) / abs(ref.objective) <= 1e-6
-    assert res.consensus_violation <= 1e-6
-    assert np.max(np.abs(res.lmp_usd_per_mwh - ref.lmp_usd_per_mwh)) <= 0.01
+    net, inp, ref = _case(k)
+    res = _check_matches_centralized(net, inp, ref, max_iterations=20)
     assert np.max(np.abs(res.pg_mw - ref.pg_mw)) <= 1e-4
     # Both areas own buses and the tie line 4-5 is the only coupling.
     assert sorted(np.unique(net.buses.area).tolist()) == [1, 2]
+
+
+@pytest.mark.parametrize(
+    ("name", "n_areas"), [("case30", 3), ("case118", 4)], ids=["case30 BUS_AREA", "case118 split"]
+)
+def test_matpower_cases_match_centralized(name, n_areas):
+    """Single-period ACOPF (T = 1): case30 over its own 3 areas, case118 over 4 graph areas."""
+    net = load_case(matpower_path(name))
+    if len(np.unique(net.buses.area)) == 1:
+        net = net.with_areas(graph_areas(net, n_areas))
+    assert len(np.unique(net.buses.area)) == n_areas
+    inp = window(net, constant_profiles(net, 1), 0, 1)
+    ref = CentralizedSolver(net, 1, inp.dt_h).solve(inp)
+    assert ref.ok
+    _check_matches_centralized(net, inp, ref, max_iterations=30)
+
+
+def test_graph_areas_are_connected_and_balanced():
+    net = load_case(matpower_path("case118"))
+    area = graph_areas(net, 4)
+    sizes = np.bincount(area)[1:]
+    assert sizes.sum() == 118 and sizes.min() >= 118 // 8
+    for a in range(1, 5):
+        members = np.flatnonzero(area == a)
+        br = net.branches
+        inside = (area[br.f] == a) & (area[br.t] == a)
+        adj = sp.coo_matrix(
+            (np.ones(inside.sum()), (br.f[inside], br.t[inside])), shape=(118, 118)
+        )
+        _, label = connected_components(adj, directed=False)
+        assert len(np.unique(label[members])) == 1, f"area {a} is not connected"
+    with pytest.raises(CaseError, match="cannot split"):
+        graph_areas(net, 1)
+
+
+def _check_matches_centralized(net, inp, ref, max_iterations):
+    with AladinSolver(net, inp.T, inp.dt_h) as solver:
+        res = solver.solve(inp)
+    assert res.status == "optimal", res.message
+    assert res.iterations <= max_iterations
+    assert abs(res.objective - ref.objective) / abs(ref.objective) <= 1e-6
+    assert res.consensus_violation <= 1e-6
+    assert np.max(np.abs(res.lmp_usd_per_mwh - ref.lmp_usd_per_mwh)) <= 0.01
     hist = res.history
     assert len(hist) == res.iterations
     assert hist[-1]["consensus_violation"] == pytest.approx(res.consensus_violation)
     assert {"objective", "dual_residual", "rho", "mu", "qp_seconds"} <= set(hist[0])
+    return res
 
 
 def test_process_executor_gives_the_same_iterates(peak):
