@@ -98,6 +98,7 @@ class AreaAgent:
             [m.y, ca.vertcat(m.p, w), kappa],
             [m.f, ca.gradient(f_scaled, m.y), ca.jacobian(m.g, m.y), hess, m.g],
         )
+        self._objective = ca.Function("f", [m.y, ca.vertcat(m.p, w)], [m.f])
         self._p = np.zeros(m.n_p)
         self._bounds: tuple[np.ndarray, ...] = ()
         self._last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -118,7 +119,11 @@ class AreaAgent:
         return self.model.shift(y)
 
     # -- per iteration --------------------------------------------------------------
-    def step(self, lam: np.ndarray, z: np.ndarray, rho: float) -> LocalStep:
+    def step(
+        self, lam: np.ndarray, z: np.ndarray, rho: float, sensitivities: bool = True
+    ) -> LocalStep:
+        """The local NLP at (lam, z, rho); ``sensitivities=False`` (ADMM) skips the Jacobian
+        and Hessian, leaving them empty."""
         lbx, ubx, lbg, ubg = self._bounds
         args: dict[str, Any] = dict(
             p=np.r_[self._p, lam, z, rho], lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg
@@ -144,8 +149,9 @@ class AreaAgent:
         lam_g = np.asarray(sol["lam_g"]).ravel()
         lam_x = np.asarray(sol["lam_x"]).ravel()
         self._last = (y, lam_g, lam_x)
-        f, grad, jac, hess, g_val = self._sens(y, self._p, lam_g)
-        jac_s = _to_scipy(jac).tocsr()
+        f, grad, jac, hess, g_val = self._sens(y, self._p, lam_g) if sensitivities else (
+            self._objective(y, self._p), np.zeros(0), ca.DM(0, 0), ca.DM(0, 0), np.zeros(0)
+        )
         return LocalStep(
             area=self.spec.area,
             status=status,
@@ -156,7 +162,7 @@ class AreaAgent:
             f=float(f),
             grad=np.asarray(grad).ravel(),
             hess=_to_scipy(hess),
-            jac=jac_s,
+            jac=_to_scipy(jac).tocsr(),
             g=np.asarray(g_val).ravel(),
             lam_g=lam_g,
         )

@@ -160,8 +160,122 @@ def _flip(h: sp.csc_matrix, floor: float) -> sp.csc_matrix:
     return sp.csc_matrix((v * w) @ v.T)
 
 
-class AladinSolver:
-    """Compiled distributed EMPC: agents per area and the coordinator."""
+class DistributedSolver:
+    """What ALADIN and ADMM share: the partition, the compiled area agents on an executor,
+    the per-solve cost scale, the result assembly and the shifted warm start."""
+
+    method = "distributed"
+
+    def __init__(
+        self,
+        net: Network,
+        T: int,
+        dt_h: float,
+        ipopt: IpoptSettings,
+        executor: str = "serial",
+        ray_address: str | None = None,
+        cost_scale: float | None = None,
+        sigma_uncoupled: float = 1.0,
+    ) -> None:
+        """``sigma_uncoupled``: weight of the proximal term on the variables no consensus row
+        touches (ALADIN keeps 1; ADMM drops it, as consensus ADMM has none)."""
+        self.net, self.T, self.dt_h = net, T, dt_h
+        check_area_map(net)
+        self.fixed_scale = cost_scale
+        self.cost_scale = self.fixed_scale or 1.0  # set per solve unless fixed
+        self.part = partition(net, T, dt_h)
+        p = self.part
+        self.rows_of = [np.unique(a.tocoo().row) for a in p.consensus]
+        self.coupled = [np.unique(a.tocoo().col) for a in p.consensus]
+        self.sigma = [np.full(m.layout.n, sigma_uncoupled) for m in p.models]
+        for sig, cols in zip(self.sigma, self.coupled, strict=True):
+            sig[cols] = 1.0
+        builders = [
+            (
+                AgentSpec(area, net, buses, T, dt_h, ipopt),
+                p.consensus[i][self.rows_of[i]],
+                self.sigma[i],
+            )
+            for i, (area, buses) in enumerate(zip(p.areas, p.buses, strict=True))
+        ]
+        self.executor_kind = executor
+        self.pool = make_executor(executor, builders, ray_address)
+
+    def close(self) -> None:
+        self.pool.close()
+
+    def __enter__(self) -> DistributedSolver:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _begin(self, inp: EmpcInputs) -> list[np.ndarray]:
+        """Send the step's data to the agents; returns their flat starts."""
+        p = self.part
+        self.cost_scale = self.fixed_scale or auto_cost_scale(self.net, inp)
+        starts = self.pool.call("set_inputs", [(inp, self.cost_scale) for _ in p.areas])
+        self._box = [m.bounds(inp) for m in p.models]
+        self._gbox = [m.g_bounds(inp) for m in p.models]
+        return [np.asarray(x) for x in starts]
+
+    @staticmethod
+    def _local_failure(steps: list[LocalStep], it: int) -> str:
+        st = next(st for st in steps if st.status != "optimal")
+        return (
+            f"area {st.area}: local NLP failed at iteration {it}: IPOPT "
+            f"{st.ipopt_message} ({st.status})"
+        )
+
+    def _result(
+        self, inp: EmpcInputs, steps: list[LocalStep], kappa: list[np.ndarray],
+        z: list[np.ndarray], lam: np.ndarray, rho: float, mu: float, status: str, message: str,
+        iterations: int, seconds: float, cons_viol: float, history: tuple[dict[str, float], ...],
+    ) -> EmpcResult:
+        net, T, p = self.net, self.T, self.part
+        n, ng, nd = net.n_bus, net.gens.n, net.demand.n
+        vm, va = np.ones((T, n)), np.zeros((T, n))
+        pg, qg, pvg = np.zeros((T, ng)), np.zeros((T, ng)), np.zeros((T, nd))
+        x = np.zeros((T, n))
+        lam_p, lam_q = np.full((T, n), np.nan), np.full((T, n), np.nan)
+        objective = np.nan
+        if steps and len(steps) == len(p.models):
+            objective = sum(st.f for st in steps)
+            for i, (m, st) in enumerate(zip(p.models, steps, strict=True)):
+                y, lay, own = st.y, m.layout, m.owned.size
+                vm[:, m.owned] = y[lay.vm[:, :own]]
+                va[:, m.owned] = y[lay.va[:, :own]]
+                pg[:, m.gens] = y[lay.pg]
+                qg[:, m.gens] = y[lay.qg]
+                pvg[:, m.dcs] = y[lay.pvg]
+                x[:, m.owned] = y[lay.x]
+                if kappa:
+                    lam_p[:, m.owned] = kappa[i][m.rows.p_balance]
+                    lam_q[:, m.owned] = kappa[i][m.rows.q_balance]
+        return assemble(
+            net, inp, status=status, method=self.method, objective=objective,
+            iterations=iterations, solve_seconds=seconds, consensus_violation=cons_viol,
+            vm_pu=vm, va_rad=va, pg_pu=pg, qg_pu=qg, pvg_pu=pvg, x_pu_h=x,
+            lam_p=lam_p, lam_q=lam_q, cost_scale=self.cost_scale, history=history,
+            message=message,
+            warm=AladinWarm(z=tuple(z), lam=lam, rho=rho, mu=mu, cost_scale=self.cost_scale),
+        )
+
+    def shifted(self, result: EmpcResult) -> AladinWarm:
+        """Warm start for the next MPC step: z and lambda moved one interval earlier."""
+        w: AladinWarm = result.warm
+        p = self.part
+        z = tuple(m.shift(zi) for m, zi in zip(p.models, w.z, strict=True))
+        lam = w.lam.copy()
+        if self.T > 1:
+            table = np.empty((self.T, p.cons_pair.max() + 1), dtype=int)
+            table[p.cons_k, p.cons_pair] = np.arange(p.n_cons)
+            lam[table[:-1]] = w.lam[table[1:]]
+        return AladinWarm(z=z, lam=lam, rho=w.rho, mu=w.mu, cost_scale=w.cost_scale)
+
+
+class AladinSolver(DistributedSolver):
+    """Compiled distributed EMPC: agents per area and the ALADIN coordinator."""
 
     method = "aladin"
 
@@ -175,34 +289,8 @@ class AladinSolver:
         ray_address: str | None = None,
         cost_scale: float | None = None,
     ) -> None:
-        self.net, self.T, self.dt_h = net, T, dt_h
         self.settings = s = settings or AladinSettings()
-        check_area_map(net)
-        self.fixed_scale = cost_scale or s.cost_scale
-        self.cost_scale = self.fixed_scale or 1.0  # set per solve unless fixed
-        self.part = partition(net, T, dt_h)
-        p = self.part
-        self.rows_of = [np.unique(a.tocoo().row) for a in p.consensus]
-        self.sigma = [np.ones(m.layout.n) for m in p.models]
-        builders = [
-            (
-                AgentSpec(area, net, buses, T, dt_h, s.ipopt),
-                p.consensus[i][self.rows_of[i]],
-                self.sigma[i],
-            )
-            for i, (area, buses) in enumerate(zip(p.areas, p.buses, strict=True))
-        ]
-        self.executor_kind = executor
-        self.pool = make_executor(executor, builders, ray_address)
-
-    def close(self) -> None:
-        self.pool.close()
-
-    def __enter__(self) -> AladinSolver:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+        super().__init__(net, T, dt_h, s.ipopt, executor, ray_address, cost_scale or s.cost_scale)
 
     # ------------------------------------------------------------------------------
     def solve(self, inp: EmpcInputs, warm: AladinWarm | EmpcResult | None = None) -> EmpcResult:
@@ -210,16 +298,13 @@ class AladinSolver:
         if isinstance(warm, EmpcResult):
             warm = warm.warm
         t_start = time.perf_counter()
-        self.cost_scale = self.fixed_scale or auto_cost_scale(self.net, inp)
-        starts = self.pool.call("set_inputs", [(inp, self.cost_scale) for _ in p.areas])
-        self._box = [m.bounds(inp) for m in p.models]
-        self._gbox = [m.g_bounds(inp) for m in p.models]
+        starts = self._begin(inp)
         if warm is not None:
             z = [zi.copy() for zi in warm.z]
             lam = warm.lam * (warm.cost_scale / self.cost_scale)  # same prices, new scale
             rho, mu = (warm.rho, warm.mu) if s.warm_penalties == "keep" else (s.rho0, s.mu0)
         else:
-            z, lam, rho, mu = [np.asarray(x) for x in starts], np.zeros(p.n_cons), s.rho0, s.mu0
+            z, lam, rho, mu = starts, np.zeros(p.n_cons), s.rho0, s.mu0
         a_mats = p.consensus
         history: list[dict[str, float]] = []
         status, message = "max_iterations", ""
@@ -233,14 +318,8 @@ class AladinSolver:
             args = [(lam[self.rows_of[i]], z[i], rho) for i in range(len(p.areas))]
             steps = self.pool.call("step", args)
             t_local = time.perf_counter() - t0
-            bad = [st for st in steps if st.status != "optimal"]
-            if bad:
-                st = bad[0]
-                status = "local_failure"
-                message = (
-                    f"area {st.area}: local NLP failed at iteration {it}: IPOPT "
-                    f"{st.ipopt_message} ({st.status})"
-                )
+            if any(st.status != "optimal" for st in steps):
+                status, message = "local_failure", self._local_failure(steps, it)
                 log.warning(message)
                 break
             ys = [st.y for st in steps]
@@ -402,50 +481,3 @@ class AladinSolver:
                     pass
             delta = 1e-8 if delta == 0 else delta * 100
         raise RuntimeError("the coordination QP's KKT system is singular")
-
-    def _result(
-        self, inp: EmpcInputs, steps: list[LocalStep], kappa: list[np.ndarray],
-        z: list[np.ndarray], lam: np.ndarray, rho: float, mu: float, status: str, message: str,
-        iterations: int, seconds: float, cons_viol: float, history: tuple[dict[str, float], ...],
-    ) -> EmpcResult:
-        net, T, p = self.net, self.T, self.part
-        n, ng, nd = net.n_bus, net.gens.n, net.demand.n
-        vm, va = np.ones((T, n)), np.zeros((T, n))
-        pg, qg, pvg = np.zeros((T, ng)), np.zeros((T, ng)), np.zeros((T, nd))
-        x = np.zeros((T, n))
-        lam_p, lam_q = np.full((T, n), np.nan), np.full((T, n), np.nan)
-        objective = np.nan
-        if steps and len(steps) == len(p.models):
-            objective = sum(st.f for st in steps)
-            for i, (m, st) in enumerate(zip(p.models, steps, strict=True)):
-                y, lay, own = st.y, m.layout, m.owned.size
-                vm[:, m.owned] = y[lay.vm[:, :own]]
-                va[:, m.owned] = y[lay.va[:, :own]]
-                pg[:, m.gens] = y[lay.pg]
-                qg[:, m.gens] = y[lay.qg]
-                pvg[:, m.dcs] = y[lay.pvg]
-                x[:, m.owned] = y[lay.x]
-                if kappa:
-                    lam_p[:, m.owned] = kappa[i][m.rows.p_balance]
-                    lam_q[:, m.owned] = kappa[i][m.rows.q_balance]
-        return assemble(
-            net, inp, status=status, method=self.method, objective=objective,
-            iterations=iterations, solve_seconds=seconds, consensus_violation=cons_viol,
-            vm_pu=vm, va_rad=va, pg_pu=pg, qg_pu=qg, pvg_pu=pvg, x_pu_h=x,
-            lam_p=lam_p, lam_q=lam_q, cost_scale=self.cost_scale, history=history,
-            message=message,
-            warm=AladinWarm(z=tuple(z), lam=lam, rho=rho, mu=mu, cost_scale=self.cost_scale),
-        )
-
-    def shifted(self, result: EmpcResult) -> AladinWarm:
-        """Warm start for the next MPC step: z and lambda moved one interval earlier."""
-        w: AladinWarm = result.warm
-        p = self.part
-        z = tuple(m.shift(zi) for m, zi in zip(p.models, w.z, strict=True))
-        lam = w.lam.copy()
-        if self.T > 1:
-            table = np.empty((self.T, p.cons_pair.max() + 1), dtype=int)
-            table[p.cons_k, p.cons_pair] = np.arange(p.n_cons)
-            lam[table[:-1]] = w.lam[table[1:]]
-        return AladinWarm(z=z, lam=lam, rho=w.rho, mu=w.mu, cost_scale=w.cost_scale)
-

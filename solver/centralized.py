@@ -75,6 +75,8 @@ def ipopt_status(stats: dict) -> str:
 class CentralizedSolver:
     """Compiled centralized EMPC for one network and horizon; call :meth:`solve` per step."""
 
+    method = "centralized"
+
     def __init__(
         self, net: Network, T: int, dt_h: float, ipopt: IpoptSettings | None = None
     ) -> None:
@@ -135,6 +137,15 @@ class CentralizedSolver:
             message=str(stats.get("return_status", "")),
             warm=WarmStart(y=y, lam_g=lam_g, lam_x=np.asarray(sol["lam_x"]).ravel()),
         )
+
+    def close(self) -> None:
+        """Nothing to release (the same interface as the distributed solvers)."""
+
+    def __enter__(self) -> CentralizedSolver:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def shifted(self, result: EmpcResult) -> WarmStart:
         """The MPC warm start for the next step: the solution moved one interval earlier."""
