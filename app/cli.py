@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Annotated
 from zoneinfo import ZoneInfo
 
+import click
 import numpy as np
 import typer
 
@@ -110,10 +111,20 @@ def _table(net: Network, res: EmpcResult, prof: Profiles, start: int) -> str:
     return "\n".join(lines)
 
 
+DISTRIBUTED = ("aladin", "admm")
+
+
+def _split_areas(net: Network, areas: int | None) -> Network:
+    """``--areas K``: a K-way graph split instead of the case's BUS_AREA map."""
+    from solver.network import graph_areas
+
+    return net.with_areas(graph_areas(net, areas)) if areas else net
+
+
 @app.command()
 def solve(
     case: Annotated[str, typer.Argument(help="a .m (MATPOWER) or .json case, or 'lebanon13'")],
-    method: Annotated[str, typer.Option(help="centralized or aladin")] = "centralized",
+    method: Annotated[str, typer.Option(help="centralized, aladin or admm")] = "centralized",
     horizon: Annotated[int, typer.Option("--horizon", "-T", min=1, help="intervals T")] = 5,
     step_minutes: Annotated[
         float | None, typer.Option(help="interval length (default: the profiles' step, or 5)")
@@ -124,54 +135,152 @@ def solve(
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
     executor: Annotated[
-        str, typer.Option(help="aladin area agents: serial, process or ray")
+        str, typer.Option(help="area agents: serial, process or ray")
     ] = "serial",
     ray_address: Annotated[
         str | None, typer.Option(help="existing Ray cluster (default: DEMPC_RAY_ADDRESS or local)")
     ] = None,
-    max_iter: Annotated[int, typer.Option(help="aladin outer iteration limit", min=1)] = 50,
-    history: Annotated[Path | None, typer.Option(help="aladin history (.csv/.json)")] = None,
-    plot: Annotated[Path | None, typer.Option(help="aladin convergence plot (.png)")] = None,
+    areas: Annotated[
+        int | None, typer.Option(help="split into K areas by the bus graph (not BUS_AREA)", min=2)
+    ] = None,
+    max_iter: Annotated[
+        int | None, typer.Option(help="outer iteration limit (aladin 50, admm 1000)", min=1)
+    ] = None,
+    history: Annotated[Path | None, typer.Option(help="iteration history (.csv/.json)")] = None,
+    plot: Annotated[Path | None, typer.Option(help="convergence plot (.png)")] = None,
 ) -> None:
     """Solve the EMPC ACOPF of CASE over the next T intervals and print the result."""
-    if method not in ("centralized", "aladin"):
-        _fail(f"--method: unknown method {method!r} (centralized, aladin)", 2)
+    from solver.mpc import METHODS, make_solver
+
+    if method not in METHODS:
+        _fail(f"--method: unknown method {method!r} ({', '.join(METHODS)})", 2)
     if executor not in ("serial", "process", "ray"):
         _fail(f"--executor: unknown executor {executor!r} (serial, process, ray)", 2)
     try:
         net, prof = load_case_and_profiles(case, profiles, horizon, step_minutes)
-        if method == "aladin":
+        net = _split_areas(net, areas)
+        if method in DISTRIBUTED:
             from solver.aladin import check_area_map
 
             check_area_map(net)
     except CaseError as exc:
         _fail(str(exc), 2)
-    from solver.centralized import CentralizedSolver
-
     k0 = _start_index(start, prof) if prof.timestamps[0] else 0
     inp = window(net, prof, k0, horizon)
-    if method == "aladin":
-        from dataclasses import replace
-
-        from solver.aladin import AladinSettings, AladinSolver
+    solver = make_solver(method, net, horizon, inp.dt_h, executor, ray_address, max_iter)
+    try:
+        res = solver.solve(inp)
+    finally:
+        solver.close()
+    if method in DISTRIBUTED and (history or plot):
+        from solver.centralized import CentralizedSolver
         from solver.reports import plot_convergence, write_history
 
-        settings = replace(AladinSettings(), max_iter=max_iter)
-        with AladinSolver(net, horizon, inp.dt_h, settings, executor, ray_address) as solver:
-            res = solver.solve(inp)
         if history:
             write_history(res, history)
         if plot:
             ref = CentralizedSolver(net, horizon, inp.dt_h).solve(inp)
             plot_convergence(res, plot, ref.objective if ref.ok else None)
-    else:
-        res = CentralizedSolver(net, horizon, inp.dt_h).solve(inp)
     if as_json:
         typer.echo(json.dumps(res.to_dict(net)))
     else:
         typer.echo(_table(net, res, prof, k0))
     if not res.ok:
         _fail(f"the solve failed: {res.status} ({res.message})", 1)
+
+
+@app.command()
+def simulate(
+    case: Annotated[str, typer.Argument(help="a .m or .json case, or 'lebanon13'")] = "lebanon13",
+    date: Annotated[
+        str | None, typer.Option(help="day of the profiles, YYYY-MM-DD (default: the case's)")
+    ] = None,
+    method: Annotated[str, typer.Option(help="aladin, centralized, admm or both")] = "both",
+    steps: Annotated[int, typer.Option(help="MPC steps (288 = a day of 5 minutes)", min=1)] = 288,
+    start: Annotated[str, typer.Option(help="HH:MM of the first step")] = "00:00",
+    horizon: Annotated[int, typer.Option("--horizon", "-T", min=1, help="intervals T")] = 5,
+    profiles: Annotated[Path | None, typer.Option(help="profile CSV (default: the case's)")] = None,
+    forecast_error: Annotated[
+        float, typer.Option(help="relative std of realized load and solar", min=0.0)
+    ] = 0.0,
+    seed: Annotated[int, typer.Option(help="seed of the forecast error")] = 0,
+    executor: Annotated[str, typer.Option(help="area agents: serial, process or ray")] = "serial",
+    ray_address: Annotated[str | None, typer.Option(help="existing Ray cluster")] = None,
+    areas: Annotated[
+        int | None, typer.Option(help="split into K areas by the bus graph", min=2)
+    ] = None,
+    out: Annotated[Path, typer.Option(help="output directory")] = Path("simulation"),
+    as_json: Annotated[bool, typer.Option("--json", help="print summary.json on stdout")] = False,
+) -> None:
+    """Run the EMPC closed loop over the day (solve, apply interval 0 to the plant's power
+    flow, measure, shift) and write series.csv, summary.json, figures and index.html."""
+    from solver.mpc import METHODS, MpcSettings, MpcStep
+    from solver.reports import write_simulation
+    from solver.simulation import simulate as run_simulation
+    from solver.simulation import summarize
+
+    methods = ("centralized", "aladin") if method == "both" else (method,)
+    if any(m not in METHODS for m in methods):
+        _fail(f"--method: unknown method {method!r} ({', '.join(METHODS)}, both)", 2)
+    if executor not in ("serial", "process", "ray"):
+        _fail(f"--executor: unknown executor {executor!r} (serial, process, ray)", 2)
+    try:
+        net, prof = load_case_and_profiles(case, profiles, horizon, None)
+        net = _split_areas(net, areas)
+        if any(m in DISTRIBUTED for m in methods):
+            from solver.aladin import check_area_map
+
+            check_area_map(net)
+    except CaseError as exc:
+        _fail(str(exc), 2)
+    day = (prof.timestamps[0] or "")[:10]
+    if date is not None and day and date != day:
+        where = profiles or case_profiles_path(case)
+        _fail(f"--date {date}: {where} holds {day} (pass --profiles for another day)", 2)
+    k0 = _start_index(start, prof) if prof.timestamps[0] else 0
+    settings = MpcSettings(horizon=horizon, steps=steps, start=k0,
+                           forecast_error=forecast_error, seed=seed)
+    total = steps * len(methods)
+    with click.progressbar(length=total, label="simulating", file=sys.stderr,
+                           show_eta=True, item_show_func=lambda s: s) as bar:
+
+        def progress(m: str, rec: MpcStep) -> None:
+            r = rec.result
+            when = rec.timestamp[11:16] or str(rec.k)
+            note = "" if r.ok else f" {r.status}"
+            bar.update(1, f"{m} {when} {rec.seconds:.2f} s/step, {r.iterations} it{note}")
+
+        sim = run_simulation(net, prof, methods, settings, executor, ray_address, progress)
+    summary = summarize(sim)
+    paths = write_simulation(sim, summary, out)
+    if as_json:
+        typer.echo(json.dumps(summary))
+    else:
+        typer.echo(_sim_table(summary))
+        typer.echo(f"wrote {len(paths)} files to {out}/ (open {out / 'index.html'})")
+    if summary["failed_steps"]:
+        log.warning("%d steps failed (shown in series.csv and the summary)",
+                    summary["failed_steps"])
+
+
+def _sim_table(summary: dict) -> str:
+    per = summary["per_method"]
+    keys = ["steps", "failed_steps", "iterations_mean", "iterations_max",
+            "max_consensus_violation", "loss_pct_min", "loss_pct_max", "loss_pct_at_peak",
+            "virtual_generation_mwh", "total_cost_usd", "seconds", "seconds_per_step"]
+    lines = [f"{summary['case']} {summary['date']}: {summary['steps']} MPC steps",
+             f"{'':<26}" + "".join(f"{m:>16}" for m in per)]
+    for k in keys:
+        cells = "".join(
+            f"{per[m][k]:>16.6g}" if isinstance(per[m][k], float) else f"{per[m][k]:>16}"
+            for m in per
+        )
+        lines.append(f"{k:<26}{cells}")
+    dev = summary["max_relative_cost_deviation"]
+    if dev is not None:
+        lines.append(f"max relative cost deviation {dev:.3g} "
+                     f"(mean {summary['mean_relative_cost_deviation']:.3g})")
+    return "\n".join(lines)
 
 
 def main() -> None:

@@ -8,10 +8,10 @@ voltages, with the ALADIN area agents' local step unchanged:
             = y - A' w,  w = (A A')^-1 A y
     lam     = lam + rho w
 
-so ``lam`` stays the consensus-row multiplier that ALADIN uses. The penalty follows
-residual balancing (Boyd et al. sec. 3.4.1): rho x2 when the consensus violation is 10x
-the dual residual, /2 the other way. Prices are the local problems' multipliers of the P
-state equations.
+so ``lam`` stays the consensus-row multiplier that ALADIN uses. rho is fixed by default;
+residual balancing (Boyd et al. sec. 3.4.1: rho x2 when the consensus violation is 10x the
+dual residual, /2 the other way) is an option, slower on these cases. Prices are the local
+problems' multipliers of the P state equations.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ log = logging.getLogger("dempc.admm")
 @dataclass(frozen=True)
 class AdmmSettings:
     rho0: float = 1e2  # in the scaled cost units of the local problems (as ALADIN's rho)
-    balance: bool = True  # residual balancing of rho
+    balance: bool = False  # residual balancing of rho (slower here: rho drifts down)
     balance_ratio: float = 10.0
     balance_factor: float = 2.0
     rho_min: float = 1e-2

@@ -141,3 +141,16 @@ def test_bad_area_maps_are_clear_errors():
         check_area_map(net.with_areas(area))
     with pytest.raises(CaseError, match="entries"):
         net.with_areas(np.ones(3, dtype=int))
+
+
+def test_ray_executor_gives_the_same_iterates(peak):
+    net, inp, _ = peak
+    settings = replace(AladinSettings(), max_iter=3)
+    with AladinSolver(net, 5, inp.dt_h, settings, "serial") as s1:
+        a = s1.solve(inp)
+    with AladinSolver(net, 5, inp.dt_h, settings, "ray") as s2:
+        b = s2.solve(inp)
+    for ha, hb in zip(a.history, b.history, strict=True):
+        assert ha["objective"] == pytest.approx(hb["objective"], rel=1e-12, abs=1e-12)
+        assert ha["consensus_violation"] == pytest.approx(hb["consensus_violation"], rel=1e-9)
+    np.testing.assert_allclose(a.vm_pu, b.vm_pu, rtol=0, atol=1e-12)

@@ -1,0 +1,162 @@
+"""The receding-horizon loop, the plant and the day simulation's outputs (short runs)."""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from conftest import run_cli
+
+from solver.centralized import CentralizedSolver
+from solver.inputs import peak_index, window
+from solver.mpc import MpcSettings, run_mpc
+from solver.plant import Plant, PlantSettings
+from solver.reports import write_simulation
+from solver.simulation import simulate, summarize
+
+NOON = 144  # 12:00, the 12 steps around the day's 12:25 peak
+
+
+@pytest.fixture(scope="module")
+def both(lebanon13, lebanon13_profiles):
+    """12 steps of both methods from 12:00 with a 3 % forecast error."""
+    settings = MpcSettings(steps=12, start=NOON, forecast_error=0.03, seed=1)
+    sim = simulate(lebanon13, lebanon13_profiles, ("centralized", "aladin"), settings)
+    return sim, summarize(sim)
+
+
+def test_zero_forecast_error_reproduces_the_first_interval(lebanon13, lebanon13_profiles):
+    net, prof = lebanon13, lebanon13_profiles
+    k = peak_index(prof)
+    inp = window(net, prof, k, 5, x0_pu_h=np.full(net.n_bus, 5e-5))
+    plan = CentralizedSolver(net, 5, inp.dt_h).solve(inp)
+    assert plan.ok
+    m = Plant(net, prof, PlantSettings(forecast_error=0.0)).measure(k, plan, inp)
+    assert m.converged
+    np.testing.assert_allclose(m.vm_pu, plan.vm_pu[0], atol=1e-8)
+    np.testing.assert_allclose(m.va_deg, plan.va_deg[0], atol=1e-7)
+    np.testing.assert_allclose(m.pg_mw, plan.pg_mw[0], atol=1e-7)
+    np.testing.assert_allclose(m.qg_mvar, plan.qg_mvar[0], atol=1e-7)
+    assert m.losses_mw == pytest.approx(plan.losses_mw[0], abs=1e-8)
+    np.testing.assert_allclose(m.x_pu_h, plan.x_pu_h[1])
+
+
+def test_plant_energy_balance_with_forecast_error(both):
+    """Generation + solar + virtual generation = realized load + energy-state charging +
+    losses (branches and shunts), at every step; the slack takes up the forecast error."""
+    sim, _ = both
+    net = sim.net
+    dt = sim.step_hours
+    for run in sim.runs.values():
+        x_prev = np.zeros(net.n_bus)
+        for st in run.steps:
+            m = st.measurement
+            assert m.converged
+            shunt = float(np.sum(net.buses.gs_mw * m.vm_pu**2))
+            charge = float(np.sum(m.x_pu_h - x_prev)) / dt * net.base_mva
+            supply = m.pg_mw.sum() + m.solar_p_mw.sum() + m.pvg_mw.sum()
+            assert supply == pytest.approx(m.load_p_mw.sum() + charge + m.losses_mw + shunt,
+                                           abs=1e-7)
+            x_prev = m.x_pu_h
+        # The forecast error moved the realized demand off the forecast.
+        realized = run.array(lambda s: s.measurement.demand_mw)
+        forecast = np.array([sim.prof.load_p_mw[s.k].sum() for s in run.steps])
+        assert np.max(np.abs(realized - forecast)) > 1e-3
+
+
+def test_summary_of_a_short_run(both):
+    sim, s = both
+    assert s["steps"] == 12 and s["methods"] == ["centralized", "aladin"]
+    assert s["failed_steps"] == 0
+    assert s["max_relative_cost_deviation"] <= 1e-6
+    assert s["mean_relative_cost_deviation"] <= s["max_relative_cost_deviation"]
+    assert s["max_consensus_violation"] <= 1e-6
+    assert 3.0 <= s["loss_pct_min"] <= s["loss_pct_max"] <= 6.0
+    per = s["per_method"]
+    for m, run in sim.runs.items():
+        cost = sum(st.measurement.cost_usd_per_h for st in run.steps) * sim.step_hours
+        assert per[m]["total_cost_usd"] == pytest.approx(cost)
+        assert per[m]["virtual_generation_mwh"] >= 0
+        assert per[m]["seconds"] > 0 and per[m]["steps"] == 12
+    # Each method ran its own closed loop; they agree to the solvers' accuracy.
+    assert per["aladin"]["total_cost_usd"] == pytest.approx(
+        per["centralized"]["total_cost_usd"], rel=1e-6)
+    assert per["aladin"]["iterations_max"] <= 20
+
+
+def test_determinism_with_a_seed(lebanon13, lebanon13_profiles):
+    def run(seed):
+        sim = simulate(lebanon13, lebanon13_profiles, ("centralized",),
+                       MpcSettings(steps=4, start=NOON, forecast_error=0.05, seed=seed))
+        return np.array([[st.measurement.pg_mw[0], st.measurement.vm_pu.min(),
+                          st.result.objective] for st in sim.runs["centralized"].steps])
+
+    a, b, c = run(3), run(3), run(4)
+    np.testing.assert_array_equal(a, b)
+    assert np.max(np.abs(a - c)) > 1e-4
+
+
+def test_failed_step_is_shown_and_the_previous_plan_applied(lebanon13, lebanon13_profiles):
+    class FailsAtStep2(CentralizedSolver):
+        calls = 0
+
+        def solve(self, inp, warm=None):
+            res = super().solve(inp, warm)
+            FailsAtStep2.calls += 1
+            return replace(res, status="max_iterations") if FailsAtStep2.calls == 3 else res
+
+    solver = FailsAtStep2(lebanon13, 5, 5 / 60)
+    steps = run_mpc(lebanon13, lebanon13_profiles, solver, MpcSettings(steps=5, start=NOON))
+    assert [s.solved for s in steps] == [True, True, False, True, True]
+    assert [s.fallback for s in steps] == [False, False, True, False, False]
+    np.testing.assert_allclose(steps[2].plan.pg_mw[0], steps[1].plan.pg_mw[1])
+    assert all(s.measurement.converged for s in steps)
+
+
+def test_outputs_are_written(both, tmp_path):
+    sim, s = both
+    paths = write_simulation(sim, s, tmp_path)
+    names = {p.name for p in paths}
+    assert {"series.csv", "summary.json", "index.html"} <= names
+    pngs = [p for p in paths if p.suffix == ".png"]
+    assert len(pngs) == 5
+    for p in pngs:
+        assert p.stat().st_size > 10_000
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    html = (tmp_path / "index.html").read_text()
+    assert all(p.name in html for p in pngs) and "max_relative_cost_deviation" in html
+    with (tmp_path / "series.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 24
+    assert {"pg_SUB_mw", "qg_SUB_mvar", "vg_DC1_mw", "lmp_5_usd_per_mwh", "x_5_pu_h",
+            "loss_pct", "iterations", "consensus_violation", "method"} <= set(rows[0])
+    assert {r["method"] for r in rows} == {"centralized", "aladin"}
+    assert json.loads((tmp_path / "summary.json").read_text())["steps"] == 12
+
+
+def test_simulate_command(tmp_path):
+    out = tmp_path / "sim"
+    r = run_cli("simulate", "--method", "centralized", "--steps", "3", "--start", "12:00",
+                "--out", out, "--json")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    assert summary["steps"] == 3 and summary["methods"] == ["centralized"]
+    assert (out / "index.html").is_file() and (out / "b_consensus.png").is_file()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--method", "simplex"], "--method: unknown method"),
+        (["--start", "25:00"], "--start: expected HH:MM"),
+        (["--date", "2026-01-01"], "--date 2026-01-01"),
+        (["--executor", "gpu"], "--executor: unknown executor"),
+    ],
+)
+def test_simulate_bad_options_are_clear_errors(args, message, tmp_path):
+    r = run_cli("simulate", "--steps", "1", "--out", tmp_path, *args)
+    assert r.returncode == 2
+    assert message in r.stderr and "Traceback" not in r.stderr
