@@ -14,6 +14,7 @@ import logging
 import time
 import warnings
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import scipy.linalg as sla
@@ -152,12 +153,42 @@ class AladinWarm:
 
 
 def _flip(h: sp.csc_matrix, floor: float) -> sp.csc_matrix:
-    """Eigenvalues of a symmetric matrix mirrored and floored: a positive definite copy."""
+    """Eigenvalues of a symmetric matrix mirrored and floored: a positive definite copy.
+
+    Done per block of the matrix's sparsity graph (the intervals of the horizon and the
+    decoupled variables are separate blocks): exact, and cheaper than one decomposition."""
+    from scipy.sparse.csgraph import connected_components
+
+    h = sp.csr_matrix((h + h.T) / 2)
     dense = h.toarray()
-    dense = (dense + dense.T) / 2
-    w, v = sla.eigh(dense)
-    w = np.maximum(np.abs(w), floor)
-    return sp.csc_matrix((v * w) @ v.T)
+    n_blocks, label = connected_components(h != 0, directed=False)
+    size = np.bincount(label, minlength=n_blocks)
+    out = np.zeros_like(dense)
+    single = np.flatnonzero(size[label] == 1)
+    out[single, single] = np.maximum(np.abs(dense[single, single]), floor)
+    for b in np.flatnonzero(size > 1):
+        idx = np.flatnonzero(label == b)
+        w, v = sla.eigh(dense[np.ix_(idx, idx)])
+        out[np.ix_(idx, idx)] = (v * np.maximum(np.abs(w), floor)) @ v.T
+    return sp.csc_matrix(out)
+
+
+class _Qp(NamedTuple):
+    """One coordination QP's data (see ``AladinSolver._coordinate``)."""
+
+    m_rows: sp.csr_matrix  # [J_ineq; I]
+    j_eq: sp.csr_matrix
+    h: sp.csc_matrix
+    a: sp.csc_matrix
+    grad: np.ndarray
+    y: np.ndarray
+    lam: np.ndarray
+    mu: float
+    r_eq: np.ndarray
+    m_lo: np.ndarray
+    m_hi: np.ndarray
+    fixed: np.ndarray
+    base: int  # offset of the working rows' multipliers in the KKT solution
 
 
 class DistributedSolver:
@@ -291,6 +322,8 @@ class AladinSolver(DistributedSolver):
     ) -> None:
         self.settings = s = settings or AladinSettings()
         super().__init__(net, T, dt_h, s.ipopt, executor, ray_address, cost_scale or s.cost_scale)
+        # The coordination QP's last working set (lower, upper), the next QP's first guess.
+        self._last_work: tuple[np.ndarray, np.ndarray] | None = None
 
     # ------------------------------------------------------------------------------
     def solve(self, inp: EmpcInputs, warm: AladinWarm | EmpcResult | None = None) -> EmpcResult:
@@ -402,16 +435,70 @@ class AladinSolver(DistributedSolver):
         m_hi = np.r_[ubg[ineq] - gv[ineq], hi - y]
         fixed = m_lo == m_hi
         tol = s.active_tol
+        base = n + nc + eq.size  # where the working rows' multipliers start in sol
+        # First try the last QP's final working set: if its solution is feasible and its
+        # multipliers have the right signs it is the QP's solution (KKT conditions), in one
+        # solve. Near convergence the active set settles, so this is the common case.
+        qp = _Qp(m_rows, j_eq, h, a, grad, y, lam, mu, lbg[eq] - gv[eq], m_lo, m_hi, fixed, base)
+        guess = self._qp_guess(qp)
+        if guess is not None:
+            dy, sol, used = guess
+            rounds = 0
+        else:
+            dy, sol, used, rounds = self._qp_active_set(qp, tol)
+        log.debug("coordination QP: %d active-set rounds", rounds)
+        lam_qp = lam + mu * (a @ (y + dy))  # the QP multipliers of the consensus rows
+        kappa_g = np.zeros(n_g)
+        kappa_g[eq] = sol[n + nc : base]
+        k_act = sol[base:]
+        in_g = used < ineq.size
+        kappa_g[ineq[used[in_g]]] = k_act[in_g]
+        sizes = np.cumsum([0] + [st.y.size for st in steps])
+        gsz = np.cumsum([0] + [st.g.size for st in steps])
+        dys = [dy[sizes[i] : sizes[i + 1]] for i in range(len(steps))]
+        kappa = [kappa_g[gsz[i] : gsz[i + 1]] for i in range(len(steps))]
+        return dys, lam_qp, kappa
+
+    def _qp_guess(self, qp: _Qp) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The QP solved on the last QP's final working set, if that is its solution."""
+        m_rows, j_eq, h, a, grad, y, lam, mu, r_eq, m_lo, m_hi, fixed, base = qp
+        last = self._last_work
+        if last is None or last[0].size != m_lo.size:
+            return None
+        work_lo, work_hi = last[0] | fixed, last[1] & ~fixed
+        act = np.flatnonzero(work_lo | work_hi)
+        c = sp.vstack([j_eq, m_rows[act]], format="csc")
+        r = np.r_[r_eq, np.where(work_lo[act], m_lo[act], m_hi[act])]
+        n = h.shape[0]
+        sol = self._kkt_solve(h, a, c, mu, np.r_[-grad, -(a @ y) - lam / mu, r])
+        dy = sol[:n]
+        v = m_rows @ dy
+        free = ~(work_lo | work_hi)
+        if np.any(free & ((v < m_lo - 1e-10) | (v > m_hi + 1e-10))):
+            return None
+        k_m = np.zeros(m_lo.size)
+        k_m[act] = sol[base:]
+        if np.any((work_lo & ~fixed & (k_m > 1e-12)) | (work_hi & (k_m < -1e-12))):
+            return None
+        return dy, sol, act
+
+    def _qp_active_set(
+        self, qp: _Qp, tol: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """The primal active-set method from the rows within ``tol`` of a limit at y."""
+        m_rows, j_eq, h, a, grad, y, lam, mu, r_eq, m_lo, m_hi, fixed, base = qp
+        s = self.settings
+        n = h.shape[0]
         work_lo = fixed | (m_lo >= -tol)
         work_hi = ~work_lo & (m_hi <= tol)
         dy = np.zeros(n)
         sol = np.zeros(0)
-        base = n + nc + eq.size  # where the working rows' multipliers start in sol
+        used = np.zeros(0, dtype=int)
         for _round in range(s.qp_max_rounds):
             act = np.flatnonzero(work_lo | work_hi)
             used = act
             c = sp.vstack([j_eq, m_rows[act]], format="csc")
-            r = np.r_[lbg[eq] - gv[eq], np.where(work_lo[act], m_lo[act], m_hi[act])]
+            r = np.r_[r_eq, np.where(work_lo[act], m_lo[act], m_hi[act])]
             sol = self._kkt_solve(h, a, c, mu, np.r_[-grad, -(a @ y) - lam / mu, r])
             p = sol[:n] - dy
             free = ~(work_lo | work_hi)
@@ -440,19 +527,8 @@ class AladinSolver(DistributedSolver):
             work_lo[j] = work_hi[j] = False
         if _round == s.qp_max_rounds - 1:
             log.warning("coordination QP: active set not settled in %d rounds", s.qp_max_rounds)
-        log.debug("coordination QP: %d active-set rounds", _round + 1)
-        lam_qp = lam + mu * (a @ (y + dy))  # the QP multipliers of the consensus rows
-        kappa_g = np.zeros(n_g)
-        kappa_g[eq] = sol[n + nc : base]
-        act = used
-        k_act = sol[base:]
-        in_g = act < ineq.size
-        kappa_g[ineq[act[in_g]]] = k_act[in_g]
-        sizes = np.cumsum([0] + [st.y.size for st in steps])
-        gsz = np.cumsum([0] + [st.g.size for st in steps])
-        dys = [dy[sizes[i] : sizes[i + 1]] for i in range(len(steps))]
-        kappa = [kappa_g[gsz[i] : gsz[i + 1]] for i in range(len(steps))]
-        return dys, lam_qp, kappa
+        self._last_work = (work_lo.copy(), work_hi.copy())
+        return dy, sol, used, _round + 1
 
     @staticmethod
     def _kkt_solve(
