@@ -53,6 +53,7 @@ class AladinSettings:
     hess_floor: float = 1e-4
     active_tol: float = 1e-6
     qp_max_rounds: int = 500  # active-set changes in one coordination QP
+    qp_guess_rounds: int = 4  # primal-dual active-set rounds tried first
     warm_penalties: str = "reset"  # across MPC steps: "reset" to rho0/mu0 or "keep"
     # Local bounds kept exact (no IPOPT bound relaxation): the coordinator puts active
     # variables exactly on their bounds, and a 1e-8 relaxation stalls consensus at 1e-8.
@@ -460,27 +461,36 @@ class AladinSolver(DistributedSolver):
         return dys, lam_qp, kappa
 
     def _qp_guess(self, qp: _Qp) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """The QP solved on the last QP's final working set, if that is its solution."""
+        """A few primal-dual active-set rounds (add the violated rows, drop the wrong-sign
+        ones) from the last QP's final working set. The first working set whose solution
+        meets the KKT conditions (feasible, multipliers of the right sign) is the QP's
+        solution; None if none is found quickly (the primal method then takes over)."""
         m_rows, j_eq, h, a, grad, y, lam, mu, r_eq, m_lo, m_hi, fixed, base = qp
         last = self._last_work
         if last is None or last[0].size != m_lo.size:
-            return None
-        work_lo, work_hi = last[0] | fixed, last[1] & ~fixed
-        act = np.flatnonzero(work_lo | work_hi)
-        c = sp.vstack([j_eq, m_rows[act]], format="csc")
-        r = np.r_[r_eq, np.where(work_lo[act], m_lo[act], m_hi[act])]
+            tol = self.settings.active_tol
+            last = (m_lo >= -tol, m_hi <= tol)
+        work_lo, work_hi = last[0] | fixed, last[1] & ~fixed & ~last[0]
         n = h.shape[0]
-        sol = self._kkt_solve(h, a, c, mu, np.r_[-grad, -(a @ y) - lam / mu, r])
-        dy = sol[:n]
-        v = m_rows @ dy
-        free = ~(work_lo | work_hi)
-        if np.any(free & ((v < m_lo - 1e-10) | (v > m_hi + 1e-10))):
-            return None
-        k_m = np.zeros(m_lo.size)
-        k_m[act] = sol[base:]
-        if np.any((work_lo & ~fixed & (k_m > 1e-12)) | (work_hi & (k_m < -1e-12))):
-            return None
-        return dy, sol, act
+        for _round in range(self.settings.qp_guess_rounds):
+            act = np.flatnonzero(work_lo | work_hi)
+            c = sp.vstack([j_eq, m_rows[act]], format="csc")
+            r = np.r_[r_eq, np.where(work_lo[act], m_lo[act], m_hi[act])]
+            sol = self._kkt_solve(h, a, c, mu, np.r_[-grad, -(a @ y) - lam / mu, r])
+            dy = sol[:n]
+            v = m_rows @ dy
+            free = ~(work_lo | work_hi)
+            add_lo = free & (v < m_lo - 1e-10)
+            add_hi = free & (v > m_hi + 1e-10)
+            k_m = np.zeros(m_lo.size)
+            k_m[act] = sol[base:]
+            drop = (work_lo & ~fixed & (k_m > 1e-12)) | (work_hi & (k_m < -1e-12))
+            if not (add_lo.any() or add_hi.any() or drop.any()):
+                self._last_work = (work_lo, work_hi)
+                return dy, sol, act
+            work_lo = (work_lo & ~drop) | add_lo
+            work_hi = (work_hi & ~drop) | add_hi
+        return None
 
     def _qp_active_set(
         self, qp: _Qp, tol: float
