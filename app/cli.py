@@ -241,6 +241,7 @@ def simulate(
     settings = MpcSettings(horizon=horizon, steps=steps, start=k0,
                            forecast_error=forecast_error, seed=seed)
     total = steps * len(methods)
+    tty = sys.stderr.isatty()  # the bar hides itself off a terminal: print a line per 2 h
     with click.progressbar(length=total, label="simulating", file=sys.stderr,
                            show_eta=True, item_show_func=lambda s: s) as bar:
 
@@ -248,7 +249,10 @@ def simulate(
             r = rec.result
             when = rec.timestamp[11:16] or str(rec.k)
             note = "" if r.ok else f" {r.status}"
-            bar.update(1, f"{m} {when} {rec.seconds:.2f} s/step, {r.iterations} it{note}")
+            line = f"{m} {when} {rec.seconds:.2f} s/step, {r.iterations} it{note}"
+            bar.update(1, line)
+            if not tty and (rec.step % 24 == 0 or rec.step == steps - 1 or note):
+                typer.echo(f"  step {rec.step + 1}/{steps}: {line}", err=True)
 
         sim = run_simulation(net, prof, methods, settings, executor, ray_address, progress)
     summary = summarize(sim)
