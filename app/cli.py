@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import os
 import sys
+from collections.abc import Iterator
 from datetime import datetime
 from pathlib import Path
 from typing import Annotated
@@ -36,6 +39,21 @@ LOCAL_TZ = ZoneInfo("America/New_York")
 @app.callback()
 def _root() -> None:
     """dempc-market command line."""
+
+
+@contextlib.contextmanager
+def _stdout_to_stderr() -> Iterator[None]:
+    """Native libraries (IPOPT, BLAS error handlers) write to file descriptor 1; keep stdout
+    for the command's own output (the --json object) by pointing fd 1 at stderr meanwhile."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 def _fail(message: str, code: int) -> None:
@@ -167,20 +185,21 @@ def solve(
         _fail(str(exc), 2)
     k0 = _start_index(start, prof) if prof.timestamps[0] else 0
     inp = window(net, prof, k0, horizon)
-    solver = make_solver(method, net, horizon, inp.dt_h, executor, ray_address, max_iter)
-    try:
-        res = solver.solve(inp)
-    finally:
-        solver.close()
-    if method in DISTRIBUTED and (history or plot):
-        from solver.centralized import CentralizedSolver
-        from solver.reports import plot_convergence, write_history
+    with _stdout_to_stderr():
+        solver = make_solver(method, net, horizon, inp.dt_h, executor, ray_address, max_iter)
+        try:
+            res = solver.solve(inp)
+        finally:
+            solver.close()
+        if method in DISTRIBUTED and (history or plot):
+            from solver.centralized import CentralizedSolver
+            from solver.reports import plot_convergence, write_history
 
-        if history:
-            write_history(res, history)
-        if plot:
-            ref = CentralizedSolver(net, horizon, inp.dt_h).solve(inp)
-            plot_convergence(res, plot, ref.objective if ref.ok else None)
+            if history:
+                write_history(res, history)
+            if plot:
+                ref = CentralizedSolver(net, horizon, inp.dt_h).solve(inp)
+                plot_convergence(res, plot, ref.objective if ref.ok else None)
     if as_json:
         typer.echo(json.dumps(res.to_dict(net)))
     else:
@@ -254,7 +273,8 @@ def simulate(
             if not tty and (rec.step % 24 == 0 or rec.step == steps - 1 or note):
                 typer.echo(f"  step {rec.step + 1}/{steps}: {line}", err=True)
 
-        sim = run_simulation(net, prof, methods, settings, executor, ray_address, progress)
+        with _stdout_to_stderr():
+            sim = run_simulation(net, prof, methods, settings, executor, ray_address, progress)
     summary = summarize(sim)
     paths = write_simulation(sim, summary, out)
     if as_json:
