@@ -544,19 +544,29 @@ class AladinSolver(DistributedSolver):
     def _kkt_solve(
         h: sp.csc_matrix, a: sp.csc_matrix, c: sp.csc_matrix, mu: float, rhs: np.ndarray
     ) -> np.ndarray:
-        """Solve the KKT system; regularize (delta I on H, -eps I on C) if it is singular."""
-        nc, na = a.shape[0], c.shape[0]
+        """Solve the KKT system; regularize (delta I on H, -eps I on C) if it is singular.
+
+        [H  A'     C']
+        [A  -I/mu  0 ]   assembled straight from COO triplets (one of these per
+        [C  0      0 ]   active-set round, so no generic block assembly)
+        """
+        n, nc, na = h.shape[0], a.shape[0], c.shape[0]
+        hc, ac, cc = h.tocoo(), a.tocoo(), c.tocoo()
+        dim = n + nc + na
+        rows = [hc.row, n + ac.row, ac.col, n + nc + cc.row, cc.col, n + np.arange(nc)]
+        cols = [hc.col, ac.col, n + ac.row, cc.col, n + nc + cc.row, n + np.arange(nc)]
+        vals = [hc.data, ac.data, ac.data, cc.data, cc.data, np.full(nc, -1.0 / mu)]
+        base = sp.csc_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+            shape=(dim, dim),
+        )
         delta = 0.0
         for _attempt in range(8):
-            reg_h = h + delta * sp.identity(h.shape[0], format="csc") if delta else h
-            kkt = sp.bmat(
-                [
-                    [reg_h, a.T, c.T],
-                    [a, -sp.identity(nc) / mu, None],
-                    [c, None, -1e-10 * sp.identity(na) if delta else None],
-                ],
-                format="csc",
-            )
+            if delta:
+                reg = np.r_[np.full(n, delta), np.zeros(nc), np.full(na, -1e-10)]
+                kkt = (base + sp.diags(reg, format="csc")).tocsc()
+            else:
+                kkt = base
             with warnings.catch_warnings():
                 warnings.simplefilter("error", spla.MatrixRankWarning)
                 try:
