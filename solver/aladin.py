@@ -46,6 +46,10 @@ class AladinSettings:
     # 1e5, eps = 1e-6 would ask ||y - z|| <= 1e-11, below the local NLPs' accuracy.
     dual_eps: float = 1e-6
     step_eps: float = 1e-7  # ... or the QP step ||dy||_inf <= step_eps
+    # The dual residual alone can be small while the coordinator still moves (the local
+    # steps agree with z, but z is not yet the coupled problem's KKT point): it counts only
+    # with the QP step also <= step_accept.
+    step_accept: float = 1e-6
     max_iter: int = 50
     alpha: tuple[float, float, float] = (1.0, 1.0, 1.0)  # a1 (y - z), a2 dy, a3 lambda
     cost_scale: float | None = None  # None: per solve, baseMVA x mean marginal cost
@@ -376,10 +380,11 @@ class AladinSolver(DistributedSolver):
             )
             log.info("aladin it %d obj %.8g cons %.2e dual %.2e", it, obj, cons_viol, dual)
             step_norm = history[-1]["step_norm"]
-            # Converged: consensus, and either the dual residual or the coordinator's Newton
-            # step (which goes to 0 at a KKT point even when rho |y - z| stalls at rho x the
-            # local solvers' accuracy).
-            if cons_viol <= s.eps and (dual <= dual_eps or step_norm <= s.step_eps):
+            # Converged: consensus, and either the dual residual (with a small coordinator
+            # step) or the coordinator's Newton step alone (which goes to 0 at a KKT point
+            # even when rho |y - z| stalls at rho x the local solvers' accuracy).
+            small_dual = dual <= dual_eps and step_norm <= s.step_accept
+            if cons_viol <= s.eps and (small_dual or step_norm <= s.step_eps):
                 status = "optimal"
                 break
             a1, a2, a3 = s.alpha

@@ -88,6 +88,8 @@ class MpcStep:
     plan: EmpcResult  # what the plant applied (interval 0)
     measurement: Measurement
     seconds: float  # wall time of the step's solve
+    reference_objective: float | None = None  # the reference solver's J on the same inputs
+    reference_seconds: float = 0.0
 
 
 def shift_plan(plan: EmpcResult) -> EmpcResult:
@@ -110,13 +112,18 @@ def run_mpc(
     solver: EmpcSolver,
     settings: MpcSettings,
     on_step: Callable[[MpcStep], None] | None = None,
+    reference: EmpcSolver | None = None,
 ) -> list[MpcStep]:
-    """Run the closed loop for ``settings.steps`` steps; returns one record per step."""
+    """Run the closed loop for ``settings.steps`` steps; returns one record per step.
+
+    ``reference`` (the centralized solver, for a distributed run) also solves every step's
+    inputs, so the cost deviation compares the two solvers on the very same problem."""
     plant = Plant(net, prof, PlantSettings(settings.forecast_error, settings.seed))
     x0 = np.zeros(net.n_bus)
     pg_prev = np.full(net.gens.n, np.nan)  # no ramp limit on the very first interval
     prev: EmpcResult | None = None
     prev_plan: EmpcResult | None = None
+    ref_prev: Any = None
     out: list[MpcStep] = []
     for i in range(settings.steps):
         k = (settings.start + i) % prof.n
@@ -131,6 +138,12 @@ def run_mpc(
                 raise
             res = replace(prev_plan, status="error", message=str(exc))
         seconds = time.perf_counter() - t0
+        ref_obj, t_ref = None, time.perf_counter()
+        if reference is not None:
+            ref_res = reference.solve(inp, ref_prev)
+            ref_prev = reference.shifted(ref_res) if ref_res.ok else None
+            ref_obj = ref_res.objective if ref_res.ok else float("nan")
+        t_ref = time.perf_counter() - t_ref
         solved = res.ok
         if solved or prev_plan is None:
             plan, fallback = res, False
@@ -141,7 +154,7 @@ def run_mpc(
         meas = plant.measure(k, plan, inp)
         rec = MpcStep(step=i, k=k, timestamp=prof.timestamps[k], solved=solved,
                       fallback=fallback, result=res, plan=plan, measurement=meas,
-                      seconds=seconds)
+                      seconds=seconds, reference_objective=ref_obj, reference_seconds=t_ref)
         out.append(rec)
         if on_step is not None:
             on_step(rec)

@@ -56,29 +56,43 @@ def simulate(
     ray_address: str | None = None,
     on_step: Callable[[str, MpcStep], None] | None = None,
 ) -> Simulation:
+    """Each method's closed loop. With the centralized method among them, a distributed
+    run's every step is also solved centrally on the same inputs (its own state), so the
+    cost deviation compares the solvers on one problem; that solve is not in its seconds."""
     runs: dict[str, MethodRun] = {}
     dt_h = prof.step_minutes / 60.0
     for method in methods:
         t0 = time.perf_counter()
         solver = make_solver(method, net, settings.horizon, dt_h, executor, ray_address)
         build = time.perf_counter() - t0
+        reference = None
+        if method != "centralized" and "centralized" in methods:
+            reference = make_solver("centralized", net, settings.horizon, dt_h)
         try:
             t1 = time.perf_counter()
             steps = run_mpc(
                 net, prof, solver, settings,
                 None if on_step is None else (lambda rec, m=method: on_step(m, rec)),
+                reference,
             )
-            runs[method] = MethodRun(method, tuple(steps), build, time.perf_counter() - t1)
+            # The reference solves are not the method's time.
+            loop = time.perf_counter() - t1 - sum(st.reference_seconds for st in steps)
+            runs[method] = MethodRun(method, tuple(steps), build, loop)
         finally:
             solver.close()
+            if reference is not None:
+                reference.close()
         log.info("%s: %d steps in %.1f s", method, settings.steps, runs[method].seconds)
     return Simulation(net, prof, settings, runs)
 
 
 def relative_cost_deviation(sim: Simulation, method: str) -> np.ndarray:
-    """|J_method - J_centralized| / |J_centralized| per step (the solves' objectives)."""
-    ref = sim.runs["centralized"].array(lambda s: s.result.objective)
-    other = sim.runs[method].array(lambda s: s.result.objective)
+    """|J_method - J_centralized| / |J_centralized| per step, J_centralized solved on the
+    method's own inputs (the same measured state)."""
+    run = sim.runs[method]
+    ref = run.array(lambda s: np.nan if s.reference_objective is None
+                    else s.reference_objective)
+    other = run.array(lambda s: s.result.objective)
     return np.abs(other - ref) / np.maximum(np.abs(ref), 1e-12)
 
 
