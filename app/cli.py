@@ -132,11 +132,25 @@ def _table(net: Network, res: EmpcResult, prof: Profiles, start: int) -> str:
 DISTRIBUTED = ("aladin", "admm")
 
 
-def _split_areas(net: Network, areas: int | None) -> Network:
-    """``--areas K``: a K-way graph split instead of the case's BUS_AREA map."""
+def _load_checked(
+    case: str, profiles: Path | None, horizon: int, step_minutes: float | None,
+    methods: tuple[str, ...], executor: str, areas: int | None,
+) -> tuple[Network, Profiles]:
+    """The case and profiles, split by ``--areas K`` if given (a K-way graph split instead
+    of BUS_AREA), with the area map checked for distributed methods; exit 2 on bad input."""
+    from solver.aladin import check_area_map
     from solver.network import graph_areas
 
-    return net.with_areas(graph_areas(net, areas)) if areas else net
+    if executor not in ("serial", "process", "ray"):
+        _fail(f"--executor: unknown executor {executor!r} (serial, process, ray)", 2)
+    try:
+        net, prof = load_case_and_profiles(case, profiles, horizon, step_minutes)
+        net = net.with_areas(graph_areas(net, areas)) if areas else net
+        if any(m in DISTRIBUTED for m in methods):
+            check_area_map(net)
+    except CaseError as exc:
+        _fail(str(exc), 2)
+    return net, prof
 
 
 @app.command()
@@ -172,17 +186,7 @@ def solve(
 
     if method not in METHODS:
         _fail(f"--method: unknown method {method!r} ({', '.join(METHODS)})", 2)
-    if executor not in ("serial", "process", "ray"):
-        _fail(f"--executor: unknown executor {executor!r} (serial, process, ray)", 2)
-    try:
-        net, prof = load_case_and_profiles(case, profiles, horizon, step_minutes)
-        net = _split_areas(net, areas)
-        if method in DISTRIBUTED:
-            from solver.aladin import check_area_map
-
-            check_area_map(net)
-    except CaseError as exc:
-        _fail(str(exc), 2)
+    net, prof = _load_checked(case, profiles, horizon, step_minutes, (method,), executor, areas)
     k0 = _start_index(start, prof) if prof.timestamps[0] else 0
     inp = window(net, prof, k0, horizon)
     with _stdout_to_stderr():
@@ -241,17 +245,7 @@ def simulate(
     methods = ("centralized", "aladin") if method == "both" else (method,)
     if any(m not in METHODS for m in methods):
         _fail(f"--method: unknown method {method!r} ({', '.join(METHODS)}, both)", 2)
-    if executor not in ("serial", "process", "ray"):
-        _fail(f"--executor: unknown executor {executor!r} (serial, process, ray)", 2)
-    try:
-        net, prof = load_case_and_profiles(case, profiles, horizon, None)
-        net = _split_areas(net, areas)
-        if any(m in DISTRIBUTED for m in methods):
-            from solver.aladin import check_area_map
-
-            check_area_map(net)
-    except CaseError as exc:
-        _fail(str(exc), 2)
+    net, prof = _load_checked(case, profiles, horizon, None, methods, executor, areas)
     day = (prof.timestamps[0] or "")[:10]
     if date is not None and day and date != day:
         where = profiles or case_profiles_path(case)

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
-from conftest import matpower_path
+from conftest import matpower_path, run_cli
 from scipy.sparse.csgraph import connected_components
 
 from solver.aladin import AladinSettings, AladinSolver, check_area_map
@@ -154,3 +155,14 @@ def test_ray_executor_gives_the_same_iterates(peak):
         assert ha["objective"] == pytest.approx(hb["objective"], rel=1e-12, abs=1e-12)
         assert ha["consensus_violation"] == pytest.approx(hb["consensus_violation"], rel=1e-9)
     np.testing.assert_allclose(a.vm_pu, b.vm_pu, rtol=0, atol=1e-12)
+
+
+def test_solve_command_splits_a_case_into_graph_areas():
+    r = run_cli("solve", matpower_path("case118"), "--method", "aladin", "--areas", "4", "-T",
+                "1", "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["status"] == "optimal" and out["iterations"] <= 30
+    assert sorted({b["area"] for b in out["periods"][0]["bus"]}) == [1, 2, 3, 4]
+    bad = run_cli("solve", matpower_path("case30"), "--method", "aladin", "--areas", "31")
+    assert bad.returncode == 2 and "cannot split 30 buses into 31 areas" in bad.stderr
