@@ -52,6 +52,11 @@ class AladinSettings:
     step_accept: float = 1e-6
     max_iter: int = 50
     alpha: tuple[float, float, float] = (1.0, 1.0, 1.0)  # a1 (y - z), a2 dy, a3 lambda
+    # Step-size rule for hard cases: "full" (the paper's full steps, alpha as given) or
+    # "damped": when the consensus violation grows, the next QP step and lambda step are
+    # halved (down to step_min); each iteration that improves it doubles them back to alpha.
+    step_rule: str = "full"
+    step_min: float = 1 / 16
     cost_scale: float | None = None  # None: per solve, baseMVA x mean marginal cost
     flip_until: float = 1e-5  # per-area eigenvalue flipping while consensus violation > this
     hess_floor: float = 1e-4
@@ -350,6 +355,9 @@ class AladinSolver(DistributedSolver):
         steps: list[LocalStep] = []
         cons_viol = np.inf
         dual_eps = s.dual_eps
+        if s.step_rule not in ("full", "damped"):
+            raise ValueError(f"step_rule {s.step_rule!r}: 'full' or 'damped'")
+        damp, prev_viol = 1.0, np.inf
         it = 0
         for it in range(1, s.max_iter + 1):
             t0 = time.perf_counter()
@@ -372,7 +380,7 @@ class AladinSolver(DistributedSolver):
                 dict(
                     iteration=it, objective=obj, consensus_violation=cons_viol,
                     dual_residual=dual, rho=rho, mu=mu,
-                    step_norm=float(max(np.max(np.abs(d)) for d in dy)),
+                    step_norm=float(max(np.max(np.abs(d)) for d in dy)), step_size=damp,
                     local_seconds=t_local, qp_seconds=t_qp,
                     local_max_seconds=max(st.seconds for st in steps),
                     communication_seconds=max(t_local - max(st.seconds for st in steps), 0.0),
@@ -387,7 +395,13 @@ class AladinSolver(DistributedSolver):
             if cons_viol <= s.eps and (small_dual or step_norm <= s.step_eps):
                 status = "optimal"
                 break
+            if s.step_rule == "damped":
+                grew = cons_viol > prev_viol
+                damp = max(damp / 2, s.step_min) if grew else min(damp * 2, 1.0)
+                prev_viol = cons_viol
+            history[-1]["step_size"] = damp  # the damping of this iteration's update
             a1, a2, a3 = s.alpha
+            a2, a3 = a2 * damp, a3 * damp
             z = [zi + a1 * (y - zi) + a2 * d for zi, y, d in zip(z, ys, dy, strict=True)]
             lam = lam + a3 * (lam_qp - lam)
             if rho < s.rho_max:

@@ -166,3 +166,18 @@ def test_solve_command_splits_a_case_into_graph_areas():
     assert sorted({b["area"] for b in out["periods"][0]["bus"]}) == [1, 2, 3, 4]
     bad = run_cli("solve", matpower_path("case30"), "--method", "aladin", "--areas", "31")
     assert bad.returncode == 2 and "cannot split 30 buses into 31 areas" in bad.stderr
+
+
+def test_damped_step_rule_also_converges(peak):
+    net, inp, ref = peak
+    settings = replace(AladinSettings(), step_rule="damped")
+    with AladinSolver(net, 5, inp.dt_h, settings) as solver:
+        res = solver.solve(inp)
+    assert res.status == "optimal" and res.iterations <= 30
+    assert abs(res.objective - ref.objective) / abs(ref.objective) <= 1e-6
+    assert np.max(np.abs(res.lmp_usd_per_mwh - ref.lmp_usd_per_mwh)) <= 0.01
+    sizes = [h["step_size"] for h in res.history[:-1]]
+    assert settings.step_min <= min(sizes) < 1.0 == max(sizes)  # it did damp a step
+    with AladinSolver(net, 5, inp.dt_h, replace(settings, step_rule="wild")) as bad:
+        with pytest.raises(ValueError, match="step_rule"):
+            bad.solve(inp)
