@@ -78,7 +78,7 @@ def tolerance_table(label: str, net: Network, inp: EmpcInputs, admm_iter: int) -
     for rho in (1e2, 1e3, 1e4):
         s = AdmmSettings(rho0=rho, balance=False, max_iter=admm_iter)
         runs.append((f"ADMM rho0={rho:.0e} fixed", lambda s=s: AdmmSolver(net, T, inp.dt_h, s)))
-    s = AdmmSettings(max_iter=admm_iter)
+    s = AdmmSettings(max_iter=admm_iter, balance=True)
     runs.append((f"ADMM rho0={s.rho0:.0e} balanced", lambda: AdmmSolver(net, T, inp.dt_h, s)))
     for name, make in runs:
         with make() as solver:
