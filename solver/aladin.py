@@ -572,9 +572,13 @@ class AladinSolver(DistributedSolver):
         n, nc, na = h.shape[0], a.shape[0], c.shape[0]
         hc, ac, cc = h.tocoo(), a.tocoo(), c.tocoo()
         dim = n + nc + na
-        rows = [hc.row, n + ac.row, ac.col, n + nc + cc.row, cc.col, n + np.arange(nc)]
-        cols = [hc.col, ac.col, n + ac.row, cc.col, n + nc + cc.row, n + np.arange(nc)]
-        vals = [hc.data, ac.data, ac.data, cc.data, cc.data, np.full(nc, -1.0 / mu)]
+        # -eps I on the constraint block keeps the matrix regular when working rows are
+        # linearly dependent (degenerate active sets), at no visible cost in accuracy.
+        n_all = np.arange(nc + na)
+        rows = [hc.row, n + ac.row, ac.col, n + nc + cc.row, cc.col, n + n_all]
+        cols = [hc.col, ac.col, n + ac.row, cc.col, n + nc + cc.row, n + n_all]
+        vals = [hc.data, ac.data, ac.data, cc.data, cc.data,
+                np.r_[np.full(nc, -1.0 / mu), np.full(na, -1e-12)]]
         base = sp.csc_matrix(
             (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
             shape=(dim, dim),
