@@ -63,7 +63,10 @@ class AladinSettings:
     active_tol: float = 1e-6
     qp_max_rounds: int = 500  # active-set changes in one coordination QP
     qp_guess_rounds: int = 4  # primal-dual active-set rounds tried first
-    warm_penalties: str = "reset"  # across MPC steps: "reset" to rho0/mu0 or "keep"
+    # Across MPC steps (warm starts): "keep" the last rho and mu (measured on the lebanon13
+    # day: 6.4 iterations per step instead of 10.7, and 10x smaller cost deviations) or
+    # "reset" them to rho0, mu0.
+    warm_penalties: str = "keep"
     # Local bounds kept exact (no IPOPT bound relaxation): the coordinator puts active
     # variables exactly on their bounds, and a 1e-8 relaxation stalls consensus at 1e-8.
     ipopt: IpoptSettings = field(
@@ -357,6 +360,8 @@ class AladinSolver(DistributedSolver):
         dual_eps = s.dual_eps
         if s.step_rule not in ("full", "damped"):
             raise ValueError(f"step_rule {s.step_rule!r}: 'full' or 'damped'")
+        if s.warm_penalties not in ("keep", "reset"):
+            raise ValueError(f"warm_penalties {s.warm_penalties!r}: 'keep' or 'reset'")
         damp, prev_viol = 1.0, np.inf
         it = 0
         for it in range(1, s.max_iter + 1):
