@@ -334,6 +334,10 @@ class AladinSolver(DistributedSolver):
         cost_scale: float | None = None,
     ) -> None:
         self.settings = s = settings or AladinSettings()
+        if s.step_rule not in ("full", "damped"):
+            raise ValueError(f"step_rule {s.step_rule!r}: 'full' or 'damped'")
+        if s.warm_penalties not in ("keep", "reset"):
+            raise ValueError(f"warm_penalties {s.warm_penalties!r}: 'keep' or 'reset'")
         super().__init__(net, T, dt_h, s.ipopt, executor, ray_address, cost_scale or s.cost_scale)
         # The coordination QP's last working set (lower, upper), the next QP's first guess.
         self._last_work: tuple[np.ndarray, np.ndarray] | None = None
@@ -358,10 +362,6 @@ class AladinSolver(DistributedSolver):
         steps: list[LocalStep] = []
         cons_viol = np.inf
         dual_eps = s.dual_eps
-        if s.step_rule not in ("full", "damped"):
-            raise ValueError(f"step_rule {s.step_rule!r}: 'full' or 'damped'")
-        if s.warm_penalties not in ("keep", "reset"):
-            raise ValueError(f"warm_penalties {s.warm_penalties!r}: 'keep' or 'reset'")
         damp, prev_viol = 1.0, np.inf
         it = 0
         for it in range(1, s.max_iter + 1):

@@ -178,6 +178,7 @@ def test_damped_step_rule_also_converges(peak):
     assert np.max(np.abs(res.lmp_usd_per_mwh - ref.lmp_usd_per_mwh)) <= 0.01
     sizes = [h["step_size"] for h in res.history[:-1]]
     assert settings.step_min <= min(sizes) < 1.0 == max(sizes)  # it did damp a step
-    with AladinSolver(net, 5, inp.dt_h, replace(settings, step_rule="wild")) as bad:
-        with pytest.raises(ValueError, match="step_rule"):
-            bad.solve(inp)
+    with pytest.raises(ValueError, match="step_rule"):
+        AladinSolver(net, 5, inp.dt_h, replace(settings, step_rule="wild"))
+    with pytest.raises(ValueError, match="warm_penalties"):
+        AladinSolver(net, 5, inp.dt_h, replace(settings, warm_penalties="sometimes"))
