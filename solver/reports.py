@@ -155,8 +155,10 @@ def plot_simulation(sim: Simulation, out: Path) -> list[Path]:
                       xlabel="hour")
         peak = int(np.argmax([s.measurement.demand_mw for s in dist.steps]))
         hist = dist.steps[peak].result.history
-        if hist and ref is not None:
+        j_ref = dist.steps[peak].reference_objective
+        if j_ref is None and ref is not None:
             j_ref = ref.steps[peak].result.objective
+        if hist and j_ref:
             axs[1, 2].semilogy([x["iteration"] for x in hist],
                                [max(abs(x["objective"] - j_ref) / abs(j_ref), 1e-16)
                                 for x in hist], "o-", label="|J - J_c| / |J_c|")
