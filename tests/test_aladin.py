@@ -95,12 +95,13 @@ def _check_matches_centralized(net, inp, ref, max_iterations):
     return res
 
 
-def test_process_executor_gives_the_same_iterates(peak):
+@pytest.mark.parametrize("executor", ["process", "ray"])
+def test_executors_give_the_same_iterates(peak, executor):
     net, inp, _ = peak
     settings = replace(AladinSettings(), max_iter=4)
     with AladinSolver(net, 5, inp.dt_h, settings, "serial") as s1:
         a = s1.solve(inp)
-    with AladinSolver(net, 5, inp.dt_h, settings, "process") as s2:
+    with AladinSolver(net, 5, inp.dt_h, settings, executor) as s2:
         b = s2.solve(inp)
     assert a.iterations == b.iterations == 4
     for ha, hb in zip(a.history, b.history, strict=True):
@@ -142,19 +143,6 @@ def test_bad_area_maps_are_clear_errors():
         check_area_map(net.with_areas(area))
     with pytest.raises(CaseError, match="entries"):
         net.with_areas(np.ones(3, dtype=int))
-
-
-def test_ray_executor_gives_the_same_iterates(peak):
-    net, inp, _ = peak
-    settings = replace(AladinSettings(), max_iter=3)
-    with AladinSolver(net, 5, inp.dt_h, settings, "serial") as s1:
-        a = s1.solve(inp)
-    with AladinSolver(net, 5, inp.dt_h, settings, "ray") as s2:
-        b = s2.solve(inp)
-    for ha, hb in zip(a.history, b.history, strict=True):
-        assert ha["objective"] == pytest.approx(hb["objective"], rel=1e-12, abs=1e-12)
-        assert ha["consensus_violation"] == pytest.approx(hb["consensus_violation"], rel=1e-9)
-    np.testing.assert_allclose(a.vm_pu, b.vm_pu, rtol=0, atol=1e-12)
 
 
 def test_solve_command_splits_a_case_into_graph_areas():
