@@ -8,10 +8,11 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from conftest import run_cli
+from conftest import matpower_path, run_cli
 
+from solver.cases import load_case
 from solver.centralized import CentralizedSolver
-from solver.inputs import peak_index, window
+from solver.inputs import constant_profiles, peak_index, window
 from solver.mpc import MpcSettings, run_mpc
 from solver.plant import Plant, PlantSettings
 from solver.reports import write_simulation
@@ -160,3 +161,27 @@ def test_simulate_bad_options_are_clear_errors(args, message, tmp_path):
     r = run_cli("simulate", "--steps", "1", "--out", tmp_path, *args)
     assert r.returncode == 2
     assert message in r.stderr and "Traceback" not in r.stderr
+
+
+def test_plant_reproduces_a_meshed_case_with_pv_buses():
+    """case30: five generators at PV buses besides the slack; the plant holds their P and |V|
+    and its power flow gives back the optimizer's Q, angles and slack P."""
+    net = load_case(matpower_path("case30"))
+    prof = constant_profiles(net, 1)
+    inp = window(net, prof, 0, 1)
+    plan = CentralizedSolver(net, 1, inp.dt_h).solve(inp)
+    assert plan.ok and net.gens.n == 6
+    m = Plant(net, prof, PlantSettings()).measure(0, plan, inp)
+    assert m.converged
+    np.testing.assert_allclose(m.vm_pu, plan.vm_pu[0], atol=1e-7)
+    np.testing.assert_allclose(m.va_deg, plan.va_deg[0], atol=1e-6)
+    np.testing.assert_allclose(m.pg_mw, plan.pg_mw[0], atol=1e-5)
+    np.testing.assert_allclose(m.qg_mvar, plan.qg_mvar[0], atol=1e-5)
+    # With 10 % more load the slack alone takes up the difference.
+    more = Plant(net, replace(prof, load_p_mw=prof.load_p_mw * 1.1,
+                              load_q_mvar=prof.load_q_mvar * 1.1), PlantSettings())
+    m2 = more.measure(0, plan, inp)
+    slack = np.flatnonzero(net.gens.bus == net.ref_bus)
+    others = np.setdiff1d(np.arange(net.gens.n), slack)
+    np.testing.assert_allclose(m2.pg_mw[others], plan.pg_mw[0][others])
+    assert m2.pg_mw[slack].sum() > plan.pg_mw[0][slack].sum() + 0.1 * net.loads.p_mw.sum() * 0.9
