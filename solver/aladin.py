@@ -466,6 +466,13 @@ class AladinSolver(DistributedSolver):
         # solve. Near convergence the active set settles, so this is the common case.
         qp = _Qp(m_rows, j_eq, h, a, grad, y, lam, mu, lbg[eq] - gv[eq], m_lo, m_hi, fixed, base)
         guess = self._qp_guess(qp)
+        if guess is None and flip:
+            # A convex QP (flipped Hessians): an interior-point solve finds its active set in
+            # one go, which the exact KKT solve of the guess then confirms and polishes.
+            start = self._qp_interior(qp, ineq.size)
+            if start is not None:
+                self._last_work = start
+                guess = self._qp_guess(qp)
         if guess is not None:
             dy, sol, used = guess
             rounds = 0
@@ -515,6 +522,33 @@ class AladinSolver(DistributedSolver):
             work_lo = (work_lo & ~drop) | add_lo
             work_hi = (work_hi & ~drop) | add_hi
         return None
+
+    def _qp_interior(self, qp: _Qp, n_ineq: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """The active set of the convex coordination QP from PIQP (an interior-point QP
+        solver), as (lower, upper) masks over the rows of M; None if PIQP fails."""
+        import piqp
+
+        m_rows, j_eq, h, a, grad, y, lam, mu, r_eq, m_lo, m_hi, fixed, _ = qp
+        p_mat = sp.csc_matrix(sp.triu(h + mu * (a.T @ a)))
+        c = grad + a.T @ (lam + mu * (a @ y))
+        lim = np.flatnonzero(np.isfinite(m_lo[:n_ineq]) | np.isfinite(m_hi[:n_ineq]))
+        solver = piqp.SparseSolver()
+        solver.settings.verbose = False
+        solver.settings.eps_abs = solver.settings.eps_rel = 1e-9
+        solver.settings.max_iter = 100
+        solver.setup(p_mat, c, sp.csc_matrix(j_eq), r_eq, sp.csc_matrix(m_rows[lim]),
+                     m_lo[lim], m_hi[lim], m_lo[n_ineq:], m_hi[n_ineq:])
+        if solver.solve() != piqp.PIQP_SOLVED:
+            return None
+        res = solver.result
+        v = m_rows @ res.x
+        z_lo, z_hi = np.zeros(m_lo.size), np.zeros(m_lo.size)
+        z_lo[lim], z_hi[lim] = res.z_l, res.z_u
+        z_lo[n_ineq:], z_hi[n_ineq:] = res.z_bl, res.z_bu
+        # Complementarity: at each limit either the slack or the multiplier is ~0.
+        act_lo = fixed | (z_lo > v - m_lo)
+        act_hi = ~act_lo & (z_hi > m_hi - v)
+        return act_lo, act_hi
 
     def _qp_active_set(
         self, qp: _Qp, tol: float
