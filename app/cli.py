@@ -232,6 +232,9 @@ def simulate(
     areas: Annotated[
         int | None, typer.Option(help="split into K areas by the bus graph", min=2)
     ] = None,
+    max_iter: Annotated[
+        int | None, typer.Option(help="outer iteration limit (aladin 50, admm 1000)", min=1)
+    ] = None,
     out: Annotated[Path, typer.Option(help="output directory")] = Path("simulation"),
     as_json: Annotated[bool, typer.Option("--json", help="print summary.json on stdout")] = False,
 ) -> None:
@@ -268,7 +271,8 @@ def simulate(
                 typer.echo(f"  step {rec.step + 1}/{steps}: {line}", err=True)
 
         with _stdout_to_stderr():
-            sim = run_simulation(net, prof, methods, settings, executor, ray_address, progress)
+            sim = run_simulation(net, prof, methods, settings, executor, ray_address, progress,
+                                 max_iter)
     summary = summarize(sim)
     paths = write_simulation(sim, summary, out)
     if as_json:

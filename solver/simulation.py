@@ -55,6 +55,7 @@ def simulate(
     executor: str = "serial",
     ray_address: str | None = None,
     on_step: Callable[[str, MpcStep], None] | None = None,
+    max_iter: int | None = None,
 ) -> Simulation:
     """Each method's closed loop. With the centralized method among them, a distributed
     run's every step is also solved centrally on the same inputs (its own state), so the
@@ -63,7 +64,8 @@ def simulate(
     dt_h = prof.step_minutes / 60.0
     for method in methods:
         t0 = time.perf_counter()
-        solver = make_solver(method, net, settings.horizon, dt_h, executor, ray_address)
+        solver = make_solver(method, net, settings.horizon, dt_h, executor, ray_address,
+                             max_iter)
         build = time.perf_counter() - t0
         reference = None
         if method != "centralized" and "centralized" in methods:

@@ -185,3 +185,17 @@ def test_plant_reproduces_a_meshed_case_with_pv_buses():
     others = np.setdiff1d(np.arange(net.gens.n), slack)
     np.testing.assert_allclose(m2.pg_mw[others], plan.pg_mw[0][others])
     assert m2.pg_mw[slack].sum() > plan.pg_mw[0][slack].sum() + 0.1 * net.loads.p_mw.sum() * 0.9
+
+
+def test_simulate_shows_failed_steps(tmp_path):
+    """ADMM held to 20 iterations fails every step: reported, the loop goes on."""
+    r = run_cli("simulate", "--method", "admm", "--steps", "3", "--start", "12:00",
+                "--max-iter", "20", "--out", tmp_path, "--json")
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert s["failed_steps"] == 3 and s["per_method"]["admm"]["fallback_steps"] == 2
+    assert "3 steps failed" in r.stderr
+    with (tmp_path / "series.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["status"] for r in rows] == ["max_iterations"] * 3
+    assert [r["fallback"] for r in rows] == ["False", "True", "True"]
