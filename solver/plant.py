@@ -49,6 +49,11 @@ class Measurement:
     losses_mw: float
     demand_mw: float  # realized stochastic demand (before virtual generation)
     cost_usd_per_h: float  # the interval's cost rate at the applied dispatch
+    # How far the realized operating point is outside the limits the plan respected (0 when
+    # within): bus voltage (p.u.), generator Q (Mvar), branch apparent power (MVA).
+    voltage_violation_pu: float = 0.0
+    q_violation_mvar: float = 0.0
+    flow_violation_mva: float = 0.0
 
     @property
     def loss_pct(self) -> float:
@@ -102,6 +107,11 @@ class Plant:
             if bus == net.ref_bus:
                 pg[at] = _share(pf.p_inj_mw[bus] - p_fix[bus], plan.pg_mw[0][at])
         pf_mw, qf, pt_mw, qt = branch_flows(net, pf.vm_pu, pf.va_deg)
+        b, br = net.buses, net.branches
+        v_viol = np.maximum(b.vmin_pu - pf.vm_pu, pf.vm_pu - b.vmax_pu)
+        q_viol = np.maximum(g.qmin_mvar - qg, qg - g.qmax_mvar)
+        s_end = np.maximum(np.hypot(pf_mw, qf), np.hypot(pt_mw, qt))
+        f_viol = np.where(br.rate_a_mva > 0, s_end - br.rate_a_mva, 0.0)
         c1 = generator_c1(net, inp)[0]
         cost = float(np.sum(g.c2 * pg**2 + c1 * pg + g.c0))
         cost += float(np.sum(inp.bid_a[0] * pvg**2 + inp.bid_b[0] * pvg + inp.bid_c[0]))
@@ -124,6 +134,9 @@ class Plant:
             losses_mw=float(np.sum(pf_mw + pt_mw)),
             demand_mw=float(np.sum(load_p)),
             cost_usd_per_h=cost,
+            voltage_violation_pu=float(max(v_viol.max(initial=0.0), 0.0)),
+            q_violation_mvar=float(max(q_viol.max(initial=0.0), 0.0)),
+            flow_violation_mva=float(max(f_viol.max(initial=0.0), 0.0)),
         )
 
 

@@ -110,6 +110,12 @@ def method_summary(sim: Simulation, run: MethodRun) -> dict[str, Any]:
         "failed_steps": int(np.sum(~run.array(lambda s: s.solved))),
         "fallback_steps": int(np.sum(run.array(lambda s: s.fallback))),
         "power_flow_failures": int(np.sum(~run.array(lambda s: s.measurement.converged))),
+        # The plant at the realized demand: limits the plan kept, broken by forecast error.
+        "max_voltage_violation_pu": float(np.max(run.array(
+            lambda s: s.measurement.voltage_violation_pu))),
+        "max_q_violation_mvar": float(np.max(run.array(lambda s: s.measurement.q_violation_mvar))),
+        "max_flow_violation_mva": float(np.max(run.array(
+            lambda s: s.measurement.flow_violation_mva))),
         "total_cost_usd": float(np.sum(run.array(lambda s: s.measurement.cost_usd_per_h)) * dt),
         "virtual_generation_mwh": float(
             np.sum(run.array(lambda s: s.measurement.pvg_mw.sum())) * dt
@@ -187,6 +193,9 @@ def series_rows(sim: Simulation) -> list[dict[str, Any]]:
                     np.maximum(ms.load_p_mw[d.load], 0) * d.vg_max_fraction
                 )) if d.n else 0.0,
                 "power_flow_converged": ms.converged,
+                "voltage_violation_pu": ms.voltage_violation_pu,
+                "q_violation_mvar": ms.q_violation_mvar,
+                "flow_violation_mva": ms.flow_violation_mva,
             }
             for j in range(g.n):
                 row[f"pg_{g.ids[j]}_mw"] = float(ms.pg_mw[j])

@@ -43,6 +43,15 @@ def test_zero_forecast_error_reproduces_the_first_interval(lebanon13, lebanon13_
     np.testing.assert_allclose(m.qg_mvar, plan.qg_mvar[0], atol=1e-7)
     assert m.losses_mw == pytest.approx(plan.losses_mw[0], abs=1e-8)
     np.testing.assert_allclose(m.x_pu_h, plan.x_pu_h[1])
+    assert m.voltage_violation_pu <= 1e-8 and m.q_violation_mvar <= 1e-6
+    assert m.flow_violation_mva <= 1e-6
+    # 20 % more demand than planned: the feeder end drops below 0.9 p.u. by about 0.02
+    # and a branch runs over its rating; the measurement says so.
+    more = replace(prof, load_p_mw=prof.load_p_mw * 1.2, load_q_mvar=prof.load_q_mvar * 1.2)
+    m2 = Plant(net, more, PlantSettings()).measure(k, plan, inp)
+    assert m2.converged
+    assert m2.voltage_violation_pu == pytest.approx(0.9 - m2.vm_pu.min())
+    assert 0.01 < m2.voltage_violation_pu < 0.05 and m2.flow_violation_mva > 0.5
 
 
 def test_plant_energy_balance_with_forecast_error(both):
