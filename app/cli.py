@@ -289,7 +289,8 @@ def _sim_table(summary: dict) -> str:
     per = summary["per_method"]
     keys = ["steps", "failed_steps", "iterations_mean", "iterations_max",
             "max_consensus_violation", "loss_pct_min", "loss_pct_max", "loss_pct_at_peak",
-            "virtual_generation_mwh", "total_cost_usd", "seconds", "seconds_per_step"]
+            "virtual_generation_mwh", "total_cost_usd", "max_voltage_violation_pu",
+            "max_q_violation_mvar", "max_flow_violation_mva", "seconds", "seconds_per_step"]
     lines = [f"{summary['case']} {summary['date']}: {summary['steps']} MPC steps",
              f"{'':<26}" + "".join(f"{m:>16}" for m in per)]
     for k in keys:
