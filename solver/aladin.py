@@ -422,21 +422,23 @@ class AladinSolver(DistributedSolver):
         self, steps: list[LocalStep], ys: list[np.ndarray], lam: np.ndarray, mu: float,
         cons_viol: float,
     ) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray]]:
-        """The coordination QP, solved by a primal active-set method over sparse KKT systems.
+        """The coordination QP, with its limits handled by active sets over sparse KKT solves.
 
         min sum 1/2 dy' H dy + g' dy + lam' s + mu/2 |s|^2
         s.t. sum A (y + dy) = s                    (consensus, slack s)
              J_eq dy = b_eq - h(y)                 (equality rows of the local problems)
              l <= M dy <= u,  M = [J_ineq; I]      (linearized inequalities and the bounds)
-        Each round solves, for the working set W of rows of M held at a limit,
+        For a working set W of rows of M held at a limit, one sparse solve of
         [H  A'     C'] [dy    ]   [-g           ]
         [A  -I/mu  0 ] [lam_qp] = [-A y - lam/mu]      C = [J_eq; M_W]
         [C  0      0 ] [kappa ]   [r            ]
-        then steps to the first blocking row (added to W) or drops the row of W whose
-        multiplier has the wrong sign (Nocedal & Wright, Alg. 16.3). W starts from the rows
-        within ``active_tol`` of a limit at the local solutions; weakly active limits (the
-        bus energy state, Q limits, the two ends of a congested line) switch here, where the
-        coupled problem decides, and dy never steps through a limit.
+        gives the QP's solution if dy meets the other rows and the multipliers of W have the
+        right signs (the KKT conditions). W comes from, in turn: the last QP's working set
+        with a few primal-dual rounds; PIQP's interior-point solution while the QP is convex
+        (flipped Hessians); or the primal active-set method (Nocedal & Wright, Alg. 16.3)
+        from the rows within ``active_tol`` of a limit. Weakly active limits (the bus energy
+        state, Q limits, the two ends of a congested line) switch here, where the coupled
+        problem decides, not in the local steps.
         """
         s = self.settings
         flip = cons_viol > s.flip_until
@@ -461,9 +463,7 @@ class AladinSolver(DistributedSolver):
         fixed = m_lo == m_hi
         tol = s.active_tol
         base = n + nc + eq.size  # where the working rows' multipliers start in sol
-        # First try the last QP's final working set: if its solution is feasible and its
-        # multipliers have the right signs it is the QP's solution (KKT conditions), in one
-        # solve. Near convergence the active set settles, so this is the common case.
+        # Near convergence the active set settles, so the last one is usually right.
         qp = _Qp(m_rows, j_eq, h, a, grad, y, lam, mu, lbg[eq] - gv[eq], m_lo, m_hi, fixed, base)
         guess = self._qp_guess(qp)
         if guess is None and flip:
