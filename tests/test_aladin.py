@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 from conftest import matpower_path, run_cli
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.sparse.csgraph import connected_components
 
 from solver.aladin import AladinSettings, AladinSolver, check_area_map
@@ -62,22 +64,33 @@ def test_matpower_cases_match_centralized(name, n_areas):
     _check_matches_centralized(net, inp, ref, max_iterations=30)
 
 
-def test_graph_areas_are_connected_and_balanced():
-    net = load_case(matpower_path("case118"))
-    area = graph_areas(net, 4)
+@settings(max_examples=20, deadline=None)
+@given(name=st.sampled_from(["case14", "case30", "case118", "case300"]),
+       k=st.integers(min_value=2, max_value=8))
+def test_graph_areas_are_connected_and_balanced(name, k):
+    net = load_case(matpower_path(name))
+    area = graph_areas(net, k)
+    n = net.n_bus
     sizes = np.bincount(area)[1:]
-    assert sizes.sum() == 118 and sizes.min() >= 118 // 8
-    for a in range(1, 5):
+    assert sizes.size == k and sizes.sum() == n
+    # Balanced: halving the largest area each time keeps sizes within 0.3-2.2 x n / k.
+    assert 0.3 * n / k <= sizes.min() and sizes.max() <= 2.2 * n / k
+    br = net.branches
+    for a in range(1, k + 1):
         members = np.flatnonzero(area == a)
-        br = net.branches
         inside = (area[br.f] == a) & (area[br.t] == a)
-        adj = sp.coo_matrix(
-            (np.ones(inside.sum()), (br.f[inside], br.t[inside])), shape=(118, 118)
-        )
+        adj = sp.coo_matrix((np.ones(inside.sum()), (br.f[inside], br.t[inside])), shape=(n, n))
         _, label = connected_components(adj, directed=False)
         assert len(np.unique(label[members])) == 1, f"area {a} is not connected"
-    with pytest.raises(CaseError, match="cannot split"):
-        graph_areas(net, 1)
+    # Each split usable for ALADIN: a valid area map.
+    check_area_map(net.with_areas(area))
+
+
+def test_graph_areas_rejects_impossible_splits():
+    net = load_case(matpower_path("case30"))
+    for k in (1, 31):
+        with pytest.raises(CaseError, match="cannot split"):
+            graph_areas(net, k)
 
 
 def _check_matches_centralized(net, inp, ref, max_iterations):
