@@ -20,7 +20,7 @@ import typer
 from solver.cases import case_profiles_path, load_case
 from solver.inputs import Profiles, constant_profiles, read_profiles, window
 from solver.network import CaseError, Network
-from solver.results import EmpcResult
+from solver.results import EmpcResult, json_safe
 
 app = typer.Typer(
     add_completion=False,
@@ -205,7 +205,7 @@ def solve(
                 ref = CentralizedSolver(net, horizon, inp.dt_h).solve(inp)
                 plot_convergence(res, plot, ref.objective if ref.ok else None)
     if as_json:
-        typer.echo(json.dumps(res.to_dict(net)))
+        typer.echo(json.dumps(res.to_dict(net), allow_nan=False))
     else:
         typer.echo(_table(net, res, prof, k0))
     if not res.ok:
@@ -276,7 +276,7 @@ def simulate(
     summary = summarize(sim)
     paths = write_simulation(sim, summary, out)
     if as_json:
-        typer.echo(json.dumps(summary))
+        typer.echo(json.dumps(json_safe(summary), allow_nan=False))
     else:
         typer.echo(_sim_table(summary))
         typer.echo(f"wrote {len(paths)} files to {out}/ (open {out / 'index.html'})")

@@ -113,8 +113,7 @@ class AdmmSolver(DistributedSolver):
             history.append(
                 dict(
                     iteration=it, objective=obj, consensus_violation=cons_viol,
-                    dual_residual=dual, rho=rho, mu=np.nan,
-                    step_norm=dz,
+                    dual_residual=dual, rho=rho, step_norm=dz,
                     local_seconds=t_local, qp_seconds=t_proj,
                     local_max_seconds=max(st.seconds for st in steps),
                     communication_seconds=max(t_local - max(st.seconds for st in steps), 0.0),

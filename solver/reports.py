@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from solver.results import EmpcResult
+from solver.results import EmpcResult, json_safe
 from solver.simulation import MethodRun, Simulation, relative_cost_deviation, series_rows
 
 
@@ -26,7 +26,7 @@ def write_history(result: EmpcResult, path: str | Path) -> None:
             w.writeheader()
             w.writerows(rows)
     else:
-        path.write_text(json.dumps(rows, indent=1))
+        path.write_text(json.dumps(json_safe(rows), indent=1, allow_nan=False))
 
 
 def plot_convergence(result: EmpcResult, path: str | Path, reference: float | None) -> None:
@@ -88,7 +88,7 @@ def write_simulation(sim: Simulation, summary: dict[str, Any], out: str | Path) 
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    (out / "summary.json").write_text(json.dumps(json_safe(summary), indent=2, allow_nan=False))
     figures = plot_simulation(sim, out)
     index = write_index(summary, figures, out)
     return [series, out / "summary.json", *figures, index]

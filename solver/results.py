@@ -92,7 +92,7 @@ class EmpcResult:
                     "demand_mw": float(self.demand_mw[k]),
                 }
             )
-        return {
+        return json_safe({
             "status": self.status,
             "method": self.method,
             "objective": float(self.objective),
@@ -101,7 +101,18 @@ class EmpcResult:
             "solve_seconds": float(self.solve_seconds),
             "message": self.message,
             "periods": periods,
-        }
+        })
+
+
+def json_safe(obj: Any) -> Any:
+    """NaN and infinities (e.g. prices of a failed solve) as null, so the JSON is strict."""
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    return obj
 
 
 def assemble(

@@ -144,6 +144,9 @@ def test_infeasible_area_is_reported_with_area_and_iteration(peak):
     assert res.status != "optimal"
     assert res.status == "local_failure"
     assert "area" in res.message and "iteration" in res.message and "IPOPT" in res.message
+    # The failed solve's JSON is strict: no NaN, null where there is no number.
+    out = json.loads(json.dumps(res.to_dict(net), allow_nan=False))
+    assert out["status"] == "local_failure" and out["message"] == res.message
 
 
 def test_bad_area_maps_are_clear_errors():
