@@ -302,7 +302,8 @@ def _sim_table(summary: dict) -> str:
     dev = summary["max_relative_cost_deviation"]
     if dev is not None:
         lines.append(f"max relative cost deviation {dev:.3g} "
-                     f"(mean {summary['mean_relative_cost_deviation']:.3g})")
+                     f"(mean {summary['mean_relative_cost_deviation']:.3g}), max LMP deviation "
+                     f"{summary['max_lmp_deviation_usd_per_mwh']:.3g} $/MWh")
     return "\n".join(lines)
 
 

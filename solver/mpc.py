@@ -90,6 +90,7 @@ class MpcStep:
     seconds: float  # wall time of the step's solve
     reference_objective: float | None = None  # the reference solver's J on the same inputs
     reference_seconds: float = 0.0
+    reference_lmp_usd_per_mwh: np.ndarray | None = None  # (T, n_bus) of the reference solve
 
 
 def shift_plan(plan: EmpcResult) -> EmpcResult:
@@ -138,11 +139,12 @@ def run_mpc(
                 raise
             res = replace(prev_plan, status="error", message=str(exc))
         seconds = time.perf_counter() - t0
-        ref_obj, t_ref = None, time.perf_counter()
+        ref_obj, ref_lmp, t_ref = None, None, time.perf_counter()
         if reference is not None:
             ref_res = reference.solve(inp, ref_prev)
             ref_prev = reference.shifted(ref_res) if ref_res.ok else None
             ref_obj = ref_res.objective if ref_res.ok else float("nan")
+            ref_lmp = ref_res.lmp_usd_per_mwh if ref_res.ok else None
         t_ref = time.perf_counter() - t_ref
         solved = res.ok
         if solved or prev_plan is None:
@@ -154,7 +156,8 @@ def run_mpc(
         meas = plant.measure(k, plan, inp)
         rec = MpcStep(step=i, k=k, timestamp=prof.timestamps[k], solved=solved,
                       fallback=fallback, result=res, plan=plan, measurement=meas,
-                      seconds=seconds, reference_objective=ref_obj, reference_seconds=t_ref)
+                      seconds=seconds, reference_objective=ref_obj, reference_seconds=t_ref,
+                      reference_lmp_usd_per_mwh=ref_lmp)
         out.append(rec)
         if on_step is not None:
             on_step(rec)

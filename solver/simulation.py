@@ -98,6 +98,17 @@ def relative_cost_deviation(sim: Simulation, method: str) -> np.ndarray:
     return np.abs(other - ref) / np.maximum(np.abs(ref), 1e-12)
 
 
+def lmp_deviation(sim: Simulation, method: str) -> np.ndarray:
+    """Per step, the largest |LMP_method - LMP_centralized| over buses and the horizon
+    ($/MWh), the centralized LMPs solved on the method's own inputs (NaN without them)."""
+    out = []
+    for st in sim.runs[method].steps:
+        ref = st.reference_lmp_usd_per_mwh
+        own = st.result.lmp_usd_per_mwh
+        out.append(np.nan if ref is None else float(np.nanmax(np.abs(own - ref))))
+    return np.array(out)
+
+
 def method_summary(sim: Simulation, run: MethodRun) -> dict[str, Any]:
     dt = sim.step_hours
     loss = run.array(lambda s: s.measurement.loss_pct)
@@ -148,6 +159,7 @@ def summarize(sim: Simulation) -> dict[str, Any]:
         "methods": list(sim.runs),
         "max_relative_cost_deviation": None,
         "mean_relative_cost_deviation": None,
+        "max_lmp_deviation_usd_per_mwh": None,
         "max_consensus_violation": max(
             (per[m]["max_consensus_violation"] for m in distributed), default=0.0
         ),
@@ -164,6 +176,8 @@ def summarize(sim: Simulation) -> dict[str, Any]:
         dev = np.concatenate([relative_cost_deviation(sim, m) for m in distributed])
         out["max_relative_cost_deviation"] = float(np.max(dev))
         out["mean_relative_cost_deviation"] = float(np.mean(dev))
+        lmp = np.concatenate([lmp_deviation(sim, m) for m in distributed])
+        out["max_lmp_deviation_usd_per_mwh"] = float(np.max(lmp))
     return out
 
 

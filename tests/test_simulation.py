@@ -84,6 +84,7 @@ def test_summary_of_a_short_run(both):
     assert s["max_relative_cost_deviation"] <= 1e-6
     assert s["mean_relative_cost_deviation"] <= s["max_relative_cost_deviation"]
     assert s["max_consensus_violation"] <= 1e-6
+    assert s["max_lmp_deviation_usd_per_mwh"] <= 0.01
     assert 3.0 <= s["loss_pct_min"] <= s["loss_pct_max"] <= 6.0
     per = s["per_method"]
     for m, run in sim.runs.items():
