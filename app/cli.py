@@ -291,7 +291,8 @@ def _sim_table(summary: dict) -> str:
             "max_consensus_violation", "loss_pct_min", "loss_pct_max", "loss_pct_at_peak",
             "virtual_generation_mwh", "total_cost_usd", "max_voltage_violation_pu",
             "max_q_violation_mvar", "max_flow_violation_mva", "seconds", "seconds_per_step"]
-    lines = [f"{summary['case']} {summary['date']}: {summary['steps']} MPC steps",
+    day = f" {summary['date']}" if summary['date'] else ""
+    lines = [f"{summary['case']}{day}: {summary['steps']} MPC steps",
              f"{'':<26}" + "".join(f"{m:>16}" for m in per)]
     for k in keys:
         cells = "".join(
