@@ -209,3 +209,15 @@ def test_simulate_shows_failed_steps(tmp_path):
         rows = list(csv.DictReader(fh))
     assert [r["status"] for r in rows] == ["max_iterations"] * 3
     assert [r["fallback"] for r in rows] == ["False", "True", "True"]
+
+
+def test_simulate_a_matpower_case_split_into_areas(tmp_path):
+    """A case without profiles (its loads every interval) and a graph split: both methods."""
+    r = run_cli("simulate", matpower_path("case118"), "--areas", "4", "--steps", "2",
+                "--horizon", "2", "--out", tmp_path, "--json")
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert s["methods"] == ["centralized", "aladin"] and s["failed_steps"] == 0
+    assert s["max_relative_cost_deviation"] <= 1e-6
+    assert s["max_lmp_deviation_usd_per_mwh"] <= 0.01
+    assert (tmp_path / "index.html").is_file()
