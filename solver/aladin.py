@@ -1,11 +1,13 @@
 """ALADIN: the EMPC ACOPF distributed over control areas (formulation note, ALADIN section).
 
-Each area agent solves its local NLP; the coordinator solves one sparse KKT system (the
-coordination QP) and updates the primal guesses z and the consensus multipliers lambda.
-What made it converge on meshed MATPOWER cases (``../shared/docs/aladin-notes.md``) is in
-the settings: the objective scaled to O(1) marginal costs, Hessians made positive definite
-per area only while the consensus violation is large, and prices taken from the
-coordinator's multipliers of the P state equations.
+Each area agent solves its local NLP; the coordinator solves the coordination QP and
+updates the primal guesses z and the consensus multipliers lambda. What made it converge
+on lebanon13 and the meshed MATPOWER cases (``../shared/docs/aladin-notes.md`` and this
+project's measurements): the objective scaled to O(1) marginal costs; Hessians made
+positive definite per area only while the consensus violation is large; the limits
+(bounds, branch and angle limits) decided by the QP's own active set rather than by the
+local steps, with exact bounds in the local NLPs (no IPOPT bound relaxation); and prices
+taken from the coordinator's multipliers of the P state equations.
 """
 
 from __future__ import annotations
