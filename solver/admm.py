@@ -116,7 +116,7 @@ class AdmmSolver(DistributedSolver):
                     dual_residual=dual, rho=rho, step_norm=dz,
                     local_seconds=t_local, qp_seconds=t_proj,
                     local_max_seconds=max(st.seconds for st in steps),
-                    communication_seconds=max(t_local - max(st.seconds for st in steps), 0.0),
+                    communication_seconds=self._communication_seconds(t_local, steps),
                 )
             )
             log.info("admm it %d obj %.8g cons %.2e dual %.2e rho %.3g", it, obj, cons_viol,

@@ -265,6 +265,13 @@ class DistributedSolver:
         self._gbox = [m.g_bounds(inp) for m in p.models]
         return [np.asarray(x) for x in starts]
 
+    def _communication_seconds(self, t_local: float, steps: list[LocalStep]) -> float:
+        """Wall time of the local phase not spent in the local solves themselves: the
+        slowest one with parallel executors, all of them with the serial one."""
+        times = [st.seconds for st in steps]
+        busy = sum(times) if self.executor_kind == "serial" else max(times)
+        return max(t_local - busy, 0.0)
+
     @staticmethod
     def _local_failure(steps: list[LocalStep], it: int) -> str:
         st = next(st for st in steps if st.status != "optimal")
@@ -390,7 +397,7 @@ class AladinSolver(DistributedSolver):
                     step_norm=float(max(np.max(np.abs(d)) for d in dy)), step_size=damp,
                     local_seconds=t_local, qp_seconds=t_qp,
                     local_max_seconds=max(st.seconds for st in steps),
-                    communication_seconds=max(t_local - max(st.seconds for st in steps), 0.0),
+                    communication_seconds=self._communication_seconds(t_local, steps),
                 )
             )
             log.info("aladin it %d obj %.8g cons %.2e dual %.2e", it, obj, cons_viol, dual)
