@@ -21,7 +21,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from solver.aladin import AladinWarm, DistributedSolver
@@ -68,8 +67,7 @@ class AdmmSolver(DistributedSolver):
         self.settings = s = settings or AdmmSettings()
         super().__init__(net, T, dt_h, s.ipopt, executor, ray_address, cost_scale or s.cost_scale,
                          sigma_uncoupled=0.0)
-        a = sp.hstack(self.part.consensus, format="csc")
-        self._a = a
+        a = self.consensus
         self._aat = spla.splu((a @ a.T).tocsc())  # one factorization for every projection
         self._sizes = np.cumsum([0] + [m.layout.n for m in self.part.models])
         self._cols = np.unique(a.tocoo().col)  # the coupled variables (copies and owners)
@@ -106,7 +104,7 @@ class AdmmSolver(DistributedSolver):
             t1 = time.perf_counter()
             z_new, w = self._project(y)
             t_proj = time.perf_counter() - t1
-            cons_viol = float(np.max(np.abs(self._a @ y))) if p.n_cons else 0.0
+            cons_viol = float(np.max(np.abs(self.consensus @ y))) if p.n_cons else 0.0
             dz = float(np.max(np.abs(z_new - z)[self._cols])) if self._cols.size else 0.0
             dual = rho * dz
             obj = sum(st.f for st in steps)
@@ -138,8 +136,8 @@ class AdmmSolver(DistributedSolver):
 
     def _project(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The closest point to y with consensus (sum A_i z_i = 0), and w = (A A')^-1 A y."""
-        w = self._aat.solve(self._a @ y) if self.part.n_cons else np.zeros(0)
-        return y - self._a.T @ w, w
+        w = self._aat.solve(self.consensus @ y) if self.part.n_cons else np.zeros(0)
+        return y - self.consensus.T @ w, w
 
     def _split(self, z: np.ndarray) -> list[np.ndarray]:
         return [z[self._sizes[i] : self._sizes[i + 1]] for i in range(len(self.part.models))]

@@ -232,15 +232,16 @@ class DistributedSolver:
         self.part = partition(net, T, dt_h)
         p = self.part
         self.rows_of = [np.unique(a.tocoo().row) for a in p.consensus]
-        self.coupled = [np.unique(a.tocoo().col) for a in p.consensus]
-        self.sigma = [np.full(m.layout.n, sigma_uncoupled) for m in p.models]
-        for sig, cols in zip(self.sigma, self.coupled, strict=True):
-            sig[cols] = 1.0
+        # All areas' consensus rows side by side: sum_i A_i y_i = A y (the coordinator's A).
+        self.consensus = sp.hstack(p.consensus, format="csc")
+        sigma = [np.full(m.layout.n, sigma_uncoupled) for m in p.models]
+        for sig, a in zip(sigma, p.consensus, strict=True):
+            sig[np.unique(a.tocoo().col)] = 1.0
         builders = [
             (
                 AgentSpec(area, net, buses, T, dt_h, ipopt),
                 p.consensus[i][self.rows_of[i]],
-                self.sigma[i],
+                sigma[i],
             )
             for i, (area, buses) in enumerate(zip(p.areas, p.buses, strict=True))
         ]
@@ -261,8 +262,11 @@ class DistributedSolver:
         p = self.part
         self.cost_scale = self.fixed_scale or auto_cost_scale(self.net, inp)
         starts = self.pool.call("set_inputs", [(inp, self.cost_scale) for _ in p.areas])
-        self._box = [m.bounds(inp) for m in p.models]
-        self._gbox = [m.g_bounds(inp) for m in p.models]
+        # The step's variable bounds and constraint bounds of all areas, stacked.
+        box = [m.bounds(inp) for m in p.models]
+        gbox = [m.g_bounds(inp) for m in p.models]
+        self._lo, self._hi = (np.concatenate([b[j] for b in box]) for j in (0, 1))
+        self._lbg, self._ubg = (np.concatenate([b[j] for b in gbox]) for j in (0, 1))
         return [np.asarray(x) for x in starts]
 
     def _communication_seconds(self, t_local: float, steps: list[LocalStep]) -> float:
@@ -453,15 +457,12 @@ class AladinSolver(DistributedSolver):
         flip = cons_viol > s.flip_until
         hs = [(_flip(st.hess, s.hess_floor) if flip else st.hess) for st in steps]
         h = sp.block_diag(hs, format="csc")
-        a = sp.hstack(self.part.consensus, format="csc")
+        a = self.consensus
         jac = sp.block_diag([st.jac for st in steps], format="csr")
         grad = np.concatenate([st.grad for st in steps])
         y = np.concatenate(ys)
         gv = np.concatenate([st.g for st in steps])
-        lbg = np.concatenate([b[0] for b in self._gbox])
-        ubg = np.concatenate([b[1] for b in self._gbox])
-        lo = np.concatenate([b[0] for b in self._box])
-        hi = np.concatenate([b[1] for b in self._box])
+        lbg, ubg, lo, hi = self._lbg, self._ubg, self._lo, self._hi
         n, nc, n_g = h.shape[0], a.shape[0], jac.shape[0]
         eq = np.flatnonzero(lbg == ubg)
         ineq = np.flatnonzero(lbg != ubg)
@@ -470,7 +471,6 @@ class AladinSolver(DistributedSolver):
         m_lo = np.r_[lbg[ineq] - gv[ineq], lo - y]
         m_hi = np.r_[ubg[ineq] - gv[ineq], hi - y]
         fixed = m_lo == m_hi
-        tol = s.active_tol
         base = n + nc + eq.size  # where the working rows' multipliers start in sol
         # Near convergence the active set settles, so the last one is usually right.
         qp = _Qp(m_rows, j_eq, h, a, grad, y, lam, mu, lbg[eq] - gv[eq], m_lo, m_hi, fixed, base)
@@ -486,7 +486,7 @@ class AladinSolver(DistributedSolver):
             dy, sol, used = guess
             rounds = 0
         else:
-            dy, sol, used, rounds = self._qp_active_set(qp, tol)
+            dy, sol, used, rounds = self._qp_active_set(qp)
         log.debug("coordination QP: %d active-set rounds", rounds)
         lam_qp = lam + mu * (a @ (y + dy))  # the QP multipliers of the consensus rows
         kappa_g = np.zeros(n_g)
@@ -505,32 +505,52 @@ class AladinSolver(DistributedSolver):
         ones) from the last QP's final working set. The first working set whose solution
         meets the KKT conditions (feasible, multipliers of the right sign) is the QP's
         solution; None if none is found quickly (the primal method then takes over)."""
-        m_rows, j_eq, h, a, grad, y, lam, mu, r_eq, m_lo, m_hi, fixed, base = qp
+        m_rows, m_lo, m_hi, fixed = qp.m_rows, qp.m_lo, qp.m_hi, qp.fixed
         last = self._last_work
         if last is None or last[0].size != m_lo.size:
-            tol = self.settings.active_tol
-            last = (m_lo >= -tol, m_hi <= tol)
+            last = self._near_limits(qp)
         work_lo, work_hi = last[0] | fixed, last[1] & ~fixed & ~last[0]
-        n = h.shape[0]
         for _round in range(self.settings.qp_guess_rounds):
-            act = np.flatnonzero(work_lo | work_hi)
-            c = sp.vstack([j_eq, m_rows[act]], format="csc")
-            r = np.r_[r_eq, np.where(work_lo[act], m_lo[act], m_hi[act])]
-            sol = self._kkt_solve(h, a, c, mu, np.r_[-grad, -(a @ y) - lam / mu, r])
-            dy = sol[:n]
+            sol, act = self._solve_on(qp, work_lo, work_hi)
+            dy = sol[: qp.h.shape[0]]
             v = m_rows @ dy
             free = ~(work_lo | work_hi)
             add_lo = free & (v < m_lo - 1e-10)
             add_hi = free & (v > m_hi + 1e-10)
-            k_m = np.zeros(m_lo.size)
-            k_m[act] = sol[base:]
-            drop = (work_lo & ~fixed & (k_m > 1e-12)) | (work_hi & (k_m < -1e-12))
+            drop = self._wrong_sign(qp, sol, act, work_lo, work_hi) > 1e-12
             if not (add_lo.any() or add_hi.any() or drop.any()):
                 self._last_work = (work_lo, work_hi)
                 return dy, sol, act
             work_lo = (work_lo & ~drop) | add_lo
             work_hi = (work_hi & ~drop) | add_hi
         return None
+
+    def _near_limits(self, qp: _Qp) -> tuple[np.ndarray, np.ndarray]:
+        """The rows within ``active_tol`` of a limit at the local solutions (and the fixed)."""
+        tol = self.settings.active_tol
+        work_lo = qp.fixed | (qp.m_lo >= -tol)
+        return work_lo, ~work_lo & (qp.m_hi <= tol)
+
+    def _solve_on(
+        self, qp: _Qp, work_lo: np.ndarray, work_hi: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The KKT solve with the working set's rows held at their limits; returns the
+        solution and the working rows (in the order of their multipliers in it)."""
+        act = np.flatnonzero(work_lo | work_hi)
+        c = sp.vstack([qp.j_eq, qp.m_rows[act]], format="csc")
+        r = np.r_[qp.r_eq, np.where(work_lo[act], qp.m_lo[act], qp.m_hi[act])]
+        rhs = np.r_[-qp.grad, -(qp.a @ qp.y) - qp.lam / qp.mu, r]
+        return self._kkt_solve(qp.h, qp.a, c, qp.mu, rhs), act
+
+    @staticmethod
+    def _wrong_sign(
+        qp: _Qp, sol: np.ndarray, act: np.ndarray, work_lo: np.ndarray, work_hi: np.ndarray
+    ) -> np.ndarray:
+        """Per row of M, how far its multiplier has the wrong sign (> 0: drop it). With the
+        Lagrangian f + kappa' c, kappa <= 0 at a lower limit and >= 0 at an upper one."""
+        k_m = np.zeros(qp.m_lo.size)
+        k_m[act] = sol[qp.base :]
+        return np.where(work_lo & ~qp.fixed, k_m, 0.0) - np.where(work_hi, k_m, 0.0)
 
     def _qp_interior(self, qp: _Qp, n_ineq: int) -> tuple[np.ndarray, np.ndarray] | None:
         """The active set of the convex coordination QP from PIQP (an interior-point QP
@@ -559,24 +579,17 @@ class AladinSolver(DistributedSolver):
         act_hi = ~act_lo & (z_hi > m_hi - v)
         return act_lo, act_hi
 
-    def _qp_active_set(
-        self, qp: _Qp, tol: float
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-        """The primal active-set method from the rows within ``tol`` of a limit at y."""
-        m_rows, j_eq, h, a, grad, y, lam, mu, r_eq, m_lo, m_hi, fixed, base = qp
+    def _qp_active_set(self, qp: _Qp) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """The primal active-set method from the rows within ``active_tol`` of a limit."""
+        m_rows, m_lo, m_hi = qp.m_rows, qp.m_lo, qp.m_hi
         s = self.settings
-        n = h.shape[0]
-        work_lo = fixed | (m_lo >= -tol)
-        work_hi = ~work_lo & (m_hi <= tol)
+        n = qp.h.shape[0]
+        work_lo, work_hi = self._near_limits(qp)
         dy = np.zeros(n)
         sol = np.zeros(0)
         used = np.zeros(0, dtype=int)
         for _round in range(s.qp_max_rounds):
-            act = np.flatnonzero(work_lo | work_hi)
-            used = act
-            c = sp.vstack([j_eq, m_rows[act]], format="csc")
-            r = np.r_[r_eq, np.where(work_lo[act], m_lo[act], m_hi[act])]
-            sol = self._kkt_solve(h, a, c, mu, np.r_[-grad, -(a @ y) - lam / mu, r])
+            sol, used = self._solve_on(qp, work_lo, work_hi)
             p = sol[:n] - dy
             free = ~(work_lo | work_hi)
             v, mp = m_rows @ dy, m_rows @ p
@@ -594,10 +607,7 @@ class AladinSolver(DistributedSolver):
                 work_hi |= t_hi <= t_block * (1 + 1e-12) + 1e-15
                 continue
             dy = dy + p
-            k_m = np.zeros(m_rows.shape[0])
-            k_m[act] = sol[base:]
-            # Wrong-sign multipliers (Lagrangian f + kappa' c: kappa <= 0 at a lower limit).
-            wrong = np.where(work_lo & ~fixed, k_m, 0.0) - np.where(work_hi, k_m, 0.0)
+            wrong = self._wrong_sign(qp, sol, used, work_lo, work_hi)
             j = int(np.argmax(wrong))
             if wrong[j] <= 1e-12:
                 break
