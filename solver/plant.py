@@ -10,11 +10,11 @@ flow reproduces the optimizer's first interval.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from solver.formulation import generator_c1
+from solver.formulation import bus_fixed_injections_pu, generator_c1
 from solver.inputs import EmpcInputs, Profiles
 from solver.network import Network, branch_flows
 from solver.powerflow import solve_power_flow
@@ -84,10 +84,10 @@ class Plant:
         pvg = plan.pvg_mw[0]
         x1 = plan.x_pu_h[1]
         charge_mw = (x1 - inp.x0_pu_h) / inp.dt_h * base  # the energy-state schedule
-        p_fix, q_fix = np.zeros(n), np.zeros(n)
-        np.add.at(p_fix, net.loads.bus, -load_p)
-        np.add.at(q_fix, net.loads.bus, -load_q)
-        np.add.at(p_fix, net.solar.bus, solar)
+        # Solar minus the realized demand, as the formulation's fixed injections (MW, Mvar).
+        realized = replace(inp, load_p_mw=load_p[None], load_q_mvar=load_q[None],
+                           solar_p_mw=solar[None], price_usd_per_mwh=inp.price_usd_per_mwh[:1])
+        p_fix, q_fix = (x[0] * base for x in bus_fixed_injections_pu(net, realized))
         np.add.at(p_fix, d.bus, pvg)
         np.add.at(q_fix, d.bus, d.tan_phi * pvg)
         p_fix -= charge_mw
