@@ -153,31 +153,38 @@ def _load_checked(
     return net, prof
 
 
+# Options that `solve` and `simulate` share.
+HorizonOpt = Annotated[int, typer.Option("--horizon", "-T", min=1, help="intervals T")]
+ProfilesOpt = Annotated[Path | None, typer.Option(help="profile CSV (default: the case's)")]
+ExecutorOpt = Annotated[str, typer.Option(help="area agents: serial, process or ray")]
+RayAddressOpt = Annotated[
+    str | None, typer.Option(help="existing Ray cluster (default: DEMPC_RAY_ADDRESS or local)")
+]
+AreasOpt = Annotated[
+    int | None, typer.Option(help="split into K areas by the bus graph (not BUS_AREA)", min=2)
+]
+MaxIterOpt = Annotated[
+    int | None, typer.Option(help="outer iteration limit (aladin 50, admm 1000)", min=1)
+]
+
+
 @app.command()
 def solve(
     case: Annotated[str, typer.Argument(help="a .m (MATPOWER) or .json case, or 'lebanon13'")],
     method: Annotated[str, typer.Option(help="centralized, aladin or admm")] = "centralized",
-    horizon: Annotated[int, typer.Option("--horizon", "-T", min=1, help="intervals T")] = 5,
+    horizon: HorizonOpt = 5,
     step_minutes: Annotated[
         float | None, typer.Option(help="interval length (default: the profiles' step, or 5)")
     ] = None,
-    profiles: Annotated[Path | None, typer.Option(help="profile CSV (default: the case's)")] = None,
+    profiles: ProfilesOpt = None,
     start: Annotated[
         str | None, typer.Option(help="HH:MM of the first interval (default: now, New York)")
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
-    executor: Annotated[
-        str, typer.Option(help="area agents: serial, process or ray")
-    ] = "serial",
-    ray_address: Annotated[
-        str | None, typer.Option(help="existing Ray cluster (default: DEMPC_RAY_ADDRESS or local)")
-    ] = None,
-    areas: Annotated[
-        int | None, typer.Option(help="split into K areas by the bus graph (not BUS_AREA)", min=2)
-    ] = None,
-    max_iter: Annotated[
-        int | None, typer.Option(help="outer iteration limit (aladin 50, admm 1000)", min=1)
-    ] = None,
+    executor: ExecutorOpt = "serial",
+    ray_address: RayAddressOpt = None,
+    areas: AreasOpt = None,
+    max_iter: MaxIterOpt = None,
     history: Annotated[Path | None, typer.Option(help="iteration history (.csv/.json)")] = None,
     plot: Annotated[Path | None, typer.Option(help="convergence plot (.png)")] = None,
 ) -> None:
@@ -221,20 +228,16 @@ def simulate(
     method: Annotated[str, typer.Option(help="aladin, centralized, admm or both")] = "both",
     steps: Annotated[int, typer.Option(help="MPC steps (288 = a day of 5 minutes)", min=1)] = 288,
     start: Annotated[str, typer.Option(help="HH:MM of the first step")] = "00:00",
-    horizon: Annotated[int, typer.Option("--horizon", "-T", min=1, help="intervals T")] = 5,
-    profiles: Annotated[Path | None, typer.Option(help="profile CSV (default: the case's)")] = None,
+    horizon: HorizonOpt = 5,
+    profiles: ProfilesOpt = None,
     forecast_error: Annotated[
         float, typer.Option(help="relative std of realized load and solar", min=0.0)
     ] = 0.0,
     seed: Annotated[int, typer.Option(help="seed of the forecast error")] = 0,
-    executor: Annotated[str, typer.Option(help="area agents: serial, process or ray")] = "serial",
-    ray_address: Annotated[str | None, typer.Option(help="existing Ray cluster")] = None,
-    areas: Annotated[
-        int | None, typer.Option(help="split into K areas by the bus graph", min=2)
-    ] = None,
-    max_iter: Annotated[
-        int | None, typer.Option(help="outer iteration limit (aladin 50, admm 1000)", min=1)
-    ] = None,
+    executor: ExecutorOpt = "serial",
+    ray_address: RayAddressOpt = None,
+    areas: AreasOpt = None,
+    max_iter: MaxIterOpt = None,
     out: Annotated[Path, typer.Option(help="output directory")] = Path("simulation"),
     as_json: Annotated[bool, typer.Option("--json", help="print summary.json on stdout")] = False,
 ) -> None:
