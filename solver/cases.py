@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import json
 import math
-import re
 from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from solver.mfile import IDX_FUNCTIONS, MCase, read_mfile
 from solver.network import (
     Branches,
     Buses,
@@ -24,6 +24,7 @@ from solver.network import (
     Generators,
     Loads,
     Network,
+    PiecewiseCosts,
     Solar,
     validate,
 )
@@ -61,215 +62,265 @@ def load_case(spec: str | Path) -> Network:
 
 # Minimum columns of each MATPOWER matrix (caseformat.m).
 _MIN_COLS = {"bus": 13, "gen": 10, "branch": 11}
-_MATRIX_START = re.compile(r"^\s*mpc\.(\w+)\s*=\s*\[(.*)$")
-_SCALAR = re.compile(r"^\s*mpc\.(\w+)\s*=\s*'?([^';]*)'?\s*;")
+# Column names (1-based, as MATPOWER's idx_bus / idx_brch / idx_gen) for messages.
+_COLUMN_NAMES = {
+    m: {col: name for name, col in IDX_FUNCTIONS[fn] if name not in ("PQ", "PV", "REF", "NONE")}
+    for m, fn in (("bus", "idx_bus"), ("branch", "idx_brch"), ("gen", "idx_gen"))
+}
+# Fields of a case struct: used, or informational and safely ignored (as runopf does).
+_USED_FIELDS = {"version", "baseMVA", "bus", "gen", "branch", "gencost"}
+_INFO_FIELDS = {"bus_name", "gentype", "genfuel", "areas", "bus_geo", "gen_name",
+                "branch_name", "casename", "description", "order"}
+# Fields that change MATPOWER's OPF: refused, never ignored.
+_OPF_FIELDS = {"A", "l", "u", "N", "fparm", "H", "Cw", "z0", "zl", "zu", "userfcn",
+               "reserves", "if"}
+_NO_ANGLE_LIMIT = (-360.0, 360.0)
+_UNLIMITED_RATE = 1e10  # MATPOWER: RATE_A of 0 or >= 1e10 is no limit
 
 
-def _read_matrices(text: str, where: str) -> tuple[dict[str, list[tuple[int, list[float]]]], dict]:
-    """Matrices as rows of (line number, values) and scalars, from MATPOWER ``.m`` text."""
-    matrices: dict[str, list[tuple[int, list[float]]]] = {}
-    scalars: dict[str, str] = {}
-    current: str | None = None
-    for lineno, raw in enumerate(text.splitlines(), start=1):
-        line = raw.split("%", 1)[0]
-        if current is None:
-            m = _MATRIX_START.match(line)
-            if m:
-                current = m.group(1)
-                matrices[current] = []
-                line = m.group(2)
-            else:
-                s = _SCALAR.match(line)
-                if s:
-                    scalars[s.group(1)] = s.group(2).strip()
-                continue
-        end = "]" in line
-        body = line.split("]", 1)[0]
-        if current in ("bus_name",) or "{" in body or "'" in body:
-            if end:
-                current = None
-            continue
-        for chunk in body.split(";"):
-            tokens = chunk.replace(",", " ").split()
-            if not tokens:
-                continue
-            try:
-                values = [float(tok) for tok in tokens]
-            except ValueError:
-                raise CaseError(
-                    f"{where}:{lineno}: mpc.{current}: not a number in {chunk.strip()!r}"
-                ) from None
-            if not all(math.isfinite(v) for v in values):
-                raise CaseError(f"{where}:{lineno}: mpc.{current}: not a finite number (NaN/Inf)")
-            matrices[current].append((lineno, values))
-        if end:
-            current = None
-    if current is not None:
-        raise CaseError(f"{where}: mpc.{current} is not closed with ']'")
-    return matrices, scalars
+class _Mat:
+    """One matrix of the case with the file line of each row, for messages."""
 
-
-def _matrix(mats: dict, name: str, where: str, min_cols: int) -> tuple[np.ndarray, list[int]]:
-    rows = mats.get(name)
-    if not rows:
-        raise CaseError(f"{where}: no mpc.{name} matrix")
-    width = len(rows[0][1])
-    for lineno, vals in rows:
-        if len(vals) != width:
+    def __init__(self, mc: MCase, name: str, where: str, min_cols: int) -> None:
+        value = mc.fields.get(name)
+        self.name, self.where = name, where
+        if value is None:
+            raise CaseError(f"{where}: no mpc.{name} matrix")
+        if not isinstance(value, np.ndarray) or value.ndim != 2:
+            raise CaseError(f"{where}:{mc.field_lines.get(name, 1)}: mpc.{name} is not a matrix")
+        self.a = value.astype(float)
+        lines = mc.row_lines.get(name)
+        if lines is None or len(lines) != self.a.shape[0]:
+            lines = [mc.field_lines.get(name, 1)] * self.a.shape[0]
+        self.lines = lines
+        if self.a.shape[0] == 0:
+            raise CaseError(f"{where}:{mc.field_lines.get(name, 1)}: mpc.{name} is empty")
+        if self.a.shape[1] < min_cols:
             raise CaseError(
-                f"{where}:{lineno}: mpc.{name} row has {len(vals)} columns, "
-                f"the first row has {width}"
+                f"{where}:{self.lines[0]}: mpc.{name} has {self.a.shape[1]} columns, at least "
+                f"{min_cols} needed"
             )
-    if width < min_cols:
-        raise CaseError(
-            f"{where}:{rows[0][0]}: mpc.{name} has {width} columns, at least {min_cols} needed"
-        )
-    return np.array([v for _, v in rows], dtype=float), [ln for ln, _ in rows]
+
+    def col_name(self, col: int) -> str:
+        name = _COLUMN_NAMES.get(self.name, {}).get(col + 1)
+        return f"column {col + 1}" + (f" ({name})" if name else "")
+
+    def error(self, row: int, msg: str) -> CaseError:
+        return CaseError(f"{self.where}:{self.lines[row]}: mpc.{self.name}: {msg}")
+
+    def column(self, col: int, allow_inf: bool = False, rows: np.ndarray | None = None
+               ) -> np.ndarray:
+        """Column ``col`` (0-based), checked: no NaN, and no Inf unless it is a limit."""
+        values = self.a[:, col]
+        check = values if rows is None else values[rows]
+        bad = np.isnan(check) if allow_inf else ~np.isfinite(check)
+        if np.any(bad):
+            k = int(np.flatnonzero(bad)[0])
+            k = k if rows is None else int(rows[k])
+            what = "NaN" if np.isnan(values[k]) else f"{values[k]:g}"
+            kind = "a number (NaN)" if allow_inf else "a finite number (NaN/Inf)"
+            raise self.error(k, f"{self.col_name(col)} is {what}, not {kind}")
+        return values.copy()
+
+    def integers(self, col: int, what: str, rows: np.ndarray | None = None) -> np.ndarray:
+        values = self.column(col, rows=rows)
+        check = values if rows is None else values[rows]
+        bad = check != np.round(check)
+        if np.any(bad):
+            k = int(np.flatnonzero(bad)[0])
+            k = k if rows is None else int(rows[k])
+            raise self.error(k, f"{what} must be an integer, not {values[k]:g}")
+        return values.astype(np.int64)
 
 
 def parse_matpower(text: str, where: str = "<case>") -> Network:
-    """A MATPOWER version-2 case as a Network (plain ACOPF defaults, see README)."""
-    mats, scalars = _read_matrices(text, where)
-    version = scalars.get("version", "2")
+    """A MATPOWER version-2 case as a Network, as MATPOWER's ``loadcase`` and ``ext2int``
+    read it (plain ACOPF defaults, see README)."""
+    mc = read_mfile(text, where)
+    return _matpower_network(mc, where)
+
+
+def _matpower_network(mc: MCase, where: str) -> Network:
+    fields = mc.fields
+    version = fields.get("version", "2")
+    if isinstance(version, np.ndarray) and version.size == 1:
+        version = f"{float(version.reshape(-1)[0]):g}"
     if version != "2":
         raise CaseError(f"{where}: MATPOWER case format version {version!r}; only '2' is read")
-    try:
-        base_mva = float(scalars["baseMVA"])
-    except (KeyError, ValueError):
-        raise CaseError(f"{where}: no numeric mpc.baseMVA") from None
+    refused = sorted(_OPF_FIELDS & set(fields))
+    if refused:
+        f = refused[0]
+        raise CaseError(
+            f"{where}:{mc.field_lines.get(f, 1)}: mpc.{f}: user-defined OPF constraints, costs "
+            "or reserves are not modelled"
+        )
+    base = fields.get("baseMVA")
+    if not isinstance(base, np.ndarray) or base.size != 1:
+        raise CaseError(f"{where}: no numeric mpc.baseMVA")
+    base_mva = float(base.reshape(-1)[0])
     if not (math.isfinite(base_mva) and base_mva > 0):
         raise CaseError(f"{where}: mpc.baseMVA must be a positive finite number")
-    bus, bus_lines = _matrix(mats, "bus", where, _MIN_COLS["bus"])
-    gen, gen_lines = _matrix(mats, "gen", where, _MIN_COLS["gen"])
-    branch, br_lines = _matrix(mats, "branch", where, _MIN_COLS["branch"])
-    gencost, gc_lines = _matrix(mats, "gencost", where, 4)
+    bus = _Mat(mc, "bus", where, _MIN_COLS["bus"])
+    gen = _Mat(mc, "gen", where, _MIN_COLS["gen"])
+    branch = _Mat(mc, "branch", where, _MIN_COLS["branch"])
+    if "gencost" not in fields:
+        raise CaseError(
+            f"{where}: no mpc.gencost: a power-flow case without generator costs, which an "
+            "optimal power flow cannot use (MATPOWER's runopf cannot run it either)"
+        )
+    gencost = _Mat(mc, "gencost", where, 4)
+    notes = []
+    for f in sorted(set(fields) - _USED_FIELDS - _INFO_FIELDS):
+        if f == "dcline":
+            notes.append(
+                f"{where}: mpc.dcline ({len(fields[f])} DC lines) is not modelled, as in "
+                "MATPOWER's runopf without toggle_dcline"
+            )
+        else:
+            notes.append(f"{where}: mpc.{f} is not used")
 
-    ids = bus[:, 0].astype(int)
-    if np.any(bus[:, 0] != ids) or np.any(ids <= 0):
-        k = int(np.flatnonzero((bus[:, 0] != ids) | (ids <= 0))[0])
-        raise CaseError(f"{where}:{bus_lines[k]}: bus number must be a positive integer")
+    # Buses (ext2int: isolated buses, type 4, are removed with what connects to them).
+    ids = bus.integers(0, "the bus number")
+    for k in np.flatnonzero(ids <= 0)[:1]:
+        raise bus.error(int(k), "bus number must be a positive integer")
     seen: dict[int, int] = {}
     for k, i in enumerate(ids):
-        if i in seen:
-            raise CaseError(f"{where}:{bus_lines[k]}: bus {i} appears twice")
-        seen[i] = k
-    keep_bus = bus[:, 1] != 4  # type 4 = isolated
-    kept_ids = ids[keep_bus]
-    index = {int(i): k for k, i in enumerate(kept_ids)}
+        if int(i) in seen:
+            raise bus.error(k, f"bus {i} appears twice")
+        seen[int(i)] = k
+    btype = bus.integers(1, "the bus type")
+    for k in np.flatnonzero(~np.isin(btype, (1, 2, 3, 4)))[:1]:
+        raise bus.error(int(k), f"bus type {btype[k]} is not 1 (PQ), 2 (PV), 3 (ref) or 4 "
+                                "(isolated)")
+    keep_bus = np.flatnonzero(btype != 4)
+    if keep_bus.size == 0:
+        raise CaseError(f"{where}: every bus is isolated (type 4)")
+    index = {int(ids[k]): j for j, k in enumerate(keep_bus)}
 
-    def bus_idx(value: float, lineno: int, what: str) -> int | None:
-        i = int(value)
-        if i not in seen:
-            raise CaseError(f"{where}:{lineno}: {what} refers to unknown bus {value:g}")
-        return index.get(i)
+    def bus_idx(m: _Mat, row: int, value: float, what: str) -> int | None:
+        if not math.isfinite(value) or value != int(value) or int(value) not in seen:
+            raise m.error(row, f"{what} refers to unknown bus {value:g}")
+        return index.get(int(value))
 
-    b = bus[keep_bus]
-    refs = np.flatnonzero(b[:, 1] == 3)
+    cols = {c: bus.column(c, rows=keep_bus) for c in (2, 3, 4, 5, 8, 9)}
+    area = bus.integers(6, "the area", rows=keep_bus)
+    vmax, vmin = (bus.column(c, allow_inf=True, rows=keep_bus) for c in (11, 12))
+    base_kv = bus.column(9, rows=keep_bus)
+    b = keep_bus
+    refs = np.flatnonzero(btype[b] == 3)
     if refs.size == 0:
         raise CaseError(f"{where}: no reference bus (bus type 3) in mpc.bus")
     buses = Buses(
-        ids=kept_ids,
-        area=b[:, 6].astype(int),
-        vmin_pu=b[:, 12].copy(),
-        vmax_pu=b[:, 11].copy(),
-        gs_mw=b[:, 4].copy(),
-        bs_mvar=b[:, 5].copy(),
-        energy_min_pu_h=np.zeros(len(b)),
-        energy_max_pu_h=np.zeros(len(b)),
-        base_kv=b[:, 9].copy(),
+        ids=ids[b].astype(int),
+        area=area[b].astype(int),
+        vmin_pu=vmin[b],
+        vmax_pu=vmax[b],
+        gs_mw=cols[4][b],
+        bs_mvar=cols[5][b],
+        energy_min_pu_h=np.zeros(b.size),
+        energy_max_pu_h=np.zeros(b.size),
+        base_kv=base_kv[b],
+        va_deg=cols[8][b],
     )
 
-    # Branches: out-of-service (status 0) and those touching isolated buses dropped.
+    # Branches: in service (status non-zero) between buses that are not isolated.
+    a = branch.a
+    branch.column(10)  # the status: a number
     f_idx, t_idx, keep_br = [], [], []
-    for k, row in enumerate(branch):
-        fi = bus_idx(row[0], br_lines[k], "branch 'from'")
-        ti = bus_idx(row[1], br_lines[k], "branch 'to'")
-        if row[10] > 0 and fi is not None and ti is not None:
+    for k in range(a.shape[0]):
+        fi = bus_idx(branch, k, a[k, 0], "branch 'from'")
+        ti = bus_idx(branch, k, a[k, 1], "branch 'to'")
+        if a[k, 10] != 0 and fi is not None and ti is not None:
             f_idx.append(fi)
             t_idx.append(ti)
             keep_br.append(k)
-    br = branch[keep_br]
-    has_ang = branch.shape[1] >= 13
-    tap = br[:, 8].copy()
+    kb = np.array(keep_br, dtype=int)
+    r, x, bc, tap, shift = (branch.column(c, rows=kb)[kb] for c in (2, 3, 4, 8, 9))
+    rate = np.abs(branch.column(5, allow_inf=True, rows=kb)[kb])
+    rate[rate >= _UNLIMITED_RATE] = 0.0
     tap[tap == 0] = 1.0
-    zero_z = np.flatnonzero((br[:, 2] == 0) & (br[:, 3] == 0))
-    if zero_z.size:
-        raise CaseError(f"{where}:{br_lines[keep_br[zero_z[0]]]}: branch has zero impedance")
+    for j in np.flatnonzero((r == 0) & (x == 0))[:1]:
+        raise branch.error(int(kb[j]), "branch has zero impedance")
+    if a.shape[1] >= 13:
+        angmin, angmax = _angle_limits(branch.column(11, allow_inf=True, rows=kb)[kb],
+                                       branch.column(12, allow_inf=True, rows=kb)[kb])
+    else:
+        angmin, angmax = np.full(kb.size, -360.0), np.full(kb.size, 360.0)
     branches = Branches(
         f=np.array(f_idx, dtype=int),
         t=np.array(t_idx, dtype=int),
-        r_pu=br[:, 2].copy(),
-        x_pu=br[:, 3].copy(),
-        b_pu=br[:, 4].copy(),
-        rate_a_mva=br[:, 5].copy(),
+        r_pu=r,
+        x_pu=x,
+        b_pu=bc,
+        rate_a_mva=rate,
         tap=tap,
-        shift_deg=br[:, 9].copy(),
-        angmin_deg=br[:, 11].copy() if has_ang else np.full(len(br), -360.0),
-        angmax_deg=br[:, 12].copy() if has_ang else np.full(len(br), 360.0),
+        shift_deg=shift,
+        angmin_deg=angmin,
+        angmax_deg=angmax,
     )
 
-    # Generators and their costs (first ng gencost rows are the P costs).
-    ng_all = len(gen)
-    if len(gencost) not in (ng_all, 2 * ng_all):
-        raise CaseError(
-            f"{where}:{gc_lines[0]}: mpc.gencost has {len(gencost)} rows for {ng_all} generators"
-        )
-    if len(gencost) == 2 * ng_all:
-        raise CaseError(f"{where}:{gc_lines[ng_all]}: reactive power costs are not supported")
-    g_keep, g_bus, coeffs = [], [], []
-    for k, row in enumerate(gen):
-        bi = bus_idx(row[0], gen_lines[k], "generator")
-        cost = gencost[k]
-        model, ncost = int(cost[0]), int(cost[3])
-        if model == 1:
-            raise CaseError(
-                f"{where}:{gc_lines[k]}: piecewise-linear generator costs (model 1) are not "
-                "supported; give polynomial costs (model 2)"
-            )
-        if model != 2:
-            raise CaseError(f"{where}:{gc_lines[k]}: unknown cost model {cost[0]:g}")
-        if ncost < 1 or len(cost) < 4 + ncost:
-            raise CaseError(
-                f"{where}:{gc_lines[k]}: gencost NCOST={ncost} needs {4 + ncost} columns, "
-                f"row has {len(cost)}"
-            )
-        poly = cost[4 : 4 + ncost][::-1]  # c0, c1, c2, ...
-        if np.any(poly[3:] != 0):
-            raise CaseError(
-                f"{where}:{gc_lines[k]}: polynomial costs above degree 2 are not supported"
-            )
-        c = np.zeros(3)
-        c[: min(3, ncost)] = poly[:3]
-        if row[7] > 0 and bi is not None:
+    # Generators in service at buses that are not isolated, with their costs.
+    ga = gen.a
+    ng_all = ga.shape[0]
+    status = gen.column(7)
+    g_keep, g_bus = [], []
+    for k in range(ng_all):
+        bi = bus_idx(gen, k, ga[k, 0], "generator")
+        if status[k] > 0 and bi is not None:
             g_keep.append(k)
             g_bus.append(bi)
-            coeffs.append(c)
-    g = gen[g_keep]
-    coeffs_arr = np.array(coeffs).reshape(-1, 3)
-    ramp30 = g[:, 18] if gen.shape[1] >= 19 else np.zeros(len(g))
-    ramp = np.where(ramp30 > 0, 2.0 * ramp30, np.inf)  # MW per 30 min -> MW/h
+    gk = np.array(g_keep, dtype=int)
+    if gencost.a.shape[0] not in (ng_all, 2 * ng_all):
+        raise gencost.error(0, f"{gencost.a.shape[0]} rows for {ng_all} generators (one per "
+                               "generator, or two with reactive power costs)")
+    p_costs = [_read_cost(gencost, int(k), "P") for k in gk]
+    reactive = gencost.a.shape[0] == 2 * ng_all
+    q_costs = [_read_cost(gencost, ng_all + int(k), "Q") for k in gk] if reactive else []
+    poly = np.array([c if isinstance(c, np.ndarray) else np.zeros(3) for c in p_costs])
+    poly = poly.reshape(-1, 3)
+    qpoly = np.array([c if isinstance(c, np.ndarray) else np.zeros(3) for c in q_costs])
+    qpoly = qpoly.reshape(-1, 3)
+    pwl = _pwl_terms(p_costs, q_costs)
+    concave = [gencost.lines[int(k)] for k, c in zip(np.r_[gk, ng_all + gk], p_costs + q_costs,
+                                                      strict=False)
+               if isinstance(c, tuple) and np.any(np.diff(c[0]) < -1e-9 * np.abs(c[0][1:]))]
+    if concave:
+        notes.append(
+            f"{where}:{concave[0]}: {len(concave)} piecewise-linear costs are not convex; each "
+            "is read as MATPOWER's OPF does, as the largest of its segments' lines"
+        )
+    qmax, qmin, pmax, pmin = (gen.column(c, allow_inf=True, rows=gk)[gk] for c in (3, 4, 8, 9))
+    if ga.shape[1] >= 19:
+        ramp30 = np.abs(gen.column(18, allow_inf=True, rows=gk)[gk])
+    else:
+        ramp30 = np.zeros(gk.size)
+    ramp = np.where((ramp30 > 0) & np.isfinite(ramp30), 2.0 * ramp30, np.inf)
     gens = Generators(
-        ids=tuple(f"gen{k + 1}" for k in g_keep),
+        ids=tuple(f"gen{k + 1}" for k in gk),
         bus=np.array(g_bus, dtype=int),
-        pmin_mw=g[:, 9].copy(),
-        pmax_mw=g[:, 8].copy(),
-        qmin_mvar=g[:, 4].copy(),
-        qmax_mvar=g[:, 3].copy(),
-        c2=coeffs_arr[:, 2].copy(),
-        c1=coeffs_arr[:, 1].copy(),
-        c0=coeffs_arr[:, 0].copy(),
+        pmin_mw=pmin,
+        pmax_mw=pmax,
+        qmin_mvar=qmin,
+        qmax_mvar=qmax,
+        c2=poly[:, 2].copy(),
+        c1=poly[:, 1].copy(),
+        c0=poly[:, 0].copy(),
         ramp_down_mw_per_h=-ramp,
         ramp_up_mw_per_h=ramp,
-        price_following=np.zeros(len(g), dtype=bool),
+        price_following=np.zeros(gk.size, dtype=bool),
+        qc2=qpoly[:, 2].copy() if reactive else None,
+        qc1=qpoly[:, 1].copy() if reactive else None,
+        qc0=qpoly[:, 0].copy() if reactive else None,
+        pwl=pwl,
     )
 
-    has_load = (b[:, 2] != 0) | (b[:, 3] != 0)
-    load_bus = np.flatnonzero(has_load)
+    pd, qd = cols[2][b], cols[3][b]
+    load_bus = np.flatnonzero((pd != 0) | (qd != 0))
     loads = Loads(
-        ids=tuple(f"bus{kept_ids[i]}" for i in load_bus),
+        ids=tuple(f"bus{buses.ids[i]}" for i in load_bus),
         bus=load_bus,
-        p_mw=b[load_bus, 2].copy(),
-        q_mvar=b[load_bus, 3].copy(),
+        p_mw=pd[load_bus].copy(),
+        q_mvar=qd[load_bus].copy(),
     )
     name = Path(where).stem if where != "<case>" else "case"
     return Network(
@@ -283,6 +334,73 @@ def parse_matpower(text: str, where: str = "<case>") -> Network:
         solar=_no_solar(),
         demand=_no_demand(),
         source=where,
+        ref_buses=refs,
+        notes=tuple(notes),
+    )
+
+
+def _angle_limits(angmin: np.ndarray, angmax: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Branch angle-difference limits as MATPOWER's makeAang reads ANGMIN / ANGMAX: a branch is
+    limited where a limit is non-zero and inside +-360 degrees, or exactly one of them is zero
+    (then 0 is a limit); beyond +-360 a side is unlimited. Unlimited branches get -360 / 360."""
+    lo_set, hi_set = angmin != 0, angmax != 0
+    limited = (lo_set & (angmin > -360)) | (hi_set & (angmax < 360)) | (lo_set ^ hi_set)
+    lo = np.where(angmin < -360, -np.inf, angmin)
+    hi = np.where(angmax > 360, np.inf, angmax)
+    return (np.where(limited, lo, _NO_ANGLE_LIMIT[0]), np.where(limited, hi, _NO_ANGLE_LIMIT[1]))
+
+
+def _read_cost(gc: _Mat, row: int, what: str) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """One gencost row: polynomial (c0, c1, c2) or piecewise-linear (slopes, intercepts)."""
+    r = gc.a[row]
+    for c in (0, 3):
+        if not math.isfinite(r[c]) or r[c] != int(r[c]):
+            raise gc.error(row, f"{gc.col_name(c)} must be an integer, not {r[c]:g}")
+    model, ncost = int(r[0]), int(r[3])
+    if model not in (1, 2):
+        raise gc.error(row, f"unknown cost model {model} (1 = piecewise linear, 2 = polynomial)")
+    need = 4 + (2 * ncost if model == 1 else ncost)
+    if ncost < (2 if model == 1 else 0) or gc.a.shape[1] < need:
+        raise gc.error(row, f"NCOST = {ncost} for cost model {model} needs {need} columns, "
+                            f"the matrix has {gc.a.shape[1]}")
+    params = r[4:need]
+    if not np.all(np.isfinite(params)):
+        raise gc.error(row, f"the {what} cost's parameters must be finite numbers")
+    if model == 2:
+        coeffs = params[::-1]  # c0, c1, c2, ...
+        if np.any(coeffs[3:] != 0):
+            raise gc.error(row, f"{what} cost polynomials above degree 2 are not supported")
+        out = np.zeros(3)
+        out[: min(3, ncost)] = coeffs[:3]
+        if out[2] < 0:
+            raise gc.error(row, f"the {what} cost's quadratic coefficient is negative (a "
+                                "concave cost)")
+        return out
+    xs, ys = params[0::2], params[1::2]
+    if np.any(np.diff(xs) <= 0):
+        raise gc.error(row, f"the {what} cost's breakpoints must increase: {xs.tolist()}")
+    slope = np.diff(ys) / np.diff(xs)
+    return slope, ys[:-1] - slope * xs[:-1]
+
+
+def _pwl_terms(p_costs: list, q_costs: list) -> PiecewiseCosts | None:
+    gen, reactive, term, slope, intercept = [], [], [], [], []
+    for q, costs in ((False, p_costs), (True, q_costs)):
+        for g, c in enumerate(costs):
+            if isinstance(c, tuple):
+                term += [len(gen)] * c[0].size
+                gen.append(g)
+                reactive.append(q)
+                slope.append(c[0])
+                intercept.append(c[1])
+    if not gen:
+        return None
+    return PiecewiseCosts(
+        gen=np.array(gen, dtype=int),
+        reactive=np.array(reactive, dtype=bool),
+        term=np.array(term, dtype=int),
+        slope=np.concatenate(slope),
+        intercept=np.concatenate(intercept),
     )
 
 

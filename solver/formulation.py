@@ -8,8 +8,9 @@ so they cannot drift apart.
 
 Decision variables, per interval k = 0..T-1 (all p.u. on base_mva, angles in rad):
 ``Vm, Va`` (local buses: owned, then copies), ``Pg, Qg`` (owned generators),
-``Pvg`` (owned participants' virtual generation; ``Qvg = tan_phi * Pvg``), and the bus
-energy state ``x[k+1]`` of the owned buses; ``x[0] = x0`` is a parameter.
+``Pvg`` (owned participants' virtual generation; ``Qvg = tan_phi * Pvg``), ``y`` (the
+cost variables of the owned generators' piecewise-linear costs, $/h) and the bus energy
+state ``x[k+1]`` of the owned buses; ``x[0] = x0`` is a parameter.
 
 Constraints (paper eq. pbPm, pbQm, rlimits, flow limits):
   Pg + Pvg + Pgs - Pds - P(V) - (x[k+1] - x[k]) / dT = 0     (P state equation)
@@ -17,8 +18,10 @@ Constraints (paper eq. pbPm, pbQm, rlimits, flow limits):
   (Pg[k] - Pg[k-1]) / dT in [R_min, R_max]  (k = 0 against the last applied set-point)
   |S_end|^2 <= rate_a^2 at each owned branch end with a rating
   Va_f - Va_t in [angmin, angmax] where the case sets angle limits
-Objective: sum_k sum_g c2 Pg^2 + c1[k] Pg + c0 + sum_dc A[k] Pvg^2 + B[k] Pvg + C[k]
-($/h with P in MW), divided by ``cost_scale``.
+  y - slope_s X >= intercept_s for each segment s of a piecewise-linear cost of X = Pg or Qg
+  Va = the case's angle at every reference bus
+Objective: sum_k sum_g c2 Pg^2 + c1[k] Pg + c0 (+ qc2 Qg^2 + qc1 Qg + qc0) + sum y
++ sum_dc A[k] Pvg^2 + B[k] Pvg + C[k] ($/h with P in MW), divided by ``cost_scale``.
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ class Layout:
     pg: np.ndarray  # (T, n_gen_local)
     qg: np.ndarray  # (T, n_gen_local)
     pvg: np.ndarray  # (T, n_dc_local)
+    cc: np.ndarray  # (T, n_pwl_local): piecewise-linear cost variables ($/h)
     x: np.ndarray  # (T, n_owned): x[k+1]
     n: int
 
@@ -57,6 +61,7 @@ class ConstraintRows:
     ramp: np.ndarray  # (T, n_ramp_gens)
     flow: np.ndarray  # (T, n_limited_ends)
     angle: np.ndarray  # (T, n_angle_limited)
+    pwl: np.ndarray  # (T, n_pwl_segments_local)
     n: int
 
 
@@ -82,6 +87,8 @@ class EmpcModel:
     n_p: int
     flow_rate_pu: np.ndarray  # (n_limited_ends,) rating of each limited end
     angle_limits_rad: np.ndarray  # (n_angle_limited, 2)
+    pwl_terms: np.ndarray  # global indices of the piecewise-linear cost terms owned
+    pwl_segments: np.ndarray  # global indices of their segments
 
     @property
     def copies(self) -> np.ndarray:
@@ -116,10 +123,11 @@ class EmpcModel:
         lbx[lay.vm[:, :n_own]] = b.vmin_pu[self.owned]
         ubx[lay.vm[:, :n_own]] = b.vmax_pu[self.owned]
         lbx[lay.vm[:, n_own:]] = 0.0  # copies: only kept positive; their owners bound them
-        ref = np.flatnonzero(self.owned == net.ref_bus)
-        if ref.size:
-            lbx[lay.va[:, ref[0]]] = 0.0
-            ubx[lay.va[:, ref[0]]] = 0.0
+        for ref, angle in zip(net.refs, np.deg2rad(net.ref_angles_deg()), strict=True):
+            at = np.flatnonzero(self.owned == ref)
+            if at.size:
+                lbx[lay.va[:, at[0]]] = angle
+                ubx[lay.va[:, at[0]]] = angle
         g = net.gens
         lbx[lay.pg] = g.pmin_mw[self.gens] / base
         ubx[lay.pg] = g.pmax_mw[self.gens] / base
@@ -144,26 +152,48 @@ class EmpcModel:
         ubg[rows.flow] = self.flow_rate_pu**2
         lbg[rows.angle] = self.angle_limits_rad[:, 0]
         ubg[rows.angle] = self.angle_limits_rad[:, 1]
+        pwl = self.net.gens.pwl
+        if pwl is not None:
+            lbg[rows.pwl] = pwl.intercept[self.pwl_segments]
+            ubg[rows.pwl] = INF
         return lbg, ubg
 
     def flat_start(self, inp: EmpcInputs) -> np.ndarray:
-        """A starting point: |V| = 1 (clipped to limits), angles 0, dispatch mid-range."""
+        """A starting point: |V| = 1 (clipped to limits), angles at the first reference
+        angle, dispatch mid-range (as MATPOWER: 1 p.u. inside a one-sided limit, 0 with
+        none), each cost variable on its highest segment there."""
         lbx, ubx = self.bounds(inp)
-        y0 = np.zeros(self.layout.n)
-        y0[self.layout.vm] = 1.0
+        lay = self.layout
+        y0 = np.zeros(lay.n)
+        y0[lay.vm] = 1.0
+        y0[lay.va] = np.deg2rad(self.net.ref_angles_deg()[0])
         lo, hi = np.where(np.isfinite(lbx), lbx, -1e3), np.where(np.isfinite(ubx), ubx, 1e3)
         y0 = np.clip(y0, lo, hi)
-        mid = (lo + hi) / 2
-        for idx in (self.layout.pg, self.layout.qg):
-            y0[idx] = mid[idx]
-        y0[self.layout.x] = np.clip(0.0, lo[self.layout.x], hi[self.layout.x])
+        for idx in (lay.pg, lay.qg):
+            a, b = lbx[idx], ubx[idx]
+            y0[idx] = np.where(
+                np.isfinite(a) & np.isfinite(b), (a + b) / 2,
+                np.where(np.isfinite(a), a + 1, np.where(np.isfinite(b), b - 1, 0.0)),
+            )
+        y0[lay.x] = np.clip(0.0, lo[lay.x], hi[lay.x])
+        pwl = self.net.gens.pwl
+        if pwl is not None and self.pwl_terms.size:
+            term_pos = -np.ones(pwl.n, dtype=int)
+            term_pos[self.pwl_terms] = np.arange(self.pwl_terms.size)
+            seg = self.pwl_segments
+            gen_pos = np.searchsorted(self.gens, pwl.gen[pwl.term[seg]])
+            x_idx = np.where(pwl.reactive[pwl.term[seg]], lay.qg[:, gen_pos], lay.pg[:, gen_pos])
+            lines = pwl.slope[seg] * y0[x_idx] * self.net.base_mva + pwl.intercept[seg]
+            for t in range(self.pwl_terms.size):
+                mine = term_pos[pwl.term[seg]] == t
+                y0[lay.cc[:, t]] = lines[:, mine].max(axis=1)
         return y0
 
     def shift(self, y: np.ndarray) -> np.ndarray:
         """Shift a solution one interval earlier (last interval repeated): the MPC warm start."""
         out = y.copy()
         lay = self.layout
-        for idx in (lay.vm, lay.va, lay.pg, lay.qg, lay.pvg, lay.x):
+        for idx in (lay.vm, lay.va, lay.pg, lay.qg, lay.pvg, lay.cc, lay.x):
             if idx.size and self.T > 1:
                 out[idx[:-1]] = y[idx[1:]]
         return out
@@ -236,9 +266,17 @@ def build_model(
         net.gens.ramp_down_mw_per_h[gens]
     )
     ramp_gens = np.flatnonzero(finite_ramp)
+    # Piecewise-linear cost terms of the owned generators and their segments.
+    pwl = net.gens.pwl
+    if pwl is not None and pwl.n:
+        pwl_terms = np.flatnonzero(is_owned[net.gens.bus[pwl.gen]])
+        pwl_segments = np.flatnonzero(np.isin(pwl.term, pwl_terms))
+    else:
+        pwl_terms = pwl_segments = np.zeros(0, dtype=int)
+    nc = pwl_terms.size
 
     # Decision vector layout: per interval [Vm, Va, Pg, Qg, Pvg], then x[1..T].
-    per_k = 2 * n_loc + 2 * ng + nd
+    per_k = 2 * n_loc + 2 * ng + nd + nc
     base_k = np.arange(T)[:, None] * per_k
     vm = base_k + np.arange(n_loc)
     va = base_k + n_loc + np.arange(n_loc)
@@ -246,7 +284,8 @@ def build_model(
     qg = base_k + 2 * n_loc + ng + np.arange(ng)
     pvg = base_k + 2 * n_loc + 2 * ng + np.arange(nd)
     x = T * per_k + np.arange(T)[:, None] * n_own + np.arange(n_own)
-    layout = Layout(vm=vm, va=va, pg=pg, qg=qg, pvg=pvg, x=x, n=T * per_k + T * n_own)
+    cc = base_k + 2 * n_loc + 2 * ng + nd + np.arange(nc)
+    layout = Layout(vm=vm, va=va, pg=pg, qg=qg, pvg=pvg, cc=cc, x=x, n=T * per_k + T * n_own)
 
     # Parameters: Pfix, Qfix (T x n_own), c1 (T x ng), bids A, B, C (T x nd), x0, pg_prev.
     n_p = 2 * T * n_own + T * ng + 3 * T * nd + n_own + ng
@@ -304,8 +343,23 @@ def build_model(
     ym_re, ym_im = _col(y_mut.real), _col(y_mut.imag)
     gsh, bsh, tan_phi = _col(gsh), _col(bsh), _col(tan_phi)
     c2, c0 = _col(net.gens.c2[gens]), _col(net.gens.c0[gens])
+    g_all = net.gens
+    q_cost = g_all.qc2 is not None and bool(
+        np.any(g_all.qc2[gens] != 0) or np.any(g_all.qc1[gens] != 0)
+        or np.any(g_all.qc0[gens] != 0)
+    )
+    if q_cost:
+        qc2, qc1, qc0 = (_col(a[gens]) for a in (g_all.qc2, g_all.qc1, g_all.qc0))
+    if nc:
+        # segment j: y[term] - slope * X[gen] (X = Pg or Qg in MW / Mvar) >= intercept
+        term_pos = -np.ones(pwl.n, dtype=int)
+        term_pos[pwl_terms] = np.arange(nc)
+        seg_term = term_pos[pwl.term[pwl_segments]]
+        seg_gen = np.searchsorted(gens, pwl.gen[pwl.term[pwl_segments]])
+        seg_q = pwl.reactive[pwl.term[pwl_segments]]
+        slope = _col(pwl.slope[pwl_segments])
     cost = 0
-    p_bal, q_bal, ramp, flow, angle = [], [], [], [], []
+    p_bal, q_bal, ramp, flow, angle, pwl_rows = [], [], [], [], [], []
     for k in range(T):
         vmk, vak = y[vm[k].tolist()], y[va[k].tolist()]
         pgk, qgk, pvgk = y[pg[k].tolist()], y[qg[k].tolist()], y[pvg[k].tolist()]
@@ -329,16 +383,29 @@ def build_model(
         angle.append(_pick(vak, loc[br.f[ang_br]]) - _pick(vak, loc[br.t[ang_br]]))
         pg_mw, pvg_mw = pgk * base, pvgk * base
         cost += ca.sum1(c2 * pg_mw**2 + c1[k, :].T * pg_mw + c0)
+        if q_cost:
+            qg_mvar = qgk * base
+            cost += ca.sum1(qc2 * qg_mvar**2 + qc1 * qg_mvar + qc0)
+        if nc:
+            cck = y[cc[k].tolist()]
+            x_p = pg_mw[seg_gen.tolist()]
+            x_q = qgk[seg_gen.tolist()] * base
+            x_seg = ca.vertcat(*[x_q[j] if seg_q[j] else x_p[j] for j in range(seg_gen.size)])
+            pwl_rows.append(cck[seg_term.tolist()] - slope * x_seg)
+            cost += ca.sum1(cck)
+        else:
+            pwl_rows.append(ca.SX(0, 1))
         cost += ca.sum1(bid_a[k, :].T * pvg_mw**2 + bid_b[k, :].T * pvg_mw + bid_c[k, :].T)
 
-    families = [p_bal, q_bal, ramp, flow, angle]
-    sizes = [n_own, n_own, ramp_gens.size, limited.size, ang_br.size]
+    families = [p_bal, q_bal, ramp, flow, angle, pwl_rows]
+    sizes = [n_own, n_own, ramp_gens.size, limited.size, ang_br.size, pwl_segments.size]
     # g ordered family-major: all P balances (k = 0..T-1), then all Q balances, ...
     g = ca.densify(ca.vertcat(*[e for fam in families for e in fam]))
     starts = np.cumsum([0] + [T * s for s in sizes])
     idx = [starts[i] + np.arange(T * s).reshape(T, s) for i, s in enumerate(sizes)]
     rows = ConstraintRows(
         p_balance=idx[0], q_balance=idx[1], ramp=idx[2], flow=idx[3], angle=idx[4],
+        pwl=idx[5],
         n=int(starts[-1]),
     )
     return EmpcModel(
@@ -360,4 +427,6 @@ def build_model(
         n_p=n_p,
         flow_rate_pu=rate[limited],
         angle_limits_rad=angle_limits,
+        pwl_terms=pwl_terms,
+        pwl_segments=pwl_segments,
     )

@@ -31,6 +31,7 @@ class Buses:
     energy_min_pu_h: np.ndarray  # bus energy-state limits x_min (paper eq. xlimits)
     energy_max_pu_h: np.ndarray
     base_kv: np.ndarray
+    va_deg: np.ndarray | None = None  # the case's angles; a reference bus is held at its own
 
     @property
     def n(self) -> int:
@@ -71,10 +72,32 @@ class Generators:
     ramp_down_mw_per_h: np.ndarray  # R_min <= 0, -inf = no limit
     ramp_up_mw_per_h: np.ndarray  # R_max >= 0, inf = no limit
     price_following: np.ndarray  # bool: c1 follows the wholesale price profile
+    # Reactive power costs qc2 Q^2 + qc1 Q + qc0 ($/Mvar^2h, $/Mvarh, $/h; None = none).
+    qc2: np.ndarray | None = None
+    qc1: np.ndarray | None = None
+    qc0: np.ndarray | None = None
+    pwl: PiecewiseCosts | None = None  # piecewise-linear P or Q costs (MATPOWER model 1)
 
     @property
     def n(self) -> int:
         return int(self.bus.size)
+
+
+@dataclass(frozen=True)
+class PiecewiseCosts:
+    """Piecewise-linear costs, as MATPOWER's constrained cost variables: each term is a
+    convex cost max_s (slope_s X + intercept_s) ($/h) of one generator's X = P (MW) or Q
+    (Mvar); the solver adds a variable y >= every segment's line and pays y."""
+
+    gen: np.ndarray  # (n_terms,) generator index of each term
+    reactive: np.ndarray  # (n_terms,) bool: the term prices Q, not P
+    term: np.ndarray  # (n_segments,) term of each segment
+    slope: np.ndarray  # (n_segments,) $/MWh ($/Mvarh)
+    intercept: np.ndarray  # (n_segments,) $/h
+
+    @property
+    def n(self) -> int:
+        return int(self.gen.size)
 
 
 @dataclass(frozen=True)
@@ -135,10 +158,25 @@ class Network:
     solar: Solar
     demand: ControllableDemand
     source: str = field(default="", compare=False)
+    # Every reference bus (MATPOWER: one per island, each held at its own angle); None = ref_bus.
+    ref_buses: np.ndarray | None = field(default=None, compare=False)
+    notes: tuple[str, ...] = field(default=(), compare=False)  # what the reader did not model
 
     @property
     def n_bus(self) -> int:
         return self.buses.n
+
+    @property
+    def refs(self) -> np.ndarray:
+        """Indices of the reference buses (``ref_bus`` first)."""
+        if self.ref_buses is None:
+            return np.array([self.ref_bus], dtype=int)
+        return np.asarray(self.ref_buses, dtype=int)
+
+    def ref_angles_deg(self) -> np.ndarray:
+        """The angle each reference bus is held at (its case angle; 0 without one)."""
+        va = self.buses.va_deg
+        return np.zeros(self.refs.size) if va is None else np.asarray(va, float)[self.refs]
 
     def bus_index(self, bus_id: int) -> int:
         hits = np.flatnonzero(self.buses.ids == bus_id)
@@ -194,7 +232,7 @@ def validate(net: Network, where: str) -> None:
     b, br = net.buses, net.branches
     if b.n == 0:
         raise CaseError(f"{where}: the case has no buses")
-    if not 0 <= net.ref_bus < b.n:
+    if not 0 <= net.ref_bus < b.n or not np.all((net.refs >= 0) & (net.refs < b.n)):
         raise CaseError(f"{where}: no reference bus")
     for name, arr in (
         ("branch r", br.r_pu),
@@ -225,17 +263,22 @@ def validate(net: Network, where: str) -> None:
     islands = islanded_buses(net)
     if islands.size:
         ids = ", ".join(str(i) for i in b.ids[islands[:10]])
-        raise CaseError(f"{where}: buses not connected to the reference bus: {ids}")
+        more = f" and {islands.size - 10} more" if islands.size > 10 else ""
+        which = "the reference bus" if net.refs.size == 1 else "any reference bus"
+        raise CaseError(
+            f"{where}: buses not connected to {which}: {ids}{more} (every island needs a "
+            "reference bus)"
+        )
 
 
 def islanded_buses(net: Network) -> np.ndarray:
-    """Indices of buses with no path to the reference bus."""
+    """Indices of buses with no path to a reference bus."""
     from scipy.sparse.csgraph import connected_components
 
     n, br = net.n_bus, net.branches
     adj = sp.coo_matrix((np.ones(br.n), (br.f, br.t)), shape=(n, n))
     _, label = connected_components(adj, directed=False)
-    return np.flatnonzero(label != label[net.ref_bus])
+    return np.flatnonzero(~np.isin(label, label[net.refs]))
 
 
 def branch_flows(

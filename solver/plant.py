@@ -94,7 +94,7 @@ class Plant:
         p_gen, q_gen = np.zeros(n), np.zeros(n)
         np.add.at(p_gen, g.bus, plan.pg_mw[0])
         np.add.at(q_gen, g.bus, plan.qg_mvar[0])
-        pv = np.setdiff1d(np.unique(g.bus), [net.ref_bus])
+        pv = np.setdiff1d(np.unique(g.bus), net.refs)
         vm_set = plan.vm_pu[0].copy()
         pf = solve_power_flow(net, p_fix + p_gen, q_fix + q_gen, vm_set, pv, plan.va_deg[0])
         # Generators: set-points as planned; the slack's P and every generator bus's Q are
@@ -104,7 +104,7 @@ class Plant:
             at = np.flatnonzero(g.bus == bus)
             q_need = pf.q_inj_mvar[bus] - q_fix[bus]
             qg[at] = _share(q_need, plan.qg_mvar[0][at])
-            if bus == net.ref_bus:
+            if bus in net.refs:
                 pg[at] = _share(pf.p_inj_mw[bus] - p_fix[bus], plan.pg_mw[0][at])
         pf_mw, qf, pt_mw, qt = branch_flows(net, pf.vm_pu, pf.va_deg)
         b, br = net.buses, net.branches

@@ -43,7 +43,7 @@ def newton_power_flow(
     ybus: sp.csr_matrix,
     s_spec_pu: np.ndarray,
     v0: np.ndarray,
-    ref: int,
+    ref: int | np.ndarray,
     pv: np.ndarray,
     tol: float = 1e-10,
     max_iter: int = 30,
@@ -58,8 +58,8 @@ def newton_power_flow(
     ybus = sp.csr_matrix(ybus)
     n = ybus.shape[0]
     pv = np.asarray(pv, dtype=int).ravel()
-    if np.any(pv == ref):
-        raise ValueError("the reference bus cannot be a PV bus")
+    if np.isin(pv, ref).any():
+        raise ValueError("a reference bus cannot be a PV bus")
     is_pq = np.ones(n, dtype=bool)
     is_pq[pv], is_pq[ref] = False, False
     pq = np.flatnonzero(is_pq)
@@ -119,7 +119,7 @@ def solve_power_flow(
     s_spec = (np.asarray(p_inj_mw, float) + 1j * np.asarray(q_inj_mvar, float)) / net.base_mva
     va0 = np.zeros(n) if va_start_deg is None else np.asarray(va_start_deg, dtype=float)
     v0 = np.asarray(vm_set_pu, dtype=float) * np.exp(1j * np.deg2rad(va0))
-    v, converged, it, norm = newton_power_flow(ybus, s_spec, v0, net.ref_bus, pv, tol, max_iter)
+    v, converged, it, norm = newton_power_flow(ybus, s_spec, v0, net.refs, pv, tol, max_iter)
     with np.errstate(all="ignore"):
         s = v * np.conj(ybus @ v) * net.base_mva
     return PowerFlowResult(
