@@ -171,10 +171,11 @@ class EmpcModel:
         y0 = np.clip(y0, lo, hi)
         for idx in (lay.pg, lay.qg):
             a, b = lbx[idx], ubx[idx]
-            y0[idx] = np.where(
-                np.isfinite(a) & np.isfinite(b), (a + b) / 2,
-                np.where(np.isfinite(a), a + 1, np.where(np.isfinite(b), b - 1, 0.0)),
-            )
+            with np.errstate(invalid="ignore"):
+                y0[idx] = np.where(
+                    np.isfinite(a) & np.isfinite(b), (a + b) / 2,
+                    np.where(np.isfinite(a), a + 1, np.where(np.isfinite(b), b - 1, 0.0)),
+                )
         y0[lay.x] = np.clip(0.0, lo[lay.x], hi[lay.x])
         pwl = self.net.gens.pwl
         if pwl is not None and self.pwl_terms.size:

@@ -356,6 +356,7 @@ class Parser:
         self.depth = 0  # bracket nesting: inside [] or {} blanks separate elements
         self.paren = 0
         self.in_index = 0
+        self.assigning = ""  # the target being assigned, for messages ("mpc.gencost: ")
 
     def error(self, tok: Tok, msg: str) -> MFileError:
         return self.lex.error(tok.line, msg)
@@ -447,7 +448,9 @@ class Parser:
             self.lex.take()
             if not isinstance(expr, (Name, Field, Index)) or not _assignable(expr):
                 raise self.error(tok, "cannot assign to this expression")
+            self.assigning = _target_name(expr) + ": "
             value = self._expr()
+            self.assigning = ""
             self._end_statement()
             return Assign(tok.line, expr, value)
         if isinstance(expr, Name) and (expr.name == "define_constants"
@@ -684,7 +687,8 @@ class Parser:
                     continue
             tok = self.lex.peek()
             if tok.kind == "eof":
-                raise self.error(open_tok, f"'{open_tok.text}' is not closed with '{close}'")
+                raise self.error(open_tok, f"{self.assigning}'{open_tok.text}' is not closed "
+                                           f"with '{close}'")
             if tok.kind == "op" and tok.text == close:
                 self.lex.take()
                 break
@@ -720,6 +724,16 @@ def _assignable(node: Node) -> bool:
     if isinstance(node, Index):
         return isinstance(node.base, (Name, Field)) and _assignable(node.base)
     return False
+
+
+def _target_name(node: Node) -> str:
+    if isinstance(node, Name):
+        return node.name
+    if isinstance(node, Field):
+        return f"{_target_name(node.base)}.{node.name}"
+    if isinstance(node, Index):
+        return f"{_target_name(node.base)}(...)"
+    return "?"
 
 
 def _describe(tok: Tok) -> str:

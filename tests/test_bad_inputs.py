@@ -120,14 +120,14 @@ def test_matpower_islanded_buses(tmp_path):
     assert "not connected to the reference bus: 3" in msg
 
 
-def test_matpower_piecewise_linear_costs(tmp_path):
+def test_matpower_piecewise_linear_breakpoints_must_increase(tmp_path):
     lines = _lines()
     i = _find(lines, "2", "1500", after="mpc.gencost")
     for k in range(3):
-        lines[i + k] = "\t1\t0\t0\t2\t0\t0\t250\t2500;"
+        lines[i + k] = "\t1\t0\t0\t2\t250\t0\t250\t2500;"
     path, msg = _run_bad(tmp_path, "\n".join(lines), ".m", "pwl")
     assert f"{path}:{i + 1}:" in msg
-    assert "piecewise-linear" in msg
+    assert "breakpoints must increase" in msg
 
 
 def test_matpower_unclosed_matrix(tmp_path):

@@ -10,7 +10,8 @@ import scipy.sparse as sp
 from conftest import matpower_path
 from pypower.api import ppoption, runpf
 
-from solver.cases import _read_matrices, load_case
+from solver.cases import load_case
+from solver.mfile import read_mfile
 from solver.network import Network, branch_flows
 from solver.powerflow import PowerFlowResult, newton_power_flow, solve_power_flow
 
@@ -21,9 +22,9 @@ CASES = ["case9", "case30", "case118", "case300"]
 def _ppc(name: str) -> dict:
     """The PYPOWER case dict read from the MATPOWER file (the project's own matrix reader)."""
     path = matpower_path(name)
-    mats, scalars = _read_matrices(path.read_text(encoding="utf-8"), str(path))
-    table = {k: np.array([row for _, row in mats[k]]) for k in ("bus", "gen", "branch", "gencost")}
-    return {"version": "2", "baseMVA": float(scalars["baseMVA"]), **table}
+    fields = read_mfile(path.read_text(encoding="utf-8"), str(path)).fields
+    table = {k: fields[k] for k in ("bus", "gen", "branch", "gencost")}
+    return {"version": "2", "baseMVA": float(fields["baseMVA"][0, 0]), **table}
 
 
 @cache
