@@ -81,6 +81,8 @@ def load_case_and_profiles(
     case: str, profiles: Path | None, horizon: int, step_minutes: float | None
 ) -> tuple[Network, Profiles]:
     net = load_case(case)
+    for note in net.notes:  # what the case holds that the model leaves out
+        log.warning("warning: %s", note)
     path = profiles or case_profiles_path(case)
     if path is not None:
         prof = read_profiles(path, net)

@@ -85,8 +85,18 @@ class CentralizedSolver:
         ipopt = ipopt or IpoptSettings()
         m = self.model
         nlp = {"x": m.y, "p": m.p, "f": m.f, "g": m.g}
+        self._nlp, self._ipopt = nlp, ipopt
         self._cold = ca.nlpsol("empc_cold", "ipopt", nlp, ipopt.options(warm=False))
-        self._warm = ca.nlpsol("empc_warm", "ipopt", nlp, ipopt.options(warm=True))
+        self._warm_solver: ca.Function | None = None
+
+    @property
+    def _warm(self) -> ca.Function:
+        """The warm-start solver, built on first use (a single solve never needs it)."""
+        if self._warm_solver is None:
+            self._warm_solver = ca.nlpsol(
+                "empc_warm", "ipopt", self._nlp, self._ipopt.options(warm=True)
+            )
+        return self._warm_solver
 
     def solve(self, inp: EmpcInputs, warm: WarmStart | EmpcResult | None = None) -> EmpcResult:
         m = self.model

@@ -216,7 +216,7 @@ class Lexer:
         m = _FAST_ROW.match(self.text, self.pos)
         if m is None:
             return None
-        values = [float(v) for v in _SPLIT.split(m.group(1))]
+        values = [float(v.replace("d", "e").replace("D", "e")) for v in _SPLIT.split(m.group(1))]
         self.pos = m.end()
         if self.text[m.end() - 1 : m.end()] == "\n":
             self.line += 1
@@ -673,8 +673,8 @@ class Parser:
 
     def _matrix(self, open_tok: Tok) -> Matrix:
         close = "]" if open_tok.text == "[" else "}"
-        saved_paren, saved_index = self.paren, self.in_index
-        self.depth, self.paren, self.in_index = self.depth + 1, 0, 0
+        saved_paren = self.paren
+        self.depth, self.paren = self.depth + 1, 0
         rows: list[Row] = []
         current: list[Node] = []
         row_line = open_tok.line
@@ -712,7 +712,7 @@ class Parser:
             current.append(self._expr())
         if current:
             rows.append(Row(row_line, elems=current))
-        self.depth, self.paren, self.in_index = self.depth - 1, saved_paren, saved_index
+        self.depth, self.paren = self.depth - 1, saved_paren
         return Matrix(open_tok.line, rows, cell=close == "}")
 
 
@@ -808,8 +808,9 @@ class Evaluator:
                                           strict=False):
                     self.vars[name] = np.array([[float(col)]])
             elif isinstance(stmt, Command):
-                names = IDX_FUNCTIONS if stmt.name == "define_constants" else [stmt.name]
-                for fn in names:
+                if stmt.name != "define_constants":  # a bare idx_bus; binds nothing (MATLAB)
+                    continue
+                for fn in IDX_FUNCTIONS:
                     for name, col in IDX_FUNCTIONS[fn]:
                         self.vars[name] = np.array([[float(col)]])
             elif isinstance(stmt, If):
@@ -832,8 +833,6 @@ class Evaluator:
 
     def _assign(self, stmt: Assign) -> None:
         target, value = stmt.target, self.eval(stmt.value)
-        if isinstance(value, np.ndarray) and value.dtype == bool:
-            value = value.astype(float)
         if isinstance(target, Name):
             self.vars[target.name] = value
             return
@@ -1292,13 +1291,21 @@ def evaluate_expression(text: str, where: str = "<expr>") -> Any:
     """The value of one expression (for tests and tools): ``evaluate_expression('1+2')``."""
     program = parse(f"x__ = {text};", where)
     ev = Evaluator(where)
-    ev.run(program.body)
+    try:
+        ev.run(program.body)
+    except RecursionError:
+        raise MFileError(f"{where}:1: expression nested too deeply") from None
     return ev.vars["x__"]
 
 
 def read_mfile(text: str, where: str = "<case>", fast: bool = True) -> MCase:
     """Evaluate a case file's text; the struct it returns with the lines of its rows."""
     program = parse(text, where, fast=fast)
+    if program.output == "chgtab":
+        raise MFileError(
+            f"{where}: not a case: the file returns a change table (chgtab: contingencies or "
+            "scenarios for MATPOWER's apply_changes)"
+        )
     ev = Evaluator(where)
     try:
         ev.run(program.body)
