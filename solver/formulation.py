@@ -18,7 +18,9 @@ Constraints (paper eq. pbPm, pbQm, rlimits, flow limits):
   (Pg[k] - Pg[k-1]) / dT in [R_min, R_max]  (k = 0 against the last applied set-point)
   |S_end|^2 <= rate_a^2 at each owned branch end with a rating
   Va_f - Va_t in [angmin, angmax] where the case sets angle limits
-  y - slope_s X >= intercept_s for each segment s of a piecewise-linear cost of X = Pg or Qg
+  (y - slope_s X) / S >= intercept_s / S for each segment s of a piecewise-linear cost of
+  X = Pg or Qg, with y = S u and u the variable (S = baseMVA x the cost's mean slope, so u
+  moves like a dispatch in p.u.; see ``pwl_scales``)
   Va = the case's angle at every reference bus
 Objective: sum_k sum_g c2 Pg^2 + c1[k] Pg + c0 (+ qc2 Qg^2 + qc1 Qg + qc0) + sum y
 + sum_dc A[k] Pvg^2 + B[k] Pvg + C[k] ($/h with P in MW), divided by ``cost_scale``.
@@ -47,7 +49,7 @@ class Layout:
     pg: np.ndarray  # (T, n_gen_local)
     qg: np.ndarray  # (T, n_gen_local)
     pvg: np.ndarray  # (T, n_dc_local)
-    cc: np.ndarray  # (T, n_pwl_local): piecewise-linear cost variables ($/h)
+    cc: np.ndarray  # (T, n_pwl_local): piecewise-linear cost variables (u = y / S)
     x: np.ndarray  # (T, n_owned): x[k+1]
     n: int
 
@@ -154,7 +156,8 @@ class EmpcModel:
         ubg[rows.angle] = self.angle_limits_rad[:, 1]
         pwl = self.net.gens.pwl
         if pwl is not None:
-            lbg[rows.pwl] = pwl.intercept[self.pwl_segments]
+            seg = self.pwl_segments
+            lbg[rows.pwl] = pwl.intercept[seg] / pwl_scales(self.net)[pwl.term[seg]]
             ubg[rows.pwl] = INF
         return lbg, ubg
 
@@ -184,7 +187,8 @@ class EmpcModel:
             seg = self.pwl_segments
             gen_pos = np.searchsorted(self.gens, pwl.gen[pwl.term[seg]])
             x_idx = np.where(pwl.reactive[pwl.term[seg]], lay.qg[:, gen_pos], lay.pg[:, gen_pos])
-            lines = pwl.slope[seg] * y0[x_idx] * self.net.base_mva + pwl.intercept[seg]
+            lines = (pwl.slope[seg] * y0[x_idx] * self.net.base_mva + pwl.intercept[seg]
+                     ) / pwl_scales(self.net)[pwl.term[seg]]
             for t in range(self.pwl_terms.size):
                 mine = term_pos[pwl.term[seg]] == t
                 y0[lay.cc[:, t]] = lines[:, mine].max(axis=1)
@@ -198,6 +202,17 @@ class EmpcModel:
             if idx.size and self.T > 1:
                 out[idx[:-1]] = y[idx[1:]]
         return out
+
+
+def pwl_scales(net: Network) -> np.ndarray:
+    """S of each piecewise-linear cost term ($/h per unit of its variable): baseMVA x the mean
+    |slope| of its segments (at least 1 $/MWh), so the variable is of the size of a p.u.
+    dispatch and ALADIN's proximal term weighs it like one."""
+    pwl = net.gens.pwl
+    if pwl is None:
+        return np.zeros(0)
+    mean = np.bincount(pwl.term, np.abs(pwl.slope), pwl.n) / np.bincount(pwl.term, None, pwl.n)
+    return net.base_mva * np.maximum(mean, 1.0)
 
 
 def bus_fixed_injections_pu(net: Network, inp: EmpcInputs) -> tuple[np.ndarray, np.ndarray]:
@@ -358,7 +373,9 @@ def build_model(
         seg_term = term_pos[pwl.term[pwl_segments]]
         seg_gen = np.searchsorted(gens, pwl.gen[pwl.term[pwl_segments]])
         seg_q = pwl.reactive[pwl.term[pwl_segments]]
-        slope = _col(pwl.slope[pwl_segments])
+        term_scale = pwl_scales(net)[pwl_terms]
+        slope = _col(pwl.slope[pwl_segments] / term_scale[seg_term])
+        cc_scale = _col(term_scale)
     cost = 0
     p_bal, q_bal, ramp, flow, angle, pwl_rows = [], [], [], [], [], []
     for k in range(T):
@@ -393,7 +410,7 @@ def build_model(
             x_q = qgk[seg_gen.tolist()] * base
             x_seg = ca.vertcat(*[x_q[j] if seg_q[j] else x_p[j] for j in range(seg_gen.size)])
             pwl_rows.append(cck[seg_term.tolist()] - slope * x_seg)
-            cost += ca.sum1(cck)
+            cost += ca.sum1(cc_scale * cck)
         else:
             pwl_rows.append(ca.SX(0, 1))
         cost += ca.sum1(bid_a[k, :].T * pvg_mw**2 + bid_b[k, :].T * pvg_mw + bid_c[k, :].T)
