@@ -152,9 +152,17 @@ def partition(net: Network, T: int, dt_h: float) -> Partition:
 def auto_cost_scale(net: Network, inp: EmpcInputs) -> float:
     """baseMVA x the mean marginal cost at mid dispatch ($/MWh): makes multipliers O(1)."""
     g = net.gens
-    mid = np.clip((g.pmin_mw + g.pmax_mw) / 2, 0, None)
+    lo = np.where(np.isfinite(g.pmin_mw), g.pmin_mw, 0.0)
+    hi = np.where(np.isfinite(g.pmax_mw), g.pmax_mw, lo)  # Inf: no limit, take Pmin
+    mid = np.clip((lo + hi) / 2, 0, None)
     c1 = np.where(g.price_following, float(np.mean(inp.price_usd_per_mwh)), g.c1)
-    marginal = float(np.mean(np.abs(2 * g.c2 * mid + c1)))
+    each = np.abs(2 * g.c2 * mid + c1)
+    if g.pwl is not None:  # a piecewise-linear P cost: its mean slope
+        p_terms = np.flatnonzero(~g.pwl.reactive)
+        slope = np.bincount(g.pwl.term, np.abs(g.pwl.slope), g.pwl.n)
+        count = np.bincount(g.pwl.term, None, g.pwl.n)
+        np.add.at(each, g.pwl.gen[p_terms], slope[p_terms] / count[p_terms])
+    marginal = float(np.mean(each))
     return net.base_mva * max(marginal, 1.0)
 
 

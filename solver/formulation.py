@@ -233,6 +233,27 @@ def generator_c1(net: Network, inp: EmpcInputs) -> np.ndarray:
     return c1
 
 
+def generator_cost_usd_per_h(
+    net: Network, c1: np.ndarray, pg_mw: np.ndarray, qg_mvar: np.ndarray
+) -> float:
+    """The generators' cost rate ($/h) at one interval's dispatch: polynomial P costs with
+    the linear coefficients ``c1``, reactive power costs and piecewise-linear costs (the
+    largest of each cost's lines, as its cost variable is at the optimum)."""
+    g = net.gens
+    cost = float(np.sum(g.c2 * pg_mw**2 + c1 * pg_mw + g.c0))
+    if g.qc2 is not None:
+        cost += float(np.sum(g.qc2 * qg_mvar**2 + g.qc1 * qg_mvar + g.qc0))
+    if g.pwl is not None:
+        pwl = g.pwl
+        x = np.where(pwl.reactive[pwl.term], qg_mvar[pwl.gen[pwl.term]],
+                     pg_mw[pwl.gen[pwl.term]])
+        lines = pwl.slope * x + pwl.intercept
+        best = np.full(pwl.n, -np.inf)
+        np.maximum.at(best, pwl.term, lines)
+        cost += float(np.sum(best))
+    return cost
+
+
 def vg_max_mw(net: Network, inp: EmpcInputs) -> np.ndarray:
     """(T, n_dc) P_VG_max: a fraction of the participant's load forecast (paper: 20%)."""
     d = net.demand

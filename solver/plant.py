@@ -14,7 +14,11 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from solver.formulation import bus_fixed_injections_pu, generator_c1
+from solver.formulation import (
+    bus_fixed_injections_pu,
+    generator_c1,
+    generator_cost_usd_per_h,
+)
 from solver.inputs import EmpcInputs, Profiles
 from solver.network import Network, branch_flows
 from solver.powerflow import solve_power_flow
@@ -113,7 +117,7 @@ class Plant:
         s_end = np.maximum(np.hypot(pf_mw, qf), np.hypot(pt_mw, qt))
         f_viol = np.where(br.rate_a_mva > 0, s_end - br.rate_a_mva, 0.0)
         c1 = generator_c1(net, inp)[0]
-        cost = float(np.sum(g.c2 * pg**2 + c1 * pg + g.c0))
+        cost = generator_cost_usd_per_h(net, c1, pg, qg)
         cost += float(np.sum(inp.bid_a[0] * pvg**2 + inp.bid_b[0] * pvg + inp.bid_c[0]))
         return Measurement(
             converged=pf.converged,

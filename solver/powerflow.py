@@ -98,7 +98,10 @@ def newton_power_flow(
             if not (np.all(np.isfinite(v_new)) and np.isfinite(norm_new)):
                 break
             v, f, norm, it = v_new, f_new, norm_new, it + 1
-    return v, bool(norm <= tol), it, norm
+    # Converged at ``tol``, or where rounding stops Newton short of it: the mismatch cannot
+    # fall below about eps x the largest admittance (feeders with 1e-4 p.u. lines: ~1e-10).
+    floor = 100 * np.finfo(float).eps * (abs(ybus).max() if ybus.nnz else 0.0)
+    return v, bool(norm <= max(tol, floor)), it, norm
 
 
 def solve_power_flow(
