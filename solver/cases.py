@@ -202,7 +202,7 @@ def _matpower_network(mc: MCase, where: str) -> Network:
             raise m.error(row, f"{what} refers to unknown bus {value:g}")
         return index.get(int(value))
 
-    cols = {c: bus.column(c, rows=keep_bus) for c in (2, 3, 4, 5, 8, 9)}
+    cols = {c: bus.column(c, rows=keep_bus) for c in (2, 3, 4, 5, 7, 8, 9)}
     area = bus.integers(6, "the area", rows=keep_bus)
     vmax, vmin = (bus.column(c, allow_inf=True, rows=keep_bus) for c in (11, 12))
     base_kv = bus.column(9, rows=keep_bus)
@@ -221,6 +221,7 @@ def _matpower_network(mc: MCase, where: str) -> Network:
         energy_max_pu_h=np.zeros(b.size),
         base_kv=base_kv[b],
         va_deg=cols[8][b],
+        vm_pu=cols[7][b],
     )
 
     # Branches: in service (status non-zero) between buses that are not isolated.

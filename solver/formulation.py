@@ -162,14 +162,20 @@ class EmpcModel:
         return lbg, ubg
 
     def flat_start(self, inp: EmpcInputs) -> np.ndarray:
-        """A starting point: |V| = 1 (clipped to limits), angles at the first reference
-        angle, dispatch mid-range (as MATPOWER: 1 p.u. inside a one-sided limit, 0 with
-        none), each cost variable on its highest segment there."""
+        """A starting point: the case's voltages where it has them (a MATPOWER case's VM and
+        VA, as MATPOWER's ``opf.start = 2``), else |V| = 1 and the reference angle, clipped
+        to the limits; dispatch mid-range (as MATPOWER: 1 p.u. inside a one-sided limit, 0
+        with none), each cost variable on its highest segment there."""
         lbx, ubx = self.bounds(inp)
         lay = self.layout
         y0 = np.zeros(lay.n)
-        y0[lay.vm] = 1.0
-        y0[lay.va] = np.deg2rad(self.net.ref_angles_deg()[0])
+        b = self.net.buses
+        if b.vm_pu is not None and b.va_deg is not None:  # the case's own voltages
+            y0[lay.vm] = b.vm_pu[self.local_buses]
+            y0[lay.va] = np.deg2rad(b.va_deg[self.local_buses])
+        else:
+            y0[lay.vm] = 1.0
+            y0[lay.va] = np.deg2rad(self.net.ref_angles_deg()[0])
         lo, hi = np.where(np.isfinite(lbx), lbx, -1e3), np.where(np.isfinite(ubx), ubx, 1e3)
         y0 = np.clip(y0, lo, hi)
         for idx in (lay.pg, lay.qg):

@@ -32,6 +32,7 @@ class Buses:
     energy_max_pu_h: np.ndarray
     base_kv: np.ndarray
     va_deg: np.ndarray | None = None  # the case's angles; a reference bus is held at its own
+    vm_pu: np.ndarray | None = None  # the case's |V| (MATPOWER VM), a solve's starting point
 
     @property
     def n(self) -> int:

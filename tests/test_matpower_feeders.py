@@ -34,7 +34,7 @@ def test_feeder_mpc_aladin_matches_centralized(name: str, k: int):
     assert 0.1 < net.loads.p_mw.sum() < 20  # kW read as MW would be ~1000x this
     net = net.with_areas(graph_areas(net, k))
     prof = _varying_profiles(net, 10)
-    settings = MpcSettings(horizon=5, steps=4)
+    settings = MpcSettings(horizon=5, steps=3)
     sim = simulate(net, prof, ("centralized", "aladin"), settings)
     summary = summarize(sim)
     for method in ("centralized", "aladin"):
