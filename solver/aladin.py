@@ -35,13 +35,17 @@ log = logging.getLogger("dempc.aladin")
 
 @dataclass(frozen=True)
 class AladinSettings:
-    """The paper's schedule as defaults: rho 1e2 -> 1e5 (x1.5), mu 1e3 -> 1e5 (x2), full steps."""
+    """The paper's schedule as defaults: rho 1e2 -> 1e5 (x1.5), mu 1e3 (x2) -> 1e8, full
+    steps. mu, the coordination QP's penalty on its consensus slack, goes past the paper's
+    1e5: across a short low-impedance tie line (MATPOWER's case69 and case141 cut into 3-4
+    graph areas) a consensus gap of 1e-5 in |V| is megawatts of flow, and at mu = 1e5 the QP
+    keeps the gap in its slack instead of closing it (consensus stalled at 4.5e-5)."""
 
     rho0: float = 1e2
     rho_max: float = 1e5
     rho_factor: float = 1.5
     mu0: float = 1e3
-    mu_max: float = 1e5
+    mu_max: float = 1e8
     mu_factor: float = 2.0
     eps: float = 1e-6  # stop: consensus violation (max abs, p.u./rad) <= eps ...
     # ... and the dual residual rho ||y - z||_inf <= dual_eps (scaled cost units). With rho at
