@@ -71,6 +71,9 @@ def test_data_file_as_matpower(path: Path):
         assert reason in msg, msg
         return
     net = load_case(path)
+    if status == "timeout":
+        pytest.skip(f"{path.stem} reads ({net.n_bus} buses); MATPOWER's runopf did not finish "
+                    "within make_reference.py's timeout, so there is nothing to compare with")
     assert status in ("solved", "fails"), f"no usable reference for {path.stem}: {status}"
     res = _solve(net, 3000 if path.stem == "case2848rte" else 500)
     if status == "fails":
