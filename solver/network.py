@@ -235,20 +235,21 @@ def validate(net: Network, where: str) -> None:
         raise CaseError(f"{where}: the case has no buses")
     if not 0 <= net.ref_bus < b.n or not np.all((net.refs >= 0) & (net.refs < b.n)):
         raise CaseError(f"{where}: no reference bus")
-    for name, arr in (
-        ("branch r", br.r_pu),
-        ("branch x", br.x_pu),
-        ("branch b", br.b_pu),
-        ("bus vmin", b.vmin_pu),
-        ("bus vmax", b.vmax_pu),
-        ("gen pmax", net.gens.pmax_mw),
-        ("gen pmin", net.gens.pmin_mw),
-        ("load p", net.loads.p_mw),
-        ("load q", net.loads.q_mvar),
+    for name, arr, limit in (
+        ("branch r", br.r_pu, False),
+        ("branch x", br.x_pu, False),
+        ("branch b", br.b_pu, False),
+        ("bus vmin", b.vmin_pu, True),  # limits may be +-Inf: no limit (MATPOWER)
+        ("bus vmax", b.vmax_pu, True),
+        ("gen pmax", net.gens.pmax_mw, True),
+        ("gen pmin", net.gens.pmin_mw, True),
+        ("load p", net.loads.p_mw, False),
+        ("load q", net.loads.q_mvar, False),
     ):
-        bad = np.flatnonzero(~np.isfinite(arr))
+        bad = np.flatnonzero(np.isnan(arr) if limit else ~np.isfinite(arr))
         if bad.size:
-            raise CaseError(f"{where}: {name} of element {bad[0] + 1} is not a finite number")
+            what = "a number" if limit else "a finite number"
+            raise CaseError(f"{where}: {name} of element {bad[0] + 1} is not {what}")
     zero = np.flatnonzero((br.r_pu == 0) & (br.x_pu == 0))
     if zero.size:
         k = zero[0]
