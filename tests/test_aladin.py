@@ -174,7 +174,9 @@ def test_solve_command_splits_a_case_into_graph_areas():
 
 def test_damped_step_rule_also_converges(peak):
     net, inp, ref = peak
-    settings = replace(AladinSettings(), step_rule="damped")
+    # With the paper's mu_max (1e5) the consensus violation grows at some iteration of this
+    # window, so the rule has a step to damp (with 1e8 it never grows here).
+    settings = replace(AladinSettings(), step_rule="damped", mu_max=1e5)
     with AladinSolver(net, 5, inp.dt_h, settings) as solver:
         res = solver.solve(inp)
     assert res.status == "optimal" and res.iterations <= 30
