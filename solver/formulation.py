@@ -89,8 +89,11 @@ class EmpcModel:
     n_p: int
     flow_rate_pu: np.ndarray  # (n_limited_ends,) rating of each limited end
     angle_limits_rad: np.ndarray  # (n_angle_limited, 2)
-    pwl_terms: np.ndarray  # global indices of the piecewise-linear cost terms owned
-    pwl_segments: np.ndarray  # global indices of their segments
+    # Each owned piecewise-linear segment s (row u[term] - slope X >= lb, scaled by S):
+    pwl_seg_term: np.ndarray  # (n_seg,) position of its term in layout.cc
+    pwl_seg_x: np.ndarray  # (T, n_seg) index in y of its X (Pg or Qg, p.u.)
+    pwl_seg_slope: np.ndarray  # (n_seg,) slope / S, per MW (Mvar)
+    pwl_seg_lb: np.ndarray  # (n_seg,) intercept / S
 
     @property
     def copies(self) -> np.ndarray:
@@ -154,11 +157,8 @@ class EmpcModel:
         ubg[rows.flow] = self.flow_rate_pu**2
         lbg[rows.angle] = self.angle_limits_rad[:, 0]
         ubg[rows.angle] = self.angle_limits_rad[:, 1]
-        pwl = self.net.gens.pwl
-        if pwl is not None:
-            seg = self.pwl_segments
-            lbg[rows.pwl] = pwl.intercept[seg] / pwl_scales(self.net)[pwl.term[seg]]
-            ubg[rows.pwl] = INF
+        lbg[rows.pwl] = self.pwl_seg_lb
+        ubg[rows.pwl] = INF
         return lbg, ubg
 
     def flat_start(self, inp: EmpcInputs) -> np.ndarray:
@@ -186,18 +186,11 @@ class EmpcModel:
                     np.where(np.isfinite(a), a + 1, np.where(np.isfinite(b), b - 1, 0.0)),
                 )
         y0[lay.x] = np.clip(0.0, lo[lay.x], hi[lay.x])
-        pwl = self.net.gens.pwl
-        if pwl is not None and self.pwl_terms.size:
-            term_pos = -np.ones(pwl.n, dtype=int)
-            term_pos[self.pwl_terms] = np.arange(self.pwl_terms.size)
-            seg = self.pwl_segments
-            gen_pos = np.searchsorted(self.gens, pwl.gen[pwl.term[seg]])
-            x_idx = np.where(pwl.reactive[pwl.term[seg]], lay.qg[:, gen_pos], lay.pg[:, gen_pos])
-            lines = (pwl.slope[seg] * y0[x_idx] * self.net.base_mva + pwl.intercept[seg]
-                     ) / pwl_scales(self.net)[pwl.term[seg]]
-            for t in range(self.pwl_terms.size):
-                mine = term_pos[pwl.term[seg]] == t
-                y0[lay.cc[:, t]] = lines[:, mine].max(axis=1)
+        if self.pwl_seg_term.size:
+            lines = self.pwl_seg_slope * y0[self.pwl_seg_x] * self.net.base_mva + self.pwl_seg_lb
+            top = np.full(lay.cc.shape, -INF)
+            np.maximum.at(top.T, self.pwl_seg_term, lines.T)
+            y0[lay.cc] = top
         return y0
 
     def shift(self, y: np.ndarray) -> np.ndarray:
@@ -393,16 +386,19 @@ def build_model(
     )
     if q_cost:
         qc2, qc1, qc0 = (_col(a[gens]) for a in (g_all.qc2, g_all.qc1, g_all.qc0))
+    # segment j: u[term] - slope_j / S X_j >= intercept_j / S, X_j its generator's Pg or Qg
+    seg_term, seg_slope, seg_lb = np.zeros(0, dtype=int), np.zeros(0), np.zeros(0)
+    seg_x = np.zeros((T, 0), dtype=int)
     if nc:
-        # segment j: y[term] - slope * X[gen] (X = Pg or Qg in MW / Mvar) >= intercept
         term_pos = -np.ones(pwl.n, dtype=int)
         term_pos[pwl_terms] = np.arange(nc)
         seg_term = term_pos[pwl.term[pwl_segments]]
         seg_gen = np.searchsorted(gens, pwl.gen[pwl.term[pwl_segments]])
-        seg_q = pwl.reactive[pwl.term[pwl_segments]]
+        seg_x = np.where(pwl.reactive[pwl.term[pwl_segments]], qg[:, seg_gen], pg[:, seg_gen])
         term_scale = pwl_scales(net)[pwl_terms]
-        slope = _col(pwl.slope[pwl_segments] / term_scale[seg_term])
-        cc_scale = _col(term_scale)
+        seg_slope = pwl.slope[pwl_segments] / term_scale[seg_term]
+        seg_lb = pwl.intercept[pwl_segments] / term_scale[seg_term]
+        slope, cc_scale = _col(seg_slope), _col(term_scale)
     cost = 0
     p_bal, q_bal, ramp, flow, angle, pwl_rows = [], [], [], [], [], []
     for k in range(T):
@@ -433,9 +429,7 @@ def build_model(
             cost += ca.sum1(qc2 * qg_mvar**2 + qc1 * qg_mvar + qc0)
         if nc:
             cck = y[cc[k].tolist()]
-            x_p = pg_mw[seg_gen.tolist()]
-            x_q = qgk[seg_gen.tolist()] * base
-            x_seg = ca.vertcat(*[x_q[j] if seg_q[j] else x_p[j] for j in range(seg_gen.size)])
+            x_seg = y[seg_x[k].tolist()] * base
             pwl_rows.append(cck[seg_term.tolist()] - slope * x_seg)
             cost += ca.sum1(cc_scale * cck)
         else:
@@ -472,6 +466,8 @@ def build_model(
         n_p=n_p,
         flow_rate_pu=rate[limited],
         angle_limits_rad=angle_limits,
-        pwl_terms=pwl_terms,
-        pwl_segments=pwl_segments,
+        pwl_seg_term=seg_term,
+        pwl_seg_x=seg_x,
+        pwl_seg_slope=np.asarray(seg_slope, dtype=float),
+        pwl_seg_lb=np.asarray(seg_lb, dtype=float),
     )
