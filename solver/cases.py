@@ -205,7 +205,6 @@ def _matpower_network(mc: MCase, where: str) -> Network:
     cols = {c: bus.column(c, rows=keep_bus) for c in (2, 3, 4, 5, 7, 8, 9)}
     area = bus.integers(6, "the area", rows=keep_bus)
     vmax, vmin = (bus.column(c, allow_inf=True, rows=keep_bus) for c in (11, 12))
-    base_kv = bus.column(9, rows=keep_bus)
     b = keep_bus
     refs = np.flatnonzero(btype[b] == 3)
     if refs.size == 0:
@@ -219,7 +218,7 @@ def _matpower_network(mc: MCase, where: str) -> Network:
         bs_mvar=cols[5][b],
         energy_min_pu_h=np.zeros(b.size),
         energy_max_pu_h=np.zeros(b.size),
-        base_kv=base_kv[b],
+        base_kv=cols[9][b],
         va_deg=cols[8][b],
         vm_pu=cols[7][b],
     )
