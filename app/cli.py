@@ -313,6 +313,120 @@ def _sim_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
+# ----------------------------------------------------------------------------- the service
+
+db_app = typer.Typer(help="The service's database (DATABASE_URL).", no_args_is_help=True)
+app.add_typer(db_app, name="db")
+
+
+class _JsonLogs(logging.Formatter):
+    """One JSON object per line: time, level, logger, message (structured logs)."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        entry = {"time": datetime.fromtimestamp(record.created).astimezone().isoformat(),
+                 "level": record.levelname.lower(), "logger": record.name,
+                 "message": record.getMessage()}
+        if record.exc_info:
+            entry["error"] = self.formatException(record.exc_info)
+        return json.dumps(entry)
+
+
+def _service_logging() -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_JsonLogs())
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(logging.INFO)
+    for name in ("uvicorn", "uvicorn.error", "uvicorn.access"):
+        logging.getLogger(name).handlers[:] = []
+        logging.getLogger(name).propagate = True
+
+
+def _settings():  # noqa: ANN202 - pydantic-settings import kept out of solve/simulate
+    from pydantic import ValidationError
+
+    from app.settings import Settings
+
+    try:
+        return Settings()
+    except ValidationError as exc:
+        e = exc.errors()[0]
+        _fail(f"setting DEMPC_{str(e['loc'][0]).upper()}: {e['msg']}", 2)
+
+
+@db_app.command("upgrade")
+def db_upgrade(revision: Annotated[str, typer.Argument(help="Alembic revision")] = "head"
+               ) -> None:
+    """Apply the database migrations (an empty database gets every table)."""
+    from app.db import upgrade
+
+    s = _settings()
+    upgrade(s.database_url, revision)
+    typer.echo(f"dempc: database at revision {revision}: {_safe_url(s.database_url)}")
+
+
+def _safe_url(url: str) -> str:
+    from sqlalchemy.engine import make_url
+
+    return make_url(url).render_as_string(hide_password=True)
+
+
+@app.command()
+def serve(
+    host: Annotated[str, typer.Option(help="Interface to listen on")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="TCP port")] = 8000,
+) -> None:
+    """Run the market service (REST API under /v1, docs at /docs). Settings come from the
+    environment: DATABASE_URL, DEMPC_FEEDER, DEMPC_OPERATOR_CLIENT_ID, ... (README)."""
+    import uvicorn
+
+    from app.service import create_app
+
+    _service_logging()
+    s = _settings()
+    try:
+        api = create_app(s)
+    except CaseError as exc:
+        _fail(f"DEMPC_FEEDER: {exc}", 2)
+    except ValueError as exc:
+        _fail(str(exc), 2)
+    log.info("dempc-market: feeder %s, database %s, API docs at http://%s:%d/docs",
+             s.feeder, _safe_url(s.database_url), host, port)
+    uvicorn.run(api, host=host, port=port, log_config=None)
+
+
+@app.command()
+def rerun(
+    run_id: Annotated[int, typer.Argument(help="The run to solve again")],
+    method: Annotated[str | None, typer.Option(help="Solve with another method")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON object on stdout")] = False,
+) -> None:
+    """Solve a stored run's recorded inputs again and report the difference from its stored
+    prices (0 up to the solver's tolerance)."""
+    from app.db import make_engine, session_factory
+    from app.feeder import load_feeder
+    from app.market.errors import MarketError
+    from app.market.rerun import rerun as do_rerun
+
+    s = _settings()
+    try:
+        feeder = load_feeder(s.feeder, s.timezone)
+        factory = session_factory(make_engine(s.database_url))
+        with factory() as db, _stdout_to_stderr():
+            rep = do_rerun(db, feeder, run_id, method)
+    except (CaseError, MarketError) as exc:
+        _fail(str(exc), 2)
+    if as_json:
+        typer.echo(json.dumps(json_safe(rep)))
+        return
+    typer.echo(f"run {rep['run_id']} ({rep['interval_start']}, stored {rep['stored_status']}): "
+               f"{rep['method']} {rep['status']} in {rep['iterations']} iterations")
+    if rep["max_lmp_difference_usd_per_mwh"] is not None:
+        typer.echo(f"  max |LMP - stored|: {rep['max_lmp_difference_usd_per_mwh']:.3e} $/MWh")
+        typer.echo("  max |VG - stored|:  "
+                   f"{rep['max_virtual_generation_difference_mw']:.3e} MW")
+
+
 def main() -> None:
     logging.basicConfig(level=logging.WARNING, format="%(message)s", stream=sys.stderr)
     np.set_printoptions(precision=4, suppress=True)

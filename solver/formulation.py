@@ -254,7 +254,10 @@ def generator_cost_usd_per_h(
 
 
 def vg_max_mw(net: Network, inp: EmpcInputs) -> np.ndarray:
-    """(T, n_dc) P_VG_max: a fraction of the participant's load forecast (paper: 20%)."""
+    """(T, n_dc) P_VG_max: the offered MW where the inputs carry them, else a fraction of
+    the participant's load forecast (paper: 20%)."""
+    if inp.vg_max_mw is not None:
+        return np.maximum(np.asarray(inp.vg_max_mw, float).reshape(inp.T, net.demand.n), 0.0)
     d = net.demand
     return np.maximum(inp.load_p_mw[:, d.load], 0.0) * d.vg_max_fraction
 

@@ -51,6 +51,9 @@ class EmpcInputs:
     bid_c: np.ndarray
     x0_pu_h: np.ndarray  # (n_bus,)  measured bus energy state
     pg_prev_mw: np.ndarray  # (n_gen,)  last applied P_GC; NaN = no ramp limit at k = 0
+    # (T, n_dc) the most each resource may give up (MW), as the market's offers set it;
+    # None = the case's rule, vg_max_fraction x its load's forecast (the paper: 20%).
+    vg_max_mw: np.ndarray | None = None
 
     @property
     def T(self) -> int:

@@ -1,0 +1,1 @@
+"""The HTTP layer: thin routers that translate requests into calls of ``app.market``."""

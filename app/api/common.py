@@ -1,0 +1,108 @@
+"""Shared pieces of the routers: error responses for the OpenAPI document, local times,
+pagination, and Idempotency-Key replay."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable
+from datetime import datetime
+from typing import Any
+
+from fastapi.encoders import jsonable_encoder
+from fastapi.responses import JSONResponse
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from app.api.problems import PROBLEM
+from app.api.schemas import decode_cursor
+from app.auth import Principal
+from app.market.errors import Conflict, Invalid
+from app.models import IdempotencyRecord
+
+_PROBLEM_SCHEMA = {
+    "type": "object",
+    "properties": {
+        "type": {"type": "string"}, "title": {"type": "string"},
+        "status": {"type": "integer"}, "detail": {"type": "string"},
+        "errors": {"type": "array", "items": {"type": "object", "properties": {
+            "pointer": {"type": "string"}, "parameter": {"type": "string"},
+            "header": {"type": "string"}, "detail": {"type": "string"}}}},
+    },
+    "required": ["type", "title", "status", "detail"],
+}
+_EXAMPLES = {
+    400: ("Bad request", "unsupported grant_type 'password'"),
+    401: ("Unauthorized", "the access token has expired"),
+    403: ("Forbidden", "this needs the operator scope"),
+    404: ("Not found", "no bid 17"),
+    409: ("Conflict", "the gate of interval 2026-07-15T15:00:00Z has closed"),
+    413: ("Content too large", "the body exceeds 1000000 bytes"),
+    422: ("Invalid request", "/bids/0/p_flex_mw: Input should be greater than or equal to 0"),
+    429: ("Too many requests", "more than 600 requests a minute; retry in 12 s"),
+}
+
+
+def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` entries for these problem statuses."""
+    out: dict[int | str, dict[str, Any]] = {}
+    for c in codes:
+        title, detail = _EXAMPLES[c]
+        example = {"type": "https://dempc-market.example/problems/" +
+                   title.lower().replace(" ", "-"), "title": title, "status": c,
+                   "detail": detail}
+        if c == 422:
+            example["errors"] = [{"pointer": "/bids/0/p_flex_mw",
+                                  "detail": "Input should be greater than or equal to 0"}]
+        out[c] = {"description": title, "content": {PROBLEM: {"schema": _PROBLEM_SCHEMA,
+                                                              "example": example}}}
+    return out
+
+
+AUTH_ERRORS = (401, 403, 429)
+
+
+def local(t: datetime | None, tz: Any) -> datetime | None:
+    return None if t is None else t.astimezone(tz)
+
+
+def cursor_of(cursor: str | None) -> int:
+    try:
+        return decode_cursor(cursor)
+    except ValueError as exc:
+        raise Invalid(str(exc), None, errors=[{"parameter": "cursor", "detail": str(exc)}]
+                      ) from None
+
+
+def idempotent(db: Session, who: Principal, key: str | None, body: Any, status: int,
+               now: datetime, produce: Callable[[], Any]) -> JSONResponse:
+    """Run ``produce`` once per (client, Idempotency-Key): a retry with the same key and body
+    gets the first answer again and stores nothing; the same key with another body is 422."""
+    if key is None:
+        return JSONResponse(jsonable_encoder(produce()), status_code=status)
+    if not 1 <= len(key) <= 255 or not key.isprintable():
+        raise Invalid("Idempotency-Key must be 1 to 255 printable characters", None,
+                      errors=[{"header": "Idempotency-Key", "detail": "1-255 printable"}])
+    fingerprint = hashlib.sha256(json.dumps(jsonable_encoder(body), sort_keys=True)
+                                 .encode()).hexdigest()
+    old = db.scalar(select(IdempotencyRecord).where(IdempotencyRecord.client_pk == who.client_pk,
+                                                    IdempotencyRecord.key == key))
+    if old is not None:
+        if old.request_hash != fingerprint:
+            raise Invalid("this Idempotency-Key was used with another request body", None,
+                          errors=[{"header": "Idempotency-Key", "detail": "reused"}])
+        return JSONResponse(old.response, status_code=old.status_code,
+                            headers={"Idempotent-Replayed": "true"})
+    record = IdempotencyRecord(client_pk=who.client_pk, key=key, request_hash=fingerprint,
+                               status_code=status, response=None, created_at=now)
+    try:
+        with db.begin_nested():
+            db.add(record)
+            db.flush()
+    except IntegrityError:
+        raise Conflict("a request with this Idempotency-Key is in progress; retry") from None
+    content = jsonable_encoder(produce())
+    record.response = content
+    return JSONResponse(content, status_code=status)
+

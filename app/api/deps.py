@@ -1,0 +1,71 @@
+"""Dependencies: the market, a database session (one transaction per request), the caller."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, Request
+from fastapi.openapi.models import OAuthFlowClientCredentials, OAuthFlows
+from fastapi.security import OAuth2
+from sqlalchemy.orm import Session
+
+from app.auth import AuthError, Principal, authenticate
+from app.market.errors import Forbidden, MarketError
+from app.service import Market
+
+oauth2 = OAuth2(
+    flows=OAuthFlows(clientCredentials=OAuthFlowClientCredentials(
+        tokenUrl="/v1/auth/token",
+        scopes={"operator": "run the market", "participant": "bid and read one's own"})),
+    scheme_name="client_credentials", auto_error=False,
+    description="OAuth2 client credentials (as OpenADR 3): POST /v1/auth/token",
+)
+
+
+class TooManyRequests(MarketError):
+    status, title = 429, "Too many requests"
+
+
+def get_market(request: Request) -> Market:
+    return request.app.state.market
+
+
+MarketDep = Annotated[Market, Depends(get_market)]
+
+
+def get_db(market: MarketDep) -> Iterator[Session]:
+    with market.factory() as db, db.begin():
+        yield db
+
+
+DbDep = Annotated[Session, Depends(get_db)]
+
+
+def get_principal(market: MarketDep, authorization: Annotated[str | None, Depends(oauth2)]
+                  ) -> Principal:
+    if not authorization:
+        raise AuthError("invalid_request", "send Authorization: Bearer <access_token>")
+    scheme, _, token = authorization.partition(" ")
+    if scheme.lower() != "bearer" or not token.strip():
+        raise AuthError("invalid_request", "the Authorization header must be Bearer <token>")
+    with market.factory() as db:
+        who = authenticate(db, token.strip(), market.clock.now())
+    wait = market.limiter.check(who.client_id)
+    if wait is not None:
+        raise TooManyRequests(f"more than {market.settings.rate_limit_per_minute} requests a "
+                              f"minute; retry in {wait:.0f} s", None,
+                              retry_after_seconds=round(wait, 1))
+    return who
+
+
+PrincipalDep = Annotated[Principal, Depends(get_principal)]
+
+
+def get_operator(who: PrincipalDep) -> Principal:
+    if not who.is_operator:
+        raise Forbidden("this needs the operator scope")
+    return who
+
+
+OperatorDep = Annotated[Principal, Depends(get_operator)]

@@ -1,0 +1,62 @@
+"""The OAuth2 token endpoint (client credentials, as OpenADR 3)."""
+
+from __future__ import annotations
+
+import base64
+import binascii
+from typing import Annotated
+
+from fastapi import APIRouter, Form, Header
+from fastapi.responses import JSONResponse
+
+from app.api.common import errors
+from app.api.deps import MarketDep
+from app.api.problems import problem, unauthorized
+from app.api.schemas import TokenOut
+from app.auth import AuthError, issue_token
+from app.db import transaction
+
+router = APIRouter(tags=["auth"])
+
+
+@router.post(
+    "/auth/token", response_model=TokenOut, summary="Exchange client credentials for a token",
+    description="`grant_type=client_credentials` with `client_id` and `client_secret` as "
+    "form fields (or HTTP Basic). The token is sent as `Authorization: Bearer ...` and "
+    "expires after `expires_in` seconds.",
+    responses=errors(400, 401, 422, 429),
+)
+def token(
+    market: MarketDep,
+    grant_type: Annotated[str, Form(examples=["client_credentials"])],
+    client_id: Annotated[str | None, Form(examples=["participant-1-3fa2c9d1"])] = None,
+    client_secret: Annotated[str | None, Form()] = None,
+    authorization: Annotated[str | None, Header(include_in_schema=False)] = None,
+) -> JSONResponse:
+    if grant_type != "client_credentials":
+        return problem(400, "Bad request", f"unsupported grant_type {grant_type!r}; use "
+                       "client_credentials", "unsupported-grant-type",
+                       error="unsupported_grant_type")
+    if authorization and authorization.lower().startswith("basic ") and not client_id:
+        try:
+            raw = base64.b64decode(authorization[6:].strip(), validate=True).decode()
+            client_id, _, client_secret = raw.partition(":")
+        except (binascii.Error, UnicodeDecodeError):
+            return unauthorized("invalid_client", "malformed HTTP Basic credentials")
+    if not client_id or not client_secret:
+        return problem(400, "Bad request", "client_id and client_secret are required",
+                       "invalid-request", error="invalid_request",
+                       errors=[{"pointer": "/client_id" if not client_id else "/client_secret",
+                                "detail": "required"}])
+    wait = market.limiter.check("token:" + client_id)
+    if wait is not None:
+        return problem(429, "Too many requests", "too many token requests; retry later",
+                       headers={"Retry-After": str(int(wait) + 1)})
+    try:
+        with transaction(market.factory) as db:
+            access, ttl, scope = issue_token(db, client_id, client_secret, market.clock.now(),
+                                             market.settings.token_ttl_seconds)
+    except AuthError as exc:
+        return unauthorized(exc.error, exc.detail)
+    return JSONResponse(TokenOut(access_token=access, expires_in=ttl, scope=scope).model_dump(),
+                        headers={"Cache-Control": "no-store"})

@@ -1,0 +1,140 @@
+"""What the operator (and participants, for their own bus) tell the market: forecasts, the
+wholesale price, measurements."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Body, Header, Query
+from fastapi.responses import JSONResponse
+
+from app.api.common import AUTH_ERRORS, cursor_of, errors, idempotent, local
+from app.api.deps import DbDep, MarketDep, OperatorDep, PrincipalDep
+from app.api.schemas import (
+    ForecastBatchIn,
+    ForecastBody,
+    ForecastOut,
+    ForecastsOut,
+    MeasurementIn,
+    MeasurementOut,
+    Page,
+    Time,
+    WholesalePriceBatchIn,
+    WholesalePriceBody,
+    WholesalePriceOut,
+    WholesalePricesOut,
+    encode_cursor,
+)
+from app.market import forecasts as svc
+from app.market.errors import Invalid
+from app.models import Forecast
+
+router = APIRouter(tags=["forecasts, prices and measurements"])
+
+
+def _fout(f: Forecast, tz: object) -> ForecastOut:
+    return ForecastOut(id=f.id, interval_start=f.interval_start,
+                       interval_start_local=local(f.interval_start, tz), bus=f.bus,
+                       quantity=f.quantity, value=f.value, participant_id=f.participant_id,
+                       created_at=f.created_at)
+
+
+@router.post(
+    "/forecasts", status_code=201, response_model=ForecastsOut,
+    summary="Post load and PV forecasts per bus",
+    description="The operator forecasts any bus; a participant only its own bus (used where "
+    "the operator posted none for that bus and interval). One forecast or "
+    "`{\"forecasts\": [...]}`, all-or-nothing.",
+    responses=errors(*AUTH_ERRORS, 409, 413, 422),
+)
+def post_forecasts(body: Annotated[ForecastBody, Body()], db: DbDep,
+                   market: MarketDep, who: PrincipalDep,
+                   idempotency_key: Annotated[str | None, Header(max_length=255)] = None
+                   ) -> JSONResponse:
+    items, prefix = ((body.forecasts, [f"/forecasts/{k}" for k in range(len(body.forecasts))])
+                     if isinstance(body, ForecastBatchIn) else ([body], [""]))
+    now = market.clock.now()
+
+    def produce() -> ForecastsOut:
+        rows = svc.post_forecasts(db, market.feeder, who, [svc.ForecastIn(
+            f.interval_start, f.bus, f.load_p_mw, f.load_q_mvar, f.pv_p_mw) for f in items],
+            now, prefix)
+        return ForecastsOut(forecasts=[_fout(f, market.feeder.tz) for f in rows])
+
+    return idempotent(db, who, idempotency_key, body.model_dump(mode="json"), 201, now,
+                      produce)
+
+
+@router.get("/forecasts", response_model=Page[ForecastOut], summary="List posted forecasts",
+            responses=errors(*AUTH_ERRORS, 422))
+def list_forecasts(db: DbDep, market: MarketDep, who: PrincipalDep,
+                   start: Annotated[Time | None, Query()] = None,
+                   end: Annotated[Time | None, Query()] = None, bus: int | None = None,
+                   limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+                   cursor: str | None = None) -> Page[ForecastOut]:
+    rows = svc.list_forecasts(db, market.feeder, who, cursor_of(cursor), limit, start, end, bus)
+    nxt = encode_cursor(rows[-1].id) if len(rows) == limit else None
+    return Page[ForecastOut](items=[_fout(f, market.feeder.tz) for f in rows], next_cursor=nxt)
+
+
+@router.post(
+    "/prices/wholesale", status_code=201, response_model=WholesalePricesOut,
+    summary="Post the wholesale price at the substation (operator)",
+    description="What the substation import costs per interval; the import's marginal cost "
+    "in the runs that clear those intervals.",
+    responses=errors(*AUTH_ERRORS, 409, 413, 422),
+)
+def post_prices(body: Annotated[WholesalePriceBody, Body()], db: DbDep,
+                market: MarketDep, who: OperatorDep,
+                idempotency_key: Annotated[str | None, Header(max_length=255)] = None
+                ) -> JSONResponse:
+    items, prefix = ((body.prices, [f"/prices/{k}" for k in range(len(body.prices))])
+                     if isinstance(body, WholesalePriceBatchIn) else ([body], [""]))
+    now = market.clock.now()
+    tz = market.feeder.tz
+
+    def produce() -> WholesalePricesOut:
+        rows = svc.post_prices(db, market.feeder, [(p.interval_start, p.price_usd_per_mwh)
+                                                   for p in items], now, prefix)
+        return WholesalePricesOut(prices=[WholesalePriceOut(
+            id=r.id, interval_start=r.interval_start,
+            interval_start_local=local(r.interval_start, tz),
+            price_usd_per_mwh=r.price_usd_per_mwh, created_at=r.created_at) for r in rows])
+
+    return idempotent(db, who, idempotency_key, body.model_dump(mode="json"), 201, now,
+                      produce)
+
+
+@router.post(
+    "/measurements", status_code=201, response_model=MeasurementOut,
+    summary="Post the measured state at the end of an interval (operator)",
+    description="Every bus's energy state and every generator's P at the end of "
+    "`interval_start` (SCADA). Runs start from the latest one, carried forward through "
+    "the binding plans since.",
+    responses=errors(*AUTH_ERRORS, 409, 413, 422),
+)
+def post_measurement(body: MeasurementIn, db: DbDep, market: MarketDep, who: OperatorDep,
+                     idempotency_key: Annotated[str | None, Header(max_length=255)] = None
+                     ) -> JSONResponse:
+    now = market.clock.now()
+    energy: dict[int, float] = {}
+    for k, b in enumerate(body.buses):
+        if b.bus in energy:
+            raise Invalid(f"bus {b.bus} appears twice", f"/buses/{k}/bus")
+        energy[b.bus] = b.energy_state_pu_h
+    gens: dict[str, float] = {}
+    for k, g in enumerate(body.generators):
+        if g.generator in gens:
+            raise Invalid(f"generator {g.generator!r} appears twice",
+                          f"/generators/{k}/generator")
+        gens[g.generator] = g.p_mw
+
+    def produce() -> MeasurementOut:
+        m = svc.post_measurement(db, market.feeder, body.interval_start, energy, gens, now)
+        return MeasurementOut(id=m.id, interval_start=m.interval_start,
+                              interval_start_local=local(m.interval_start, market.feeder.tz),
+                              energy_state_pu_h=m.energy_state_pu_h,
+                              generator_p_mw=m.generator_p_mw, created_at=m.created_at)
+
+    return idempotent(db, who, idempotency_key, body.model_dump(mode="json"), 201, now,
+                      produce)

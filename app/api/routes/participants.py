@@ -1,0 +1,83 @@
+"""Participants: the operator registers, lists, disables and rotates; a participant reads
+itself."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Body, Query
+
+from app.api.common import AUTH_ERRORS, cursor_of, errors
+from app.api.deps import DbDep, MarketDep, OperatorDep, PrincipalDep
+from app.api.schemas import (
+    DisableIn,
+    Page,
+    ParticipantCredentials,
+    ParticipantIn,
+    ParticipantOut,
+    encode_cursor,
+)
+from app.market import participants as svc
+from app.models import Client, Participant
+
+router = APIRouter(tags=["participants"])
+
+
+def out(p: Participant, c: Client) -> ParticipantOut:
+    return ParticipantOut(id=p.id, name=p.name, bus=p.bus, kind=p.kind, enabled=p.enabled,
+                          client_id=c.client_id, created_at=p.created_at,
+                          disabled_at=p.disabled_at)
+
+
+@router.post("/participants", status_code=201, response_model=ParticipantCredentials,
+             summary="Register a participant (operator)",
+             description="Flexible demand at one bus that has load. The answer carries the "
+             "participant's `client_id` and `client_secret`; the secret is shown only here.",
+             responses=errors(*AUTH_ERRORS, 422))
+def register(body: ParticipantIn, db: DbDep, market: MarketDep, who: OperatorDep
+             ) -> ParticipantCredentials:
+    p, c, secret = svc.register(db, market.feeder, who, body.name, body.bus, body.kind,
+                                market.clock.now())
+    return ParticipantCredentials(**out(p, c).model_dump(), client_secret=secret)
+
+
+@router.get("/participants", response_model=Page[ParticipantOut],
+            summary="List participants (a participant sees itself)",
+            responses=errors(*AUTH_ERRORS, 422))
+def listing(db: DbDep, market: MarketDep, who: PrincipalDep,
+            limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+            cursor: Annotated[str | None, Query(description="From `next_cursor`")] = None,
+            enabled: bool | None = None) -> Page[ParticipantOut]:
+    rows = svc.listing(db, market.feeder, who, cursor_of(cursor), limit, enabled)
+    items = [out(p, svc.client_of(db, p.id)) for p in rows]
+    nxt = encode_cursor(rows[-1].id) if len(rows) == limit else None
+    return Page[ParticipantOut](items=items, next_cursor=nxt)
+
+
+@router.get("/participants/{participant_id}", response_model=ParticipantOut,
+            summary="One participant", responses=errors(*AUTH_ERRORS, 404))
+def one(participant_id: int, db: DbDep, market: MarketDep, who: PrincipalDep
+        ) -> ParticipantOut:
+    p = svc.get(db, market.feeder, who, participant_id)
+    return out(p, svc.client_of(db, p.id))
+
+
+@router.post("/participants/{participant_id}/disable", response_model=ParticipantOut,
+             summary="Disable a participant (operator)",
+             description="It leaves the market from the next run; its tokens stop working.",
+             responses=errors(*AUTH_ERRORS, 404, 422))
+def disable(participant_id: int, db: DbDep, market: MarketDep, who: OperatorDep,
+            body: Annotated[DisableIn | None, Body()] = None) -> ParticipantOut:
+    p = svc.disable(db, market.feeder, who, participant_id, market.clock.now(),
+                    body.reason if body else None)
+    return out(p, svc.client_of(db, p.id))
+
+
+@router.post("/participants/{participant_id}/secret", response_model=ParticipantCredentials,
+             summary="Rotate a participant's client secret (operator)",
+             description="A new secret, shown once; the old one and its tokens stop working.",
+             responses=errors(*AUTH_ERRORS, 404))
+def rotate(participant_id: int, db: DbDep, market: MarketDep, who: OperatorDep
+           ) -> ParticipantCredentials:
+    p, c, secret = svc.rotate(db, market.feeder, who, participant_id, market.clock.now())
+    return ParticipantCredentials(**out(p, c).model_dump(), client_secret=secret)

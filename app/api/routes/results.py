@@ -1,0 +1,111 @@
+"""Published prices (LMPs per bus) and dispatch."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated
+
+from fastapi import APIRouter, Query
+
+from app.api.common import AUTH_ERRORS, errors, local
+from app.api.deps import DbDep, MarketDep, PrincipalDep
+from app.api.schemas import (
+    BusDispatchOut,
+    DispatchOut,
+    GeneratorDispatchOut,
+    Page,
+    PriceOut,
+    Time,
+    VirtualGenerationOut,
+)
+from app.market import results as svc
+from app.market.errors import Invalid
+
+router = APIRouter(tags=["prices and dispatch"])
+MAX_WINDOW_H = 7 * 24
+
+
+def _window(market: MarketDep, start: datetime | None, end: datetime | None
+            ) -> tuple[datetime, datetime]:
+    d0, d1 = svc.default_window(market.clock.now())
+    start = start or (d0 if end is None else end - (d1 - d0))
+    end = end or start + (d1 - d0)
+    if end <= start:
+        raise Invalid("end must be after start", None,
+                      errors=[{"parameter": "end", "detail": "not after start"}])
+    if (end - start).total_seconds() > MAX_WINDOW_H * 3600:
+        raise Invalid(f"at most {MAX_WINDOW_H} hours at a time", None,
+                      errors=[{"parameter": "end", "detail": "window too long"}])
+    return start, end
+
+
+def _offset(cursor: str | None) -> int:
+    if not cursor:
+        return 0
+    if not cursor.isdigit():
+        raise Invalid("not a cursor from this API", None,
+                      errors=[{"parameter": "cursor", "detail": "not a cursor"}])
+    return int(cursor)
+
+
+@router.get(
+    "/prices", response_model=Page[PriceOut], summary="Locational marginal prices",
+    description="Per bus and interval, from the latest good run that covers the interval: "
+    "`binding` if that run cleared it, advisory otherwise; `stale` if a newer run for it "
+    "failed. Default window: the current interval through the next two hours.",
+    responses=errors(*AUTH_ERRORS, 422),
+)
+def prices(db: DbDep, market: MarketDep, who: PrincipalDep,
+           start: Annotated[Time | None, Query()] = None,
+           end: Annotated[Time | None, Query()] = None,
+           bus: int | None = None, binding: bool | None = None,
+           limit: Annotated[int, Query(ge=1, le=10000)] = 1000,
+           cursor: str | None = None) -> Page[PriceOut]:
+    start, end = _window(market, start, end)
+    rows = svc.prices(db, market.feeder.id, start, end, bus, binding)
+    off = _offset(cursor)
+    page = rows[off:off + limit]
+    tz = market.feeder.tz
+    items = [PriceOut(interval_start=r.interval_start,
+                      interval_start_local=local(r.interval_start, tz), bus=r.bus,
+                      lmp_usd_per_mwh=r.lmp_usd_per_mwh,
+                      lmp_q_usd_per_mvarh=r.lmp_q_usd_per_mvarh, binding=s.binding,
+                      run_id=s.run.id, stale=s.stale) for r, s in page]
+    nxt = str(off + limit) if off + limit < len(rows) else None
+    return Page[PriceOut](items=items, next_cursor=nxt)
+
+
+@router.get(
+    "/dispatch", response_model=Page[DispatchOut], summary="Dispatch per interval",
+    description="The operator sees the whole feeder (|V|, angles, generators, losses, every "
+    "participant's cleared virtual generation); a participant only its own cleared virtual "
+    "generation.",
+    responses=errors(*AUTH_ERRORS, 422),
+)
+def dispatch(db: DbDep, market: MarketDep, who: PrincipalDep,
+             start: Annotated[Time | None, Query()] = None,
+             end: Annotated[Time | None, Query()] = None, binding: bool | None = None,
+             limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+             cursor: str | None = None) -> Page[DispatchOut]:
+    start, end = _window(market, start, end)
+    rows = svc.dispatch(db, market.feeder.id, start, end, binding,
+                        None if who.is_operator else who.participant_id)
+    off = _offset(cursor)
+    tz = market.feeder.tz
+    items = []
+    for d in rows[off:off + limit]:
+        items.append(DispatchOut(
+            interval_start=d.t, interval_start_local=local(d.t, tz), run_id=d.source.run.id,
+            binding=d.source.binding, stale=d.source.stale,
+            losses_mw=d.totals.losses_mw if d.totals else None,
+            demand_mw=d.totals.demand_mw if d.totals else None,
+            buses=[BusDispatchOut(bus=b.bus, vm_pu=b.vm_pu, va_deg=b.va_deg,
+                                  energy_state_pu_h=b.energy_state_pu_h) for b in d.buses],
+            generators=[GeneratorDispatchOut(generator=g.generator, bus=g.bus, pg_mw=g.pg_mw,
+                                             qg_mvar=g.qg_mvar) for g in d.generators],
+            virtual_generation=[VirtualGenerationOut(
+                participant_id=v.participant_id, bus=v.bus, p_mw=v.p_mw, q_mvar=v.q_mvar,
+                offered_mw=v.offered_mw, lmp_usd_per_mwh=v.lmp_usd_per_mwh)
+                for v in d.virtual_generation]))
+    nxt = str(off + limit) if off + limit < len(rows) else None
+    return Page[DispatchOut](items=items, next_cursor=nxt)

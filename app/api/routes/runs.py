@@ -1,0 +1,126 @@
+"""Runs: clear the next open interval (operator), and read runs, their inputs and history."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Body, Query
+from fastapi.responses import JSONResponse
+from sqlalchemy import select
+
+from app.api.common import AUTH_ERRORS, cursor_of, errors, local
+from app.api.deps import DbDep, MarketDep, OperatorDep, PrincipalDep
+from app.api.problems import problem
+from app.api.schemas import (
+    Page,
+    RunHistoryOut,
+    RunIn,
+    RunInputsOut,
+    RunOut,
+    Time,
+    encode_cursor,
+)
+from app.clock import intervals
+from app.db import transaction
+from app.market.clearing import request_run
+from app.market.errors import Conflict, NotFound
+from app.models import Run
+
+router = APIRouter(tags=["runs"])
+
+
+def out(r: Run, tz: object) -> RunOut:
+    ts = intervals(r.interval_start, r.horizon)
+    return RunOut(
+        id=r.id, feeder_id=r.feeder_id, interval_start=r.interval_start,
+        interval_start_local=local(r.interval_start, tz), binding_interval=ts[0],
+        advisory_intervals=ts[1:], horizon=r.horizon, status=r.status, method=r.method,
+        price_source=r.price_source, late=r.late, created_at=r.created_at,
+        started_at=r.started_at, finished_at=r.finished_at, iterations=r.iterations,
+        consensus_violation=r.consensus_violation, objective_usd_per_h=r.objective_usd_per_h,
+        solve_seconds=r.solve_seconds, build_seconds=r.build_seconds,
+        failure_reason=r.failure_reason, solver_version=r.solver_version, settings=r.settings)
+
+
+@router.post(
+    "/runs", status_code=202, response_model=RunOut, summary="Clear the next open interval",
+    description="Closes the gate of the next interval t whose gate is still open (or of "
+    "`interval_start`) and solves t .. t+T-1 on the solver thread; answers at once with the "
+    "queued run. Poll `GET /v1/runs/{id}` until it has succeeded or failed. 409 with the "
+    "existing run if t already has one.",
+    responses=errors(*AUTH_ERRORS, 409, 422),
+)
+def post(market: MarketDep, who: OperatorDep,
+         body: Annotated[RunIn | None, Body()] = None) -> JSONResponse:
+    try:
+        with transaction(market.factory) as db:
+            run = request_run(db, market.feeder, who, market.clock.now(),
+                              market.settings.gate_lead_seconds, market.settings.method,
+                              market.settings.horizon, body.interval_start if body else None)
+    except Conflict as exc:
+        existing = None
+        if exc.extra.get("run_id") is not None:
+            with market.factory() as db:
+                r = db.get(Run, exc.extra["run_id"])
+                existing = out(r, market.feeder.tz).model_dump(mode="json") if r else None
+        return problem(409, exc.title, exc.detail, "conflict", errors=exc.errors or None,
+                       run=existing)
+    market.submit_run(run.id)
+    return JSONResponse(out(run, market.feeder.tz).model_dump(mode="json"), status_code=202,
+                        headers={"Location": f"/v1/runs/{run.id}"})
+
+
+@router.get("/runs", response_model=Page[RunOut], summary="List runs (newest first)",
+            responses=errors(*AUTH_ERRORS, 422))
+def listing(db: DbDep, market: MarketDep, who: PrincipalDep,
+            start: Annotated[Time | None, Query()] = None,
+            end: Annotated[Time | None, Query()] = None,
+            status: Annotated[str | None, Query(
+                pattern="^(queued|running|succeeded|failed|missed|abandoned|suspended)$")
+            ] = None,
+            limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+            cursor: str | None = None) -> Page[RunOut]:
+    q = select(Run).where(Run.feeder_id == market.feeder.id)
+    after = cursor_of(cursor)
+    if after:
+        q = q.where(Run.id < after)
+    if start is not None:
+        q = q.where(Run.interval_start >= start)
+    if end is not None:
+        q = q.where(Run.interval_start < end)
+    if status is not None:
+        q = q.where(Run.status == status)
+    rows = list(db.scalars(q.order_by(Run.id.desc()).limit(limit)))
+    nxt = encode_cursor(rows[-1].id) if len(rows) == limit else None
+    return Page[RunOut](items=[out(r, market.feeder.tz) for r in rows], next_cursor=nxt)
+
+
+def _get(db: DbDep, market: MarketDep, run_id: int) -> Run:
+    r = db.get(Run, run_id)
+    if r is None or r.feeder_id != market.feeder.id:
+        raise NotFound(f"no run {run_id}")
+    return r
+
+
+@router.get("/runs/{run_id}", response_model=RunOut, summary="One run",
+            responses=errors(*AUTH_ERRORS, 404))
+def one(run_id: int, db: DbDep, market: MarketDep, who: PrincipalDep) -> RunOut:
+    return out(_get(db, market, run_id), market.feeder.tz)
+
+
+@router.get("/runs/{run_id}/inputs", response_model=RunInputsOut,
+            summary="Every input a run used, and where each came from (operator)",
+            description="Bids (interval, standing or none, and the MW offered after the bus "
+            "share), forecasts and wholesale prices (posted, participant, profile, persisted "
+            "or case) and the measured state; `dempc rerun` solves them again.",
+            responses=errors(*AUTH_ERRORS, 404))
+def inputs(run_id: int, db: DbDep, market: MarketDep, who: OperatorDep) -> RunInputsOut:
+    return RunInputsOut(run_id=run_id, inputs=_get(db, market, run_id).inputs)
+
+
+@router.get("/runs/{run_id}/history", response_model=RunHistoryOut,
+            summary="The solver's iterations (ALADIN: objective, consensus, step per "
+            "iteration)", responses=errors(*AUTH_ERRORS, 404))
+def history(run_id: int, db: DbDep, market: MarketDep, who: PrincipalDep) -> RunHistoryOut:
+    r = _get(db, market, run_id)
+    return RunHistoryOut(run_id=r.id, method=r.method, iterations=r.history or [])

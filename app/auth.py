@@ -1,0 +1,154 @@
+"""OAuth2 client credentials (RFC 6749 section 4.4, as OpenADR 3 uses them).
+
+Secrets and tokens are 256-bit random strings, shown once and stored as SHA-256 digests:
+with that much entropy a fast hash is safe (no dictionary to try), and lookups stay cheap.
+Digests are compared in constant time. Tokens are opaque, expire, and are revoked in the
+database when a participant is disabled or its secret rotated.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import secrets
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+
+from sqlalchemy import select, update
+from sqlalchemy.orm import Session
+
+from app.models import Client, Participant, Token
+
+OPERATOR, PARTICIPANT = "operator", "participant"
+
+
+class AuthError(Exception):
+    """A failed authentication: ``error`` is the OAuth2 error code."""
+
+    def __init__(self, error: str, detail: str) -> None:
+        super().__init__(detail)
+        self.error, self.detail = error, detail
+
+
+@dataclass(frozen=True)
+class Principal:
+    """Who is calling: a client and its scope (and participant, for a participant)."""
+
+    client_pk: int
+    client_id: str
+    scope: str
+    participant_id: int | None
+
+    @property
+    def is_operator(self) -> bool:
+        return self.scope == OPERATOR
+
+
+def digest(secret: str) -> str:
+    return hashlib.sha256(secret.encode()).hexdigest()
+
+
+def new_secret() -> str:
+    return secrets.token_urlsafe(32)
+
+
+def create_client(
+    db: Session, client_id: str, scope: str, now: datetime, participant_id: int | None = None,
+    secret: str | None = None,
+) -> tuple[Client, str]:
+    """A new client; returns it and its secret (the only time the secret is seen)."""
+    secret = secret or new_secret()
+    c = Client(client_id=client_id, secret_hash=digest(secret), scope=scope,
+               participant_id=participant_id, enabled=True, created_at=now,
+               secret_rotated_at=now)
+    db.add(c)
+    db.flush()
+    return c, secret
+
+
+def ensure_operator(db: Session, client_id: str, secret: str, now: datetime) -> None:
+    """The first operator, from the settings: created, or its secret brought up to date."""
+    c = db.scalar(select(Client).where(Client.client_id == client_id))
+    if c is None:
+        create_client(db, client_id, OPERATOR, now, secret=secret)
+    elif c.scope != OPERATOR:
+        raise ValueError(f"client {client_id!r} exists and is not an operator")
+    elif not hmac.compare_digest(c.secret_hash, digest(secret)):
+        c.secret_hash, c.secret_rotated_at = digest(secret), now
+        revoke_tokens(db, c.id)
+
+
+def issue_token(
+    db: Session, client_id: str, secret: str, now: datetime, ttl_s: int
+) -> tuple[str, int, str]:
+    """Check the credentials; returns (access token, expires_in seconds, scope)."""
+    c = db.scalar(select(Client).where(Client.client_id == client_id))
+    # Compare against a digest even for an unknown client, so timing tells nothing.
+    known = c.secret_hash if c is not None else digest("")
+    ok = hmac.compare_digest(known, digest(secret)) and c is not None
+    if not ok or c is None:
+        raise AuthError("invalid_client", "unknown client_id or wrong client_secret")
+    if not c.enabled or not _participant_enabled(db, c):
+        raise AuthError("invalid_client", "this client is disabled")
+    token = secrets.token_urlsafe(32)
+    db.add(Token(token_hash=digest(token), client_pk=c.id, scope=c.scope, issued_at=now,
+                 expires_at=now + timedelta(seconds=ttl_s), revoked=False))
+    return token, ttl_s, c.scope
+
+
+def _participant_enabled(db: Session, c: Client) -> bool:
+    if c.participant_id is None:
+        return True
+    p = db.get(Participant, c.participant_id)
+    return p is not None and p.enabled
+
+
+def authenticate(db: Session, token: str, now: datetime) -> Principal:
+    """The principal of a bearer token, or AuthError(invalid_token)."""
+    row = db.get(Token, digest(token))
+    if row is None or row.revoked:
+        raise AuthError("invalid_token", "the access token is not valid")
+    if row.expires_at <= now:
+        raise AuthError("invalid_token", "the access token has expired")
+    c = db.get(Client, row.client_pk)
+    if c is None or not c.enabled or not _participant_enabled(db, c):
+        raise AuthError("invalid_token", "the client of this token is disabled")
+    return Principal(c.id, c.client_id, c.scope, c.participant_id)
+
+
+def revoke_tokens(db: Session, client_pk: int) -> None:
+    db.execute(update(Token).where(Token.client_pk == client_pk).values(revoked=True))
+
+
+def rotate_secret(db: Session, client: Client, now: datetime) -> str:
+    """A new secret; the old one and every token issued with it stop working."""
+    secret = new_secret()
+    client.secret_hash, client.secret_rotated_at = digest(secret), now
+    revoke_tokens(db, client.id)
+    return secret
+
+
+class RateLimiter:
+    """A sliding one-minute window of requests per client, in this process."""
+
+    def __init__(self, per_minute: int) -> None:
+        self.per_minute = per_minute
+        self._hits: dict[str, deque[float]] = {}
+        self._lock = threading.Lock()
+
+    def check(self, key: str) -> float | None:
+        """None if allowed (and counted), else the seconds until the next is."""
+        if self.per_minute <= 0:
+            return None
+        now = time.monotonic()
+        with self._lock:
+            q = self._hits.setdefault(key, deque())
+            while q and q[0] <= now - 60.0:
+                q.popleft()
+            if len(q) >= self.per_minute:
+                return max(q[0] + 60.0 - now, 0.001)
+            q.append(now)
+            return None

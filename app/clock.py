@@ -1,0 +1,69 @@
+"""The one clock and the 5-minute grid.
+
+Everything that asks "what time is it" (gate closure, which interval a run clears, which
+intervals are past) reads a :class:`Clock`: the wall clock in service, a set clock in tests,
+the replay clock of the demo. Times are timezone-aware UTC datetimes.
+"""
+
+from __future__ import annotations
+
+import threading
+from datetime import UTC, datetime, timedelta
+from typing import Protocol
+
+INTERVAL = timedelta(minutes=5)
+DT_H = INTERVAL.total_seconds() / 3600.0
+
+
+class Clock(Protocol):
+    def now(self) -> datetime: ...
+
+
+class WallClock:
+    def now(self) -> datetime:
+        return datetime.now(UTC)
+
+
+class SetClock:
+    """A clock that stands still until it is set or advanced (tests, replays)."""
+
+    def __init__(self, now: datetime) -> None:
+        self._now = to_utc(now)
+        self._lock = threading.Lock()
+
+    def now(self) -> datetime:
+        with self._lock:
+            return self._now
+
+    def set(self, now: datetime) -> None:
+        with self._lock:
+            self._now = to_utc(now)
+
+    def advance(self, delta: timedelta) -> None:
+        with self._lock:
+            self._now += delta
+
+
+def to_utc(t: datetime) -> datetime:
+    if t.tzinfo is None:
+        raise ValueError("a time needs a UTC offset")
+    return t.astimezone(UTC)
+
+
+def on_grid(t: datetime) -> bool:
+    t = to_utc(t)
+    return t.second == 0 and t.microsecond == 0 and t.minute % 5 == 0
+
+
+def floor_grid(t: datetime) -> datetime:
+    t = to_utc(t)
+    return t.replace(minute=t.minute - t.minute % 5, second=0, microsecond=0)
+
+
+def intervals(start: datetime, n: int) -> list[datetime]:
+    return [start + k * INTERVAL for k in range(n)]
+
+
+def iso(t: datetime) -> str:
+    """ISO 8601 UTC with a Z."""
+    return to_utc(t).isoformat().replace("+00:00", "Z")

@@ -1,0 +1,129 @@
+"""Bids: accepted while the interval's gate is open; a later bid for the same interval (or a
+new standing bid) replaces the earlier one; a batch is all-or-nothing; a bid is withdrawn
+only before its gate. The bid a run uses: the latest accepted one for the interval, else
+the participant's standing bid, else no offer."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import datetime
+
+from sqlalchemy import or_, select
+from sqlalchemy.orm import Session
+
+from app.auth import Principal
+from app.clock import iso
+from app.feeder import Feeder
+from app.market.errors import Forbidden, GateClosed, Invalid, NotFound
+from app.market.gate import gate_open
+from app.models import Bid, Participant
+
+
+@dataclass(frozen=True)
+class BidIn:
+    interval_start: datetime | None  # None: a standing bid
+    a_usd_per_mw2h: float
+    b_usd_per_mwh: float
+    c_usd_per_h: float
+    p_flex_mw: float
+
+
+def status(b: Bid) -> str:
+    if b.withdrawn_at is not None:
+        return "withdrawn"
+    return "replaced" if b.replaced_by is not None else "active"
+
+
+def _active(db: Session, participant_id: int, t: datetime | None) -> Bid | None:
+    q = select(Bid).where(Bid.participant_id == participant_id, Bid.withdrawn_at.is_(None),
+                          Bid.replaced_by.is_(None))
+    q = q.where(Bid.interval_start.is_(None) if t is None else Bid.interval_start == t)
+    return db.scalar(q.order_by(Bid.id.desc()).limit(1))
+
+
+def submit(db: Session, feeder: Feeder, who: Principal, bids: list[BidIn], now: datetime,
+           lead_s: float, pointer_prefix: list[str]) -> list[Bid]:
+    """Accept every bid or none (raises before anything is written)."""
+    if who.participant_id is None:
+        raise Forbidden("only a participant bids; an operator has no demand to offer")
+    p = db.get(Participant, who.participant_id)
+    if p is None or not p.enabled:
+        raise Forbidden("this participant is disabled")
+    seen: dict[datetime | None, int] = {}
+    for k, b in enumerate(bids):
+        where = pointer_prefix[k]
+        if b.interval_start in seen:
+            what = "a standing bid" if b.interval_start is None else iso(b.interval_start)
+            raise Invalid(f"{what} appears twice in this batch (bids {seen[b.interval_start]} "
+                          f"and {k})", f"{where}/interval_start")
+        seen[b.interval_start] = k
+        if b.interval_start is not None and not gate_open(db, feeder.id, b.interval_start,
+                                                          now, lead_s):
+            raise GateClosed(f"the gate of interval {iso(b.interval_start)} has closed",
+                             f"{where}/interval_start")
+    out = []
+    for b in bids:
+        old = _active(db, p.id, b.interval_start)
+        new = Bid(feeder_id=feeder.id, participant_id=p.id, interval_start=b.interval_start,
+                  a_usd_per_mw2h=b.a_usd_per_mw2h, b_usd_per_mwh=b.b_usd_per_mwh,
+                  c_usd_per_h=b.c_usd_per_h, p_flex_mw=b.p_flex_mw, created_at=now)
+        db.add(new)
+        db.flush()
+        if old is not None:
+            old.replaced_by = new.id
+        out.append(new)
+    return out
+
+
+def withdraw(db: Session, feeder: Feeder, who: Principal, bid_id: int, now: datetime,
+             lead_s: float) -> Bid:
+    b = get(db, who, bid_id)
+    if status(b) != "active":
+        raise GateClosed(f"bid {bid_id} is {status(b)}; only an active bid can be withdrawn")
+    if b.interval_start is not None and not gate_open(db, feeder.id, b.interval_start, now,
+                                                      lead_s):
+        raise GateClosed(f"the gate of interval {iso(b.interval_start)} has closed")
+    b.withdrawn_at = now
+    return b
+
+
+def get(db: Session, who: Principal, bid_id: int) -> Bid:
+    b = db.get(Bid, bid_id)
+    if b is None or (not who.is_operator and b.participant_id != who.participant_id):
+        raise NotFound(f"no bid {bid_id}")
+    return b
+
+
+def listing(db: Session, who: Principal, after: int, limit: int, start: datetime | None,
+            end: datetime | None, participant_id: int | None = None,
+            status_: str | None = None) -> list[Bid]:
+    q = select(Bid).where(Bid.id > after)
+    if not who.is_operator:
+        q = q.where(Bid.participant_id == who.participant_id)
+    elif participant_id is not None:
+        q = q.where(Bid.participant_id == participant_id)
+    if start is not None:
+        q = q.where(or_(Bid.interval_start.is_(None), Bid.interval_start >= start))
+    if end is not None:
+        q = q.where(or_(Bid.interval_start.is_(None), Bid.interval_start < end))
+    if status_ == "active":
+        q = q.where(Bid.withdrawn_at.is_(None), Bid.replaced_by.is_(None))
+    elif status_ == "withdrawn":
+        q = q.where(Bid.withdrawn_at.is_not(None))
+    elif status_ == "replaced":
+        q = q.where(Bid.replaced_by.is_not(None))
+    return list(db.scalars(q.order_by(Bid.id).limit(limit)))
+
+
+def bid_for(db: Session, participant_id: int, t: datetime, as_of: datetime) -> Bid | None:
+    """The bid a run that started at ``as_of`` uses for interval t (None: no offer)."""
+    for interval in (t, None):
+        q = select(Bid).where(
+            Bid.participant_id == participant_id, Bid.created_at <= as_of,
+            Bid.withdrawn_at.is_(None), Bid.replaced_by.is_(None),
+            Bid.interval_start.is_(None) if interval is None else Bid.interval_start == t,
+        )
+        b = db.scalar(q.order_by(Bid.id.desc()).limit(1))
+        if b is not None:
+            return b
+    return None

@@ -1,0 +1,126 @@
+"""What the operator (and participants, for their own bus) post about the feeder: load and PV
+forecasts per bus, the wholesale price at the substation, and measured states."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import datetime
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.auth import Principal
+from app.clock import INTERVAL, iso
+from app.feeder import Feeder
+from app.market.errors import Conflict, Forbidden, Invalid
+from app.models import Forecast, Measurement, Participant, WholesalePrice
+
+QUANTITIES = ("load_p_mw", "load_q_mvar", "pv_p_mw")
+
+
+@dataclass(frozen=True)
+class ForecastIn:
+    interval_start: datetime
+    bus: int
+    load_p_mw: float | None = None
+    load_q_mvar: float | None = None
+    pv_p_mw: float | None = None
+
+
+def _not_past(t: datetime, now: datetime, where: str) -> None:
+    if t + INTERVAL <= now:
+        raise Conflict(f"interval {iso(t)} is over: a forecast of it can no longer be used",
+                       f"{where}/interval_start")
+
+
+def post_forecasts(db: Session, feeder: Feeder, who: Principal, items: list[ForecastIn],
+                   now: datetime, pointer_prefix: list[str]) -> list[Forecast]:
+    """Store every value or none. A participant forecasts only its own bus."""
+    own_bus = None
+    if not who.is_operator:
+        p = db.get(Participant, who.participant_id)
+        if p is None or not p.enabled:
+            raise Forbidden("this participant is disabled")
+        own_bus = p.bus
+    load_buses = {int(feeder.net.buses.ids[i]) for i in feeder.net.loads.bus}
+    solar_buses = set(feeder.solar_buses)
+    rows = []
+    for k, f in enumerate(items):
+        where = pointer_prefix[k]
+        if f.bus not in feeder.bus_ids:
+            raise Invalid(f"bus {f.bus} is not a bus of feeder {feeder.id}", f"{where}/bus")
+        if own_bus is not None and f.bus != own_bus:
+            raise Forbidden(f"a participant forecasts only its own bus ({own_bus})",
+                            f"{where}/bus")
+        values = {q: getattr(f, q) for q in QUANTITIES if getattr(f, q) is not None}
+        if not values:
+            raise Invalid("a forecast needs at least one of " + ", ".join(QUANTITIES), where)
+        if ("load_p_mw" in values or "load_q_mvar" in values) and f.bus not in load_buses:
+            raise Invalid(f"bus {f.bus} has no load", f"{where}/load_p_mw")
+        if "pv_p_mw" in values and f.bus not in solar_buses:
+            raise Invalid(f"bus {f.bus} has no PV (PV buses: "
+                          f"{', '.join(map(str, sorted(solar_buses))) or 'none'})",
+                          f"{where}/pv_p_mw")
+        _not_past(f.interval_start, now, where)
+        for q, v in values.items():
+            rows.append(Forecast(feeder_id=feeder.id, bus=f.bus, interval_start=f.interval_start,
+                                 quantity=q, value=float(v), participant_id=who.participant_id,
+                                 created_at=now))
+    db.add_all(rows)
+    db.flush()
+    return rows
+
+
+def post_prices(db: Session, feeder: Feeder, items: list[tuple[datetime, float]],
+                now: datetime, pointer_prefix: list[str]) -> list[WholesalePrice]:
+    rows = []
+    for k, (t, price) in enumerate(items):
+        _not_past(t, now, pointer_prefix[k])
+        rows.append(WholesalePrice(feeder_id=feeder.id, interval_start=t,
+                                   price_usd_per_mwh=float(price), created_at=now))
+    db.add_all(rows)
+    db.flush()
+    return rows
+
+
+def post_measurement(db: Session, feeder: Feeder, t: datetime, energy: dict[int, float],
+                     gen_p: dict[str, float], now: datetime) -> Measurement:
+    """The state at the end of interval t: every bus's energy state, every generator's P."""
+    if t + INTERVAL > now:
+        raise Conflict(f"interval {iso(t)} has not ended yet", "/interval_start")
+    buses, gens = feeder.bus_ids, list(feeder.net.gens.ids)
+    for k, b in enumerate(energy):
+        if b not in buses:
+            raise Invalid(f"bus {b} is not a bus of feeder {feeder.id}", f"/buses/{k}/bus")
+    missing = [b for b in buses if b not in energy]
+    if missing:
+        raise Invalid(f"no energy state for bus {missing[0]} (every bus is needed)", "/buses")
+    for k, g in enumerate(gen_p):
+        if g not in gens:
+            raise Invalid(f"no generator {g!r} (generators: {', '.join(gens)})",
+                          f"/generators/{k}/generator")
+    missing_g = [g for g in gens if g not in gen_p]
+    if missing_g:
+        raise Invalid(f"no P for generator {missing_g[0]!r} (every generator is needed)",
+                      "/generators")
+    m = Measurement(feeder_id=feeder.id, interval_start=t,
+                    energy_state_pu_h={str(b): float(energy[b]) for b in buses},
+                    generator_p_mw={g: float(gen_p[g]) for g in gens}, created_at=now)
+    db.add(m)
+    db.flush()
+    return m
+
+
+def list_forecasts(db: Session, feeder: Feeder, who: Principal, after: int, limit: int,
+                   start: datetime | None, end: datetime | None, bus: int | None
+                   ) -> list[Forecast]:
+    q = select(Forecast).where(Forecast.feeder_id == feeder.id, Forecast.id > after)
+    if not who.is_operator:
+        q = q.where(Forecast.participant_id == who.participant_id)
+    if start is not None:
+        q = q.where(Forecast.interval_start >= start)
+    if end is not None:
+        q = q.where(Forecast.interval_start < end)
+    if bus is not None:
+        q = q.where(Forecast.bus == bus)
+    return list(db.scalars(q.order_by(Forecast.id).limit(limit)))

@@ -1,0 +1,36 @@
+"""Gate closure: which intervals still take bids, and which interval a run clears.
+
+Interval t's gate closes at t - lead (``DEMPC_GATE_LEAD_SECONDS``) or when its run starts,
+whichever comes first; past intervals are closed. A run clears the next interval whose gate
+is still open by the clock.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime, timedelta
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.clock import INTERVAL, floor_grid
+from app.models import Run
+
+
+def gate_time(t: datetime, lead_s: float) -> datetime:
+    return t - timedelta(seconds=lead_s)
+
+
+def run_for(db: Session, feeder_id: str, t: datetime) -> Run | None:
+    return db.scalar(select(Run).where(Run.feeder_id == feeder_id, Run.interval_start == t))
+
+
+def gate_open(db: Session, feeder_id: str, t: datetime, now: datetime, lead_s: float) -> bool:
+    return now < gate_time(t, lead_s) and run_for(db, feeder_id, t) is None
+
+
+def next_open_interval(now: datetime, lead_s: float) -> datetime:
+    """The first interval whose gate time is still ahead of ``now``."""
+    t = floor_grid(now + timedelta(seconds=lead_s))
+    while gate_time(t, lead_s) <= now:
+        t += INTERVAL
+    return t

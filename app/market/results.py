@@ -1,0 +1,112 @@
+"""What the market publishes, read back: for each interval the prices and dispatch of the
+latest succeeded run that covers it (binding if that run cleared it, else advisory), and
+whether a newer run for it failed (``stale``: the last good run's numbers still served)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.clock import INTERVAL
+from app.models import (
+    BusResult,
+    ClearedVirtualGeneration,
+    GeneratorResult,
+    IntervalResult,
+    Run,
+)
+
+MAX_HORIZON = 288
+
+
+@dataclass(frozen=True)
+class Source:
+    run: Run
+    binding: bool
+    stale: bool
+
+
+def sources(db: Session, feeder_id: str, start: datetime, end: datetime
+            ) -> dict[datetime, Source]:
+    """Interval -> the run whose numbers are published for it."""
+    runs = list(db.scalars(select(Run).where(
+        Run.feeder_id == feeder_id, Run.interval_start < end,
+        Run.interval_start > start - MAX_HORIZON * INTERVAL,
+        Run.status.in_(("succeeded", "failed")),
+    ).order_by(Run.interval_start)))
+    out: dict[datetime, Source] = {}
+    newest_any: dict[datetime, Run] = {}
+    for r in runs:
+        for k in range(r.horizon):
+            t = r.interval_start + k * INTERVAL
+            if not start <= t < end:
+                continue
+            newest_any[t] = r
+            if r.status == "succeeded":
+                out[t] = Source(r, k == 0, False)
+    for t, s in list(out.items()):
+        newer = newest_any[t]
+        if newer.id != s.run.id and newer.interval_start > s.run.interval_start:
+            out[t] = Source(s.run, s.binding, True)
+    return dict(sorted(out.items()))
+
+
+def _in(srcs: dict[datetime, Source], binding: bool | None) -> dict[datetime, Source]:
+    return {t: s for t, s in srcs.items() if binding is None or s.binding == binding}
+
+
+def prices(db: Session, feeder_id: str, start: datetime, end: datetime, bus: int | None,
+           binding: bool | None) -> list[tuple[BusResult, Source]]:
+    srcs = _in(sources(db, feeder_id, start, end), binding)
+    out = []
+    for t, s in srcs.items():
+        q = select(BusResult).where(BusResult.run_id == s.run.id, BusResult.interval_start == t)
+        if bus is not None:
+            q = q.where(BusResult.bus == bus)
+        out.extend((row, s) for row in db.scalars(q.order_by(BusResult.bus)))
+    return out
+
+
+@dataclass(frozen=True)
+class IntervalDispatch:
+    t: datetime
+    source: Source
+    totals: IntervalResult | None
+    buses: list[BusResult]
+    generators: list[GeneratorResult]
+    virtual_generation: list[ClearedVirtualGeneration]
+
+
+def dispatch(db: Session, feeder_id: str, start: datetime, end: datetime,
+             binding: bool | None, participant_id: int | None) -> list[IntervalDispatch]:
+    """Per interval; for a participant (``participant_id``) only its own virtual generation."""
+    out = []
+    for t, s in _in(sources(db, feeder_id, start, end), binding).items():
+        vg = select(ClearedVirtualGeneration).where(
+            ClearedVirtualGeneration.run_id == s.run.id,
+            ClearedVirtualGeneration.interval_start == t)
+        if participant_id is not None:
+            vg = vg.where(ClearedVirtualGeneration.participant_id == participant_id)
+            out.append(IntervalDispatch(t, s, None, [], [], list(db.scalars(vg))))
+            continue
+        out.append(IntervalDispatch(
+            t, s, db.get(IntervalResult, (s.run.id, t)),
+            list(db.scalars(select(BusResult).where(BusResult.run_id == s.run.id,
+                                                    BusResult.interval_start == t)
+                            .order_by(BusResult.bus))),
+            list(db.scalars(select(GeneratorResult).where(
+                GeneratorResult.run_id == s.run.id, GeneratorResult.interval_start == t))),
+            list(db.scalars(vg.order_by(ClearedVirtualGeneration.participant_id))),
+        ))
+    return out
+
+
+def default_window(now: datetime) -> tuple[datetime, datetime]:
+    """Without start/end: from the current interval through the next two hours."""
+    from app.clock import floor_grid
+
+    t = floor_grid(now)
+    return t, t + timedelta(hours=2)

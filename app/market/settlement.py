@@ -1,0 +1,89 @@
+"""Settlement of binding intervals (market.md), in exact decimals.
+
+payment = LMP(bus, t) x VG x 5/60 h: what the CCA pays for the demand given up;
+cost = (A VG^2 + B VG + C) x 5/60 h from the participant's bid: its own valuation;
+surplus = payment - cost. Interval amounts are kept unrounded; a day statement sums them and
+rounds each total to the cent (half up) only there.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import date, datetime, time, timedelta
+from decimal import ROUND_HALF_UP, Decimal
+from zoneinfo import ZoneInfo
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.models import Participant, Settlement
+
+HOURS = Decimal(5) / Decimal(60)
+CENT = Decimal("0.01")
+
+
+def dec(x: float) -> Decimal:
+    """A float's shortest decimal (its repr), not its binary expansion."""
+    return Decimal(repr(float(x)))
+
+
+@dataclass(frozen=True)
+class Amounts:
+    payment_usd: Decimal
+    cost_usd: Decimal
+    surplus_usd: Decimal
+
+
+def interval_amounts(lmp_usd_per_mwh: float, vg_mw: float, a: float, b: float, c: float
+                     ) -> Amounts:
+    p = dec(vg_mw)
+    payment = dec(lmp_usd_per_mwh) * p * HOURS
+    cost = (dec(a) * p * p + dec(b) * p + dec(c)) * HOURS
+    return Amounts(payment, cost, payment - cost)
+
+
+def cents(x: Decimal) -> Decimal:
+    return x.quantize(CENT, rounding=ROUND_HALF_UP)
+
+
+def day_bounds(day: date, tz: ZoneInfo) -> tuple[datetime, datetime]:
+    """The local day's start and end in UTC (23 or 25 hours apart on the DST days)."""
+    from app.clock import to_utc
+
+    start = datetime.combine(day, time(0), tzinfo=tz)
+    end = datetime.combine(day + timedelta(days=1), time(0), tzinfo=tz)
+    return to_utc(start), to_utc(end)
+
+
+def statement(db: Session, feeder_id: str, tz: ZoneInfo, day: date,
+              participant_id: int | None) -> dict:
+    """Per participant and binding interval of the local day, with day totals."""
+    start, end = day_bounds(day, tz)
+    q = select(Settlement).where(Settlement.feeder_id == feeder_id,
+                                 Settlement.interval_start >= start,
+                                 Settlement.interval_start < end)
+    if participant_id is not None:
+        q = q.where(Settlement.participant_id == participant_id)
+    rows = list(db.scalars(q.order_by(Settlement.participant_id, Settlement.interval_start)))
+    names = {p.id: p.name for p in db.scalars(select(Participant).where(
+        Participant.id.in_({r.participant_id for r in rows})))}
+    per: dict[int, list[Settlement]] = {}
+    for r in rows:
+        per.setdefault(r.participant_id, []).append(r)
+    parts = []
+    for pid, rs in per.items():
+        parts.append({
+            "participant_id": pid, "name": names.get(pid, ""), "intervals": rs,
+            "virtual_generation_mwh": sum(dec(r.virtual_generation_mw) for r in rs) * HOURS,
+            "payment_usd": cents(sum((r.payment_usd for r in rs), Decimal(0))),
+            "cost_usd": cents(sum((r.cost_usd for r in rs), Decimal(0))),
+            "surplus_usd": cents(sum((r.surplus_usd for r in rs), Decimal(0))),
+        })
+    return {
+        "day": day, "start": start, "end": end,
+        "hours": (end - start).total_seconds() / 3600.0,
+        "participants": parts,
+        "payment_usd": cents(sum((r.payment_usd for r in rows), Decimal(0))),
+        "cost_usd": cents(sum((r.cost_usd for r in rows), Decimal(0))),
+        "surplus_usd": cents(sum((r.surplus_usd for r in rows), Decimal(0))),
+    }

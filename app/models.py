@@ -1,0 +1,310 @@
+"""The tables (SQLAlchemy 2 typed models). Alembic's migrations in ``migrations/`` create them.
+
+Times are UTC (:class:`UtcDateTime` stores naive UTC, returns aware UTC); intervals are
+their start on the 5-minute grid. Every market table carries ``feeder_id`` so that several
+feeders can share a database later without a migration. Money is :class:`Money` (exact
+decimals); prices and bid coefficients are floats.
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from decimal import Decimal
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    Numeric,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.engine import Dialect
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+from sqlalchemy.types import TypeDecorator
+
+
+class UtcDateTime(TypeDecorator[datetime]):
+    """Aware UTC datetimes on every backend (SQLite keeps no offset)."""
+
+    impl = DateTime
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect: Dialect) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            raise ValueError("naive datetime stored")
+        return value.astimezone(UTC).replace(tzinfo=None)
+
+    def process_result_value(self, value: datetime | None, dialect: Dialect) -> datetime | None:
+        return None if value is None else value.replace(tzinfo=UTC)
+
+
+class Money(TypeDecorator[Decimal]):
+    """Exact decimal amounts: NUMERIC on PostgreSQL, text on SQLite (whose NUMERIC is a
+    binary float)."""
+
+    impl = String(40)
+    cache_ok = True
+
+    def load_dialect_impl(self, dialect: Dialect) -> Any:
+        if dialect.name == "postgresql":
+            return dialect.type_descriptor(Numeric(30, 12))
+        return dialect.type_descriptor(String(40))
+
+    def process_bind_param(self, value: Decimal | None, dialect: Dialect) -> Any:
+        if value is None:
+            return None
+        value = Decimal(value).quantize(Decimal("1e-12"))
+        return value if dialect.name == "postgresql" else str(value)
+
+    def process_result_value(self, value: Any, dialect: Dialect) -> Decimal | None:
+        return None if value is None else Decimal(str(value))
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+class Participant(Base):
+    """Flexible demand at one bus: one controllable-demand resource of the EMPC."""
+
+    __tablename__ = "participants"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    feeder_id: Mapped[str] = mapped_column(String(100), index=True)
+    name: Mapped[str] = mapped_column(String(200))
+    bus: Mapped[int] = mapped_column(Integer)  # the case's bus number
+    kind: Mapped[str] = mapped_column(String(40), default="flexible_load")
+    enabled: Mapped[bool] = mapped_column(Boolean, default=True)
+    created_at: Mapped[datetime] = mapped_column(UtcDateTime)
+    disabled_at: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)
+
+
+class Client(Base):
+    """OAuth2 client credentials: an operator or one participant's devices."""
+
+    __tablename__ = "clients"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    client_id: Mapped[str] = mapped_column(String(100), unique=True)
+    secret_hash: Mapped[str] = mapped_column(String(128))
+    scope: Mapped[str] = mapped_column(String(20))  # operator | participant
+    participant_id: Mapped[int | None] = mapped_column(
+        ForeignKey("participants.id"), nullable=True, index=True
+    )
+    enabled: Mapped[bool] = mapped_column(Boolean, default=True)
+    created_at: Mapped[datetime] = mapped_column(UtcDateTime)
+    secret_rotated_at: Mapped[datetime] = mapped_column(UtcDateTime)
+
+
+class Token(Base):
+    """An issued access token, stored as its SHA-256 only."""
+
+    __tablename__ = "tokens"
+    token_hash: Mapped[str] = mapped_column(String(64), primary_key=True)
+    client_pk: Mapped[int] = mapped_column(ForeignKey("clients.id"), index=True)
+    scope: Mapped[str] = mapped_column(String(20))
+    issued_at: Mapped[datetime] = mapped_column(UtcDateTime)
+    expires_at: Mapped[datetime] = mapped_column(UtcDateTime)
+    revoked: Mapped[bool] = mapped_column(Boolean, default=False)
+
+
+class Bid(Base):
+    """One accepted bid: for one interval, or standing (covers intervals with none)."""
+
+    __tablename__ = "bids"
+    __table_args__ = (Index("ix_bids_lookup", "participant_id", "interval_start"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    feeder_id: Mapped[str] = mapped_column(String(100))
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id"))
+    interval_start: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)
+    a_usd_per_mw2h: Mapped[float] = mapped_column(Float)
+    b_usd_per_mwh: Mapped[float] = mapped_column(Float)
+    c_usd_per_h: Mapped[float] = mapped_column(Float)
+    p_flex_mw: Mapped[float] = mapped_column(Float)
+    created_at: Mapped[datetime] = mapped_column(UtcDateTime)
+    replaced_by: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    withdrawn_at: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)
+
+
+class Forecast(Base):
+    """One forecast value: a bus's load P or Q or PV output for one interval."""
+
+    __tablename__ = "forecasts"
+    __table_args__ = (Index("ix_forecasts_lookup", "feeder_id", "bus", "quantity",
+                            "interval_start"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    feeder_id: Mapped[str] = mapped_column(String(100))
+    bus: Mapped[int] = mapped_column(Integer)
+    interval_start: Mapped[datetime] = mapped_column(UtcDateTime)
+    quantity: Mapped[str] = mapped_column(String(20))  # load_p_mw | load_q_mvar | pv_p_mw
+    value: Mapped[float] = mapped_column(Float)
+    participant_id: Mapped[int | None] = mapped_column(
+        ForeignKey("participants.id"), nullable=True
+    )  # None: the operator's
+    created_at: Mapped[datetime] = mapped_column(UtcDateTime)
+
+
+class WholesalePrice(Base):
+    __tablename__ = "wholesale_prices"
+    __table_args__ = (Index("ix_wholesale_lookup", "feeder_id", "interval_start"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    feeder_id: Mapped[str] = mapped_column(String(100))
+    interval_start: Mapped[datetime] = mapped_column(UtcDateTime)
+    price_usd_per_mwh: Mapped[float] = mapped_column(Float)
+    created_at: Mapped[datetime] = mapped_column(UtcDateTime)
+
+
+class Measurement(Base):
+    """The feeder's measured state at the end of one interval (SCADA)."""
+
+    __tablename__ = "measurements"
+    __table_args__ = (Index("ix_measurements_lookup", "feeder_id", "interval_start"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    feeder_id: Mapped[str] = mapped_column(String(100))
+    interval_start: Mapped[datetime] = mapped_column(UtcDateTime)
+    # {bus number: p.u.h} and {generator id: MW}
+    energy_state_pu_h: Mapped[dict[str, float]] = mapped_column(JSON)
+    generator_p_mw: Mapped[dict[str, float]] = mapped_column(JSON)
+    created_at: Mapped[datetime] = mapped_column(UtcDateTime)
+
+
+class Run(Base):
+    """One market clearing: interval ``interval_start`` binding, the rest advisory."""
+
+    __tablename__ = "runs"
+    __table_args__ = (UniqueConstraint("feeder_id", "interval_start", name="uq_runs_interval"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    feeder_id: Mapped[str] = mapped_column(String(100))
+    interval_start: Mapped[datetime] = mapped_column(UtcDateTime)
+    horizon: Mapped[int] = mapped_column(Integer)
+    status: Mapped[str] = mapped_column(String(20))  # queued running succeeded failed ...
+    method: Mapped[str] = mapped_column(String(20))
+    price_source: Mapped[str | None] = mapped_column(String(20), nullable=True)
+    late: Mapped[bool] = mapped_column(Boolean, default=False)
+    requested_by: Mapped[str | None] = mapped_column(String(100), nullable=True)
+    created_at: Mapped[datetime] = mapped_column(UtcDateTime)
+    started_at: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)
+    finished_at: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)
+    iterations: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    consensus_violation: Mapped[float | None] = mapped_column(Float, nullable=True)
+    objective_usd_per_h: Mapped[float | None] = mapped_column(Float, nullable=True)
+    solve_seconds: Mapped[float | None] = mapped_column(Float, nullable=True)
+    build_seconds: Mapped[float | None] = mapped_column(Float, nullable=True)
+    failure_reason: Mapped[str | None] = mapped_column(Text, nullable=True)
+    solver_version: Mapped[str] = mapped_column(String(100))
+    settings: Mapped[dict[str, Any]] = mapped_column(JSON)
+    inputs: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    history: Mapped[list[dict[str, float]] | None] = mapped_column(JSON, nullable=True)
+
+
+class BusResult(Base):
+    """Per run, interval and bus: |V|, angle, LMPs (P and Q), bus energy state."""
+
+    __tablename__ = "bus_results"
+    __table_args__ = (Index("ix_bus_results_interval", "interval_start", "bus"),)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), primary_key=True)
+    interval_start: Mapped[datetime] = mapped_column(UtcDateTime, primary_key=True)
+    bus: Mapped[int] = mapped_column(Integer, primary_key=True)
+    binding: Mapped[bool] = mapped_column(Boolean)
+    vm_pu: Mapped[float] = mapped_column(Float)
+    va_deg: Mapped[float] = mapped_column(Float)
+    lmp_usd_per_mwh: Mapped[float] = mapped_column(Float)
+    lmp_q_usd_per_mvarh: Mapped[float] = mapped_column(Float)
+    energy_state_pu_h: Mapped[float] = mapped_column(Float)
+
+
+class GeneratorResult(Base):
+    __tablename__ = "generator_results"
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), primary_key=True)
+    interval_start: Mapped[datetime] = mapped_column(UtcDateTime, primary_key=True)
+    generator: Mapped[str] = mapped_column(String(100), primary_key=True)
+    bus: Mapped[int] = mapped_column(Integer)
+    binding: Mapped[bool] = mapped_column(Boolean)
+    pg_mw: Mapped[float] = mapped_column(Float)
+    qg_mvar: Mapped[float] = mapped_column(Float)
+
+
+class IntervalResult(Base):
+    """Per run and interval: feeder totals."""
+
+    __tablename__ = "interval_results"
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), primary_key=True)
+    interval_start: Mapped[datetime] = mapped_column(UtcDateTime, primary_key=True)
+    binding: Mapped[bool] = mapped_column(Boolean)
+    losses_mw: Mapped[float] = mapped_column(Float)
+    demand_mw: Mapped[float] = mapped_column(Float)
+    virtual_generation_mw: Mapped[float] = mapped_column(Float)
+
+
+class ClearedVirtualGeneration(Base):
+    """A participant's cleared demand response per run and interval."""
+
+    __tablename__ = "cleared_virtual_generation"
+    __table_args__ = (Index("ix_cleared_participant", "participant_id", "interval_start"),)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), primary_key=True)
+    interval_start: Mapped[datetime] = mapped_column(UtcDateTime, primary_key=True)
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id"), primary_key=True)
+    binding: Mapped[bool] = mapped_column(Boolean)
+    bus: Mapped[int] = mapped_column(Integer)
+    p_mw: Mapped[float] = mapped_column(Float)
+    q_mvar: Mapped[float] = mapped_column(Float)
+    offered_mw: Mapped[float] = mapped_column(Float)
+    lmp_usd_per_mwh: Mapped[float] = mapped_column(Float)
+
+
+class Settlement(Base):
+    """A binding interval's settlement of one participant (exact decimals, not rounded)."""
+
+    __tablename__ = "settlements"
+    __table_args__ = (
+        UniqueConstraint("feeder_id", "participant_id", "interval_start",
+                         name="uq_settlements_interval"),
+    )
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    feeder_id: Mapped[str] = mapped_column(String(100))
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), index=True)
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id"))
+    interval_start: Mapped[datetime] = mapped_column(UtcDateTime)
+    bid_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    lmp_usd_per_mwh: Mapped[float] = mapped_column(Float)
+    virtual_generation_mw: Mapped[float] = mapped_column(Float)
+    payment_usd: Mapped[Decimal] = mapped_column(Money)
+    cost_usd: Mapped[Decimal] = mapped_column(Money)
+    surplus_usd: Mapped[Decimal] = mapped_column(Money)
+
+
+class IdempotencyRecord(Base):
+    """The first answer to a request with an ``Idempotency-Key``, replayed on a retry."""
+
+    __tablename__ = "idempotency_keys"
+    __table_args__ = (UniqueConstraint("client_pk", "key", name="uq_idempotency_key"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    client_pk: Mapped[int] = mapped_column(ForeignKey("clients.id"))
+    key: Mapped[str] = mapped_column(String(255))
+    request_hash: Mapped[str] = mapped_column(String(64))
+    status_code: Mapped[int] = mapped_column(Integer)
+    response: Mapped[Any] = mapped_column(JSON)
+    created_at: Mapped[datetime] = mapped_column(UtcDateTime)
+
+
+class AuditEntry(Base):
+    """An operator action (participants registered or disabled, secrets rotated, runs)."""
+
+    __tablename__ = "audit_log"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    at: Mapped[datetime] = mapped_column(UtcDateTime)
+    actor: Mapped[str] = mapped_column(String(100))
+    action: Mapped[str] = mapped_column(String(60))
+    subject: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    detail: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)

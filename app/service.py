@@ -1,0 +1,102 @@
+"""The service: one feeder, its database, its clock, its clearing engine, and the FastAPI
+application that exposes them (``create_app``)."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import asynccontextmanager
+from dataclasses import dataclass, field
+
+from fastapi import FastAPI
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.auth import RateLimiter, ensure_operator
+from app.clock import Clock, WallClock
+from app.db import make_engine, session_factory, transaction, upgrade
+from app.feeder import Feeder, load_feeder
+from app.market.clearing import ClearingEngine, execute_run
+from app.settings import Settings
+
+log = logging.getLogger("dempc.service")
+
+
+@dataclass
+class Market:
+    """What every request and the scheduler share."""
+
+    settings: Settings
+    feeder: Feeder
+    clock: Clock
+    factory: sessionmaker[Session]
+    engine: ClearingEngine
+    limiter: RateLimiter
+    executor: ThreadPoolExecutor = field(
+        default_factory=lambda: ThreadPoolExecutor(1, thread_name_prefix="dempc-run"))
+
+    def submit_run(self, run_id: int) -> Future:
+        """Solve a queued run on the solver thread (the event loop keeps answering)."""
+        return self.executor.submit(execute_run, self.factory, self.engine, run_id, self.clock)
+
+    def close(self) -> None:
+        self.executor.shutdown(wait=True)
+        self.engine.close()
+
+
+def open_market(settings: Settings, clock: Clock | None = None) -> Market:
+    """Migrate the database, load the feeder, create the first operator."""
+    feeder = load_feeder(settings.feeder, settings.timezone)
+    upgrade(settings.database_url)
+    factory = session_factory(make_engine(settings.database_url))
+    clock = clock or WallClock()
+    if settings.operator_client_id and settings.operator_client_secret:
+        if len(settings.operator_client_secret) < 16:
+            raise ValueError("DEMPC_OPERATOR_CLIENT_SECRET needs at least 16 characters")
+        with transaction(factory) as db:
+            ensure_operator(db, settings.operator_client_id, settings.operator_client_secret,
+                            clock.now())
+    else:
+        log.warning("no DEMPC_OPERATOR_CLIENT_ID / DEMPC_OPERATOR_CLIENT_SECRET: no operator "
+                    "can sign in")
+    engine = ClearingEngine(feeder, settings.method, settings.horizon)
+    return Market(settings, feeder, clock, factory, engine,
+                  RateLimiter(settings.rate_limit_per_minute))
+
+
+def create_app(settings: Settings | None = None, clock: Clock | None = None) -> FastAPI:
+    from app.api import routes
+    from app.api.limits import BodyLimits
+    from app.api.problems import install
+
+    settings = settings or Settings()
+    market = open_market(settings, clock)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        yield
+        market.close()
+
+    app = FastAPI(
+        title="dempc-market",
+        version="0.1.0",
+        summary="A transactive energy market for a Community Choice Aggregator",
+        description=(
+            "Participants' devices bid flexible demand (virtual generation) per 5-minute "
+            "interval; each run solves the feeder's multi-period AC optimal power flow "
+            "(economic MPC, distributed with ALADIN) and publishes dispatch, locational "
+            "marginal prices and each participant's cleared demand response. Interval t of "
+            "a run is **binding** (dispatched and settled); t+1 .. t+T-1 are **advisory**.\n\n"
+            "Authenticate with OAuth2 client credentials at `POST /v1/auth/token` and send "
+            "`Authorization: Bearer <access_token>`. Errors are RFC 9457 "
+            "`application/problem+json`; `errors[].pointer` names the field. Times are ISO "
+            "8601 in UTC (responses add the feeder's local time in `*_local`)."
+        ),
+        lifespan=lifespan,
+    )
+    app.state.market = market
+    install(app)
+    routes.include(app)
+    app.add_middleware(BodyLimits, max_bytes=settings.max_body_bytes,
+                       max_depth=settings.max_json_depth)
+    return app

@@ -1,0 +1,50 @@
+"""The service's settings, from the environment (pydantic-settings); the README lists each.
+
+Every variable is ``DEMPC_<NAME>`` except ``DATABASE_URL``, the name every deployment tool
+uses. Read once at start-up (``get_settings``); tests build their own ``Settings``.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+from pydantic import AliasChoices, Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="DEMPC_", extra="ignore")
+
+    database_url: str = Field(
+        "sqlite:///./dempc.db",
+        validation_alias=AliasChoices("DATABASE_URL", "DEMPC_DATABASE_URL"),
+        description="SQLAlchemy URL: sqlite:///./dempc.db or postgresql+psycopg://user@host/db",
+    )
+    feeder: str = Field(
+        "lebanon13",
+        description="The feeder: a shipped case name, or a MATPOWER .m / project JSON file",
+    )
+    timezone: str = Field(
+        "America/New_York", description="The feeder's local time (settlement days, *_local)"
+    )
+    method: str = Field("aladin", description="How runs solve: aladin or centralized")
+    horizon: int = Field(5, ge=1, le=288, description="T, intervals per run (t binding)")
+    gate_lead_seconds: float = Field(
+        60.0, ge=0, description="An interval's gate closes this long before it starts"
+    )
+    operator_client_id: str | None = Field(None, description="The first operator's client_id")
+    operator_client_secret: str | None = Field(
+        None, description="The first operator's client_secret (at least 16 characters)"
+    )
+    token_ttl_seconds: int = Field(3600, ge=60, description="Access-token lifetime")
+    rate_limit_per_minute: int = Field(
+        600, ge=0, description="Requests per client per minute (0: no limit)"
+    )
+    max_body_bytes: int = Field(1_000_000, ge=1024, description="Larger request bodies: 413")
+    max_json_depth: int = Field(32, ge=4, description="Deeper JSON nesting: 422")
+    max_batch: int = Field(2000, ge=1, description="Most bids in one batch")
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()
