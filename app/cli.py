@@ -403,7 +403,7 @@ def rerun(
 ) -> None:
     """Solve a stored run's recorded inputs again and report the difference from its stored
     prices (0 up to the solver's tolerance)."""
-    from app.db import make_engine, session_factory
+    from app.db import open_existing, session_factory
     from app.feeder import load_feeder
     from app.market.errors import MarketError
     from app.market.rerun import rerun as do_rerun
@@ -411,10 +411,10 @@ def rerun(
     s = _settings()
     try:
         feeder = load_feeder(s.feeder, s.timezone)
-        factory = session_factory(make_engine(s.database_url))
+        factory = session_factory(open_existing(s.database_url))
         with factory() as db, _stdout_to_stderr():
             rep = do_rerun(db, feeder, run_id, method)
-    except (CaseError, MarketError) as exc:
+    except (CaseError, MarketError, ValueError) as exc:
         _fail(str(exc), 2)
     if as_json:
         typer.echo(json.dumps(json_safe(rep)))

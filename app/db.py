@@ -60,6 +60,21 @@ def upgrade(url: str, revision: str = "head") -> None:
     command.upgrade(alembic_config(url), revision)
 
 
+def open_existing(url: str) -> Engine:
+    """The engine of a database that exists and is migrated; ValueError saying what to do."""
+    from sqlalchemy.engine import make_url
+
+    u = make_url(url)
+    if u.get_backend_name() == "sqlite" and u.database not in (None, "", ":memory:"):
+        if not Path(u.database).is_file():
+            raise ValueError(f"DATABASE_URL: no database file {u.database}")
+    engine = make_engine(url)
+    if current_revision(engine) is None:
+        raise ValueError(f"DATABASE_URL: {u.render_as_string(hide_password=True)} has no "
+                         "market tables (run `dempc db upgrade`)")
+    return engine
+
+
 def current_revision(engine: Engine) -> str | None:
     with engine.connect() as conn:
         try:

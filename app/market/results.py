@@ -29,9 +29,16 @@ class Source:
     stale: bool
 
 
-def sources(db: Session, feeder_id: str, start: datetime, end: datetime
-            ) -> dict[datetime, Source]:
-    """Interval -> the run whose numbers are published for it."""
+def sources(db: Session, feeder_id: str, start: datetime, end: datetime,
+            run_id: int | None = None) -> dict[datetime, Source]:
+    """Interval -> the run whose numbers are published for it (or, with ``run_id``, that
+    run's own numbers for each interval it solved)."""
+    if run_id is not None:
+        r = db.get(Run, run_id)
+        if r is None or r.feeder_id != feeder_id or r.status != "succeeded":
+            return {}
+        ts = [r.interval_start + k * INTERVAL for k in range(r.horizon)]
+        return {t: Source(r, k == 0, False) for k, t in enumerate(ts) if start <= t < end}
     runs = list(db.scalars(select(Run).where(
         Run.feeder_id == feeder_id, Run.interval_start < end,
         Run.interval_start > start - MAX_HORIZON * INTERVAL,
@@ -59,8 +66,8 @@ def _in(srcs: dict[datetime, Source], binding: bool | None) -> dict[datetime, So
 
 
 def prices(db: Session, feeder_id: str, start: datetime, end: datetime, bus: int | None,
-           binding: bool | None) -> list[tuple[BusResult, Source]]:
-    srcs = _in(sources(db, feeder_id, start, end), binding)
+           binding: bool | None, run_id: int | None = None) -> list[tuple[BusResult, Source]]:
+    srcs = _in(sources(db, feeder_id, start, end, run_id), binding)
     out = []
     for t, s in srcs.items():
         q = select(BusResult).where(BusResult.run_id == s.run.id, BusResult.interval_start == t)
@@ -81,10 +88,11 @@ class IntervalDispatch:
 
 
 def dispatch(db: Session, feeder_id: str, start: datetime, end: datetime,
-             binding: bool | None, participant_id: int | None) -> list[IntervalDispatch]:
+             binding: bool | None, participant_id: int | None, run_id: int | None = None
+             ) -> list[IntervalDispatch]:
     """Per interval; for a participant (``participant_id``) only its own virtual generation."""
     out = []
-    for t, s in _in(sources(db, feeder_id, start, end), binding).items():
+    for t, s in _in(sources(db, feeder_id, start, end, run_id), binding).items():
         vg = select(ClearedVirtualGeneration).where(
             ClearedVirtualGeneration.run_id == s.run.id,
             ClearedVirtualGeneration.interval_start == t)

@@ -20,6 +20,7 @@ from app.models import Participant, Settlement
 
 HOURS = Decimal(5) / Decimal(60)
 CENT = Decimal("0.01")
+STORED = Decimal("1e-12")  # interval amounts are kept to 1e-12 $ (the Money column's scale)
 
 
 def dec(x: float) -> Decimal:
@@ -37,8 +38,8 @@ class Amounts:
 def interval_amounts(lmp_usd_per_mwh: float, vg_mw: float, a: float, b: float, c: float
                      ) -> Amounts:
     p = dec(vg_mw)
-    payment = dec(lmp_usd_per_mwh) * p * HOURS
-    cost = (dec(a) * p * p + dec(b) * p + dec(c)) * HOURS
+    payment = (dec(lmp_usd_per_mwh) * p * HOURS).quantize(STORED)
+    cost = ((dec(a) * p * p + dec(b) * p + dec(c)) * HOURS).quantize(STORED)
     return Amounts(payment, cost, payment - cost)
 
 

@@ -52,17 +52,19 @@ def _offset(cursor: str | None) -> int:
     "/prices", response_model=Page[PriceOut], summary="Locational marginal prices",
     description="Per bus and interval, from the latest good run that covers the interval: "
     "`binding` if that run cleared it, advisory otherwise; `stale` if a newer run for it "
-    "failed. Default window: the current interval through the next two hours.",
+    "failed. Default window: the current interval through the next two hours. With "
+    "`run_id`, that run's own prices for every interval it solved.",
     responses=errors(*AUTH_ERRORS, 422),
 )
 def prices(db: DbDep, market: MarketDep, who: PrincipalDep,
            start: Annotated[Time | None, Query()] = None,
            end: Annotated[Time | None, Query()] = None,
            bus: int | None = None, binding: bool | None = None,
+           run_id: Annotated[int | None, Query(description="One run's own prices")] = None,
            limit: Annotated[int, Query(ge=1, le=10000)] = 1000,
            cursor: str | None = None) -> Page[PriceOut]:
     start, end = _window(market, start, end)
-    rows = svc.prices(db, market.feeder.id, start, end, bus, binding)
+    rows = svc.prices(db, market.feeder.id, start, end, bus, binding, run_id)
     off = _offset(cursor)
     page = rows[off:off + limit]
     tz = market.feeder.tz
@@ -85,11 +87,12 @@ def prices(db: DbDep, market: MarketDep, who: PrincipalDep,
 def dispatch(db: DbDep, market: MarketDep, who: PrincipalDep,
              start: Annotated[Time | None, Query()] = None,
              end: Annotated[Time | None, Query()] = None, binding: bool | None = None,
+             run_id: Annotated[int | None, Query(description="One run's own dispatch")] = None,
              limit: Annotated[int, Query(ge=1, le=1000)] = 100,
              cursor: str | None = None) -> Page[DispatchOut]:
     start, end = _window(market, start, end)
     rows = svc.dispatch(db, market.feeder.id, start, end, binding,
-                        None if who.is_operator else who.participant_id)
+                        None if who.is_operator else who.participant_id, run_id)
     off = _offset(cursor)
     tz = market.feeder.tz
     items = []
