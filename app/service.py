@@ -16,7 +16,7 @@ from app.auth import RateLimiter, ensure_operator
 from app.clock import Clock, WallClock
 from app.db import make_engine, session_factory, transaction, upgrade
 from app.feeder import Feeder, load_feeder
-from app.market.clearing import ClearingEngine, execute_run
+from app.market.clearing import ClearingEngine, abandon_interrupted, execute_run
 from app.settings import Settings
 
 log = logging.getLogger("dempc.service")
@@ -59,6 +59,8 @@ def open_market(settings: Settings, clock: Clock | None = None) -> Market:
     else:
         log.warning("no DEMPC_OPERATOR_CLIENT_ID / DEMPC_OPERATOR_CLIENT_SECRET: no operator "
                     "can sign in")
+    with transaction(factory) as db:
+        abandon_interrupted(db, feeder.id, clock.now())
     engine = ClearingEngine(feeder, settings.method, settings.horizon)
     return Market(settings, feeder, clock, factory, engine,
                   RateLimiter(settings.rate_limit_per_minute))

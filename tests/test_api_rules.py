@@ -339,13 +339,28 @@ def test_idempotent_retry_returns_the_first_answer_and_stores_once(tmp_path):
         assert r5.json() == r1.json()
         assert r5.headers["idempotent-replayed"] == "true"
 
-        # a refused request stores no answer under its key: the retry is refused again
-        k2 = {"Idempotency-Key": "retry-0002"}
-        for _ in range(2):
-            r6 = m.client.post("/v1/bids", json=bid(T0, b=1.0), headers=ha | k2)
-            assert problem(r6, 409) == gate_closed(T0)
-            assert "idempotent-replayed" not in r6.headers
         assert len(bids_of(m, ha)) == 1
+
+
+def test_a_refused_request_is_refused_again_on_retry(tmp_path):
+    """The retry of a refused request gets the refusal again (decided anew, or replayed as
+    the first answer), never a 201 for a bid that was not stored."""
+    with market_client(tmp_path, **FAST) as m:
+        h = m.login(m.register(bus=2))
+        m.clock.set(GATE_T0)
+        closed = {"Idempotency-Key": "refused-0001"}
+        for attempt in range(3):
+            r = m.client.post("/v1/bids", json=bid(T0), headers=h | closed)
+            assert problem(r, 409) == gate_closed(T0), (attempt, r.text)
+        twice = {"Idempotency-Key": "refused-0002"}
+        body = {"bids": [bid(T0 + STEP), bid(T0 + STEP, b=1.0)]}
+        for attempt in range(3):
+            r = m.client.post("/v1/bids", json=body, headers=h | twice)
+            assert problem(r, 422) == field_problem(
+                422, "Invalid request",
+                f"{iso(T0 + STEP)} appears twice in this batch (bids 0 and 1)",
+                "/bids/1/interval_start"), (attempt, r.text)
+        assert bids_of(m, h) == []
 
 
 # ------------------------------------------------------------------------ 5. batch atomicity

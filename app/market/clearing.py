@@ -20,6 +20,7 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -137,6 +138,19 @@ def request_run(db: Session, feeder: Feeder, who: Principal | str, now: datetime
                        run_id=existing.id if existing else None) from None
     audit(db, who, "run.request", f"run/{run.id}", now, {"interval_start": iso(t)})
     return run
+
+
+def abandon_interrupted(db: Session, feeder_id: str, now: datetime) -> list[int]:
+    """Runs left queued or running by a process that stopped: marked abandoned (their
+    interval's gate stays closed; the past is never solved)."""
+    left = list(db.scalars(select(Run).where(Run.feeder_id == feeder_id,
+                                             Run.status.in_(("queued", "running")))))
+    for r in left:
+        r.status, r.finished_at = "abandoned", now
+        r.failure_reason = "the service stopped before this run finished"
+        log.warning("run %d (%s) abandoned: the service stopped during it", r.id,
+                    iso(r.interval_start))
+    return [r.id for r in left]
 
 
 def execute_run(factory: sessionmaker[Session], engine: ClearingEngine, run_id: int,
