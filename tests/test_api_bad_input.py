@@ -15,6 +15,7 @@ import base64
 import json
 from collections.abc import Iterator
 from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -121,6 +122,11 @@ def raw(body: dict[str, Any], field: str, literal: str) -> dict[str, Any]:
 
 def without(body: dict[str, Any], field: str) -> dict[str, Any]:
     return {k: v for k, v in body.items() if k != field}
+
+
+def when(t: Any) -> Any:
+    """A datetime as ISO 8601 UTC; anything else (a bad value) as it is."""
+    return iso(t) if isinstance(t, datetime) else t
 
 
 def ptr(p: str) -> dict[str, str]:
@@ -380,7 +386,7 @@ def test_body_over_the_limit_is_413(tmp_path: Path) -> None:
 
 
 def fc(bus: int = 2, t: Any = T0, **values: Any) -> dict[str, Any]:
-    return {"interval_start": iso(t) if not isinstance(t, str) else t, "bus": bus} | (
+    return {"interval_start": when(t), "bus": bus} | (
         values or {"load_p_mw": 0.4})
 
 
@@ -441,7 +447,7 @@ def test_participant_forecast_for_another_bus_is_403(shared: Shared) -> None:
 
 
 def wp(t: Any = T0, price: Any = 52.3) -> dict[str, Any]:
-    return {"interval_start": iso(t) if not isinstance(t, str) else t,
+    return {"interval_start": when(t),
             "price_usd_per_mwh": price}
 
 
@@ -483,7 +489,7 @@ def test_wholesale_price_from_a_participant_is_403(shared: Shared) -> None:
 
 def meas(t: Any = PAST, buses: list[Any] | None = None,
          generators: list[Any] | None = None) -> dict[str, Any]:
-    return {"interval_start": iso(t) if not isinstance(t, str) else t,
+    return {"interval_start": when(t),
             "buses": buses if buses is not None else [
                 {"bus": b, "energy_state_pu_h": 0.0} for b in range(N_BUSES)],
             "generators": generators if generators is not None else [

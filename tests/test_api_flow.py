@@ -117,6 +117,9 @@ def test_the_market_flow_matches_the_solver(tmp_path, case):
         run2 = m.clear()
         assert run2["status"] == "succeeded", run2["failure_reason"]
         assert run2["settings"]["warm_start_from_run_id"] == run1["id"]
+        assert run1["build_seconds"] > 0 and run2["build_seconds"] == 0  # compiled once
+        audit = m.client.get("/v1/audit", headers=op).json()["items"]
+        assert [a["action"] for a in audit] == ["participant.register"] * 7 + ["run.request"] * 2
         inputs2 = m.client.get(f"/v1/runs/{run2['id']}/inputs", headers=op).json()["inputs"]
         assert inputs2["state"]["source"] == "previous_plan"
         assert {f["source"] for f in inputs2["forecasts"] if f["quantity"] != "pv_p_mw"} == \
@@ -425,3 +428,16 @@ def test_a_restart_marks_interrupted_runs_abandoned(tmp_path):
         r = m.client.post("/v1/runs", json={"interval_start": got["interval_start"]},
                           headers=m.operator())
         assert r.status_code == 409 and r.json()["run"]["id"] == run_id
+
+
+def test_serve_refuses_a_bad_feeder_file_naming_the_line(tmp_path):
+    bad = tmp_path / "bad.m"
+    bad.write_text("function mpc = bad\nmpc.baseMVA = 100;\nmpc.bus = [1 3 0 0 0 0 1 1 0 "
+                   "135 1 1.1 0.9;\n  2 1 oops 0 0 0 1 1 0 135 1 1.1 0.9];\n")
+    out = subprocess.run([sys.executable, "-m", "app.cli", "serve"], cwd=REPO,
+                         env=os.environ | {"DEMPC_FEEDER": str(bad),
+                                           "DATABASE_URL": f"sqlite:///{tmp_path / 'x.db'}"},
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2
+    assert "DEMPC_FEEDER" in out.stderr and f"{bad}:4" in out.stderr, out.stderr
+    assert "Traceback" not in out.stderr

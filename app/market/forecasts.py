@@ -124,3 +124,24 @@ def list_forecasts(db: Session, feeder: Feeder, who: Principal, after: int, limi
     if bus is not None:
         q = q.where(Forecast.bus == bus)
     return list(db.scalars(q.order_by(Forecast.id).limit(limit)))
+
+
+def list_prices(db: Session, feeder: Feeder, after: int, limit: int, start: datetime | None,
+                end: datetime | None) -> list[WholesalePrice]:
+    q = select(WholesalePrice).where(WholesalePrice.feeder_id == feeder.id,
+                                     WholesalePrice.id > after)
+    if start is not None:
+        q = q.where(WholesalePrice.interval_start >= start)
+    if end is not None:
+        q = q.where(WholesalePrice.interval_start < end)
+    return list(db.scalars(q.order_by(WholesalePrice.id).limit(limit)))
+
+
+def list_measurements(db: Session, feeder: Feeder, after: int, limit: int,
+                      start: datetime | None, end: datetime | None) -> list[Measurement]:
+    q = select(Measurement).where(Measurement.feeder_id == feeder.id, Measurement.id > after)
+    if start is not None:
+        q = q.where(Measurement.interval_start >= start)
+    if end is not None:
+        q = q.where(Measurement.interval_start < end)
+    return list(db.scalars(q.order_by(Measurement.id).limit(limit)))

@@ -5,6 +5,7 @@ from __future__ import annotations
 from fastapi import FastAPI
 
 from app.api.routes import (
+    audit,
     auth,
     bids,
     feed,
@@ -18,5 +19,5 @@ from app.api.routes import (
 
 def include(app: FastAPI) -> None:
     app.include_router(health.router)
-    for r in (auth, participants, bids, feed, runs, results, settlements):
+    for r in (auth, participants, bids, feed, runs, results, settlements, audit):
         app.include_router(r.router, prefix="/v1")

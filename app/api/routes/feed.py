@@ -27,7 +27,7 @@ from app.api.schemas import (
 )
 from app.market import forecasts as svc
 from app.market.errors import Invalid
-from app.models import Forecast
+from app.models import Forecast, Measurement, WholesalePrice
 
 router = APIRouter(tags=["forecasts, prices and measurements"])
 
@@ -77,6 +77,45 @@ def list_forecasts(db: DbDep, market: MarketDep, who: PrincipalDep,
     return Page[ForecastOut](items=[_fout(f, market.feeder.tz) for f in rows], next_cursor=nxt)
 
 
+def _pout(r: WholesalePrice, tz: object) -> WholesalePriceOut:
+    return WholesalePriceOut(id=r.id, interval_start=r.interval_start,
+                             interval_start_local=local(r.interval_start, tz),
+                             price_usd_per_mwh=r.price_usd_per_mwh, created_at=r.created_at)
+
+
+def _mout(m: Measurement, tz: object) -> MeasurementOut:
+    return MeasurementOut(id=m.id, interval_start=m.interval_start,
+                          interval_start_local=local(m.interval_start, tz),
+                          energy_state_pu_h=m.energy_state_pu_h,
+                          generator_p_mw=m.generator_p_mw, created_at=m.created_at)
+
+
+@router.get("/prices/wholesale", response_model=Page[WholesalePriceOut],
+            summary="List posted wholesale prices", responses=errors(*AUTH_ERRORS, 422))
+def list_prices(db: DbDep, market: MarketDep, who: PrincipalDep,
+                start: Annotated[Time | None, Query()] = None,
+                end: Annotated[Time | None, Query()] = None,
+                limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+                cursor: str | None = None) -> Page[WholesalePriceOut]:
+    rows = svc.list_prices(db, market.feeder, cursor_of(cursor), limit, start, end)
+    nxt = encode_cursor(rows[-1].id) if len(rows) == limit else None
+    return Page[WholesalePriceOut](items=[_pout(r, market.feeder.tz) for r in rows],
+                                   next_cursor=nxt)
+
+
+@router.get("/measurements", response_model=Page[MeasurementOut],
+            summary="List posted measurements (operator)", responses=errors(*AUTH_ERRORS, 422))
+def list_measurements(db: DbDep, market: MarketDep, who: OperatorDep,
+                      start: Annotated[Time | None, Query()] = None,
+                      end: Annotated[Time | None, Query()] = None,
+                      limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+                      cursor: str | None = None) -> Page[MeasurementOut]:
+    rows = svc.list_measurements(db, market.feeder, cursor_of(cursor), limit, start, end)
+    nxt = encode_cursor(rows[-1].id) if len(rows) == limit else None
+    return Page[MeasurementOut](items=[_mout(m, market.feeder.tz) for m in rows],
+                                next_cursor=nxt)
+
+
 @router.post(
     "/prices/wholesale", status_code=201, response_model=WholesalePricesOut,
     summary="Post the wholesale price at the substation (operator)",
@@ -96,10 +135,7 @@ def post_prices(body: Annotated[WholesalePriceBody, Body()], db: DbDep,
     def produce() -> WholesalePricesOut:
         rows = svc.post_prices(db, market.feeder, [(p.interval_start, p.price_usd_per_mwh)
                                                    for p in items], now, prefix)
-        return WholesalePricesOut(prices=[WholesalePriceOut(
-            id=r.id, interval_start=r.interval_start,
-            interval_start_local=local(r.interval_start, tz),
-            price_usd_per_mwh=r.price_usd_per_mwh, created_at=r.created_at) for r in rows])
+        return WholesalePricesOut(prices=[_pout(r, tz) for r in rows])
 
     return idempotent(db, who, idempotency_key, body.model_dump(mode="json"), 201, now,
                       produce)
@@ -131,10 +167,7 @@ def post_measurement(body: MeasurementIn, db: DbDep, market: MarketDep, who: Ope
 
     def produce() -> MeasurementOut:
         m = svc.post_measurement(db, market.feeder, body.interval_start, energy, gens, now)
-        return MeasurementOut(id=m.id, interval_start=m.interval_start,
-                              interval_start_local=local(m.interval_start, market.feeder.tz),
-                              energy_state_pu_h=m.energy_state_pu_h,
-                              generator_p_mw=m.generator_p_mw, created_at=m.created_at)
+        return _mout(m, market.feeder.tz)
 
     return idempotent(db, who, idempotency_key, body.model_dump(mode="json"), 201, now,
                       produce)

@@ -1,0 +1,45 @@
+"""The audit log of operator actions (operator)."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Query
+from pydantic import BaseModel
+from sqlalchemy import select
+
+from app.api.common import AUTH_ERRORS, cursor_of, errors
+from app.api.deps import DbDep, OperatorDep
+from app.api.schemas import Page, Time, encode_cursor
+from app.models import AuditEntry
+
+router = APIRouter(tags=["audit"])
+
+
+class AuditOut(BaseModel):
+    id: int
+    at: datetime
+    actor: str
+    action: str
+    subject: str | None
+    detail: dict[str, Any] | None
+
+
+@router.get("/audit", response_model=Page[AuditOut], summary="The audit log (operator)",
+            description="Participants registered, disabled, secrets rotated, runs requested: "
+            "who did what, when.", responses=errors(*AUTH_ERRORS, 422))
+def audit_log(db: DbDep, who: OperatorDep, start: Annotated[Time | None, Query()] = None,
+              end: Annotated[Time | None, Query()] = None,
+              limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+              cursor: str | None = None) -> Page[AuditOut]:
+    q = select(AuditEntry).where(AuditEntry.id > cursor_of(cursor))
+    if start is not None:
+        q = q.where(AuditEntry.at >= start)
+    if end is not None:
+        q = q.where(AuditEntry.at < end)
+    rows = list(db.scalars(q.order_by(AuditEntry.id).limit(limit)))
+    nxt = encode_cursor(rows[-1].id) if len(rows) == limit else None
+    return Page[AuditOut](items=[AuditOut(id=r.id, at=r.at, actor=r.actor, action=r.action,
+                                          subject=r.subject, detail=r.detail) for r in rows],
+                          next_cursor=nxt)
