@@ -39,7 +39,10 @@ class Market:
         """Solve a queued run on the solver thread (the event loop keeps answering)."""
         return self.executor.submit(execute_run, self.factory, self.engine, run_id, self.clock)
 
+    closed: bool = False
+
     def close(self) -> None:
+        self.closed = True
         self.executor.shutdown(wait=True)
         self.engine.close()
 

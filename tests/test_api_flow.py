@@ -14,9 +14,10 @@ import csv
 import io
 import json
 import os
-import socket
+import re
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import replace
 from datetime import UTC, datetime, timedelta
@@ -260,29 +261,38 @@ def test_migrations_build_the_schema_from_an_empty_database(tmp_path):
     assert diff == [], diff
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def _start_serve(env: dict[str, str]) -> tuple[subprocess.Popen, str, list[str]]:
+    """``dempc serve --port 0`` (the OS picks a free port, so no other server can be hit);
+    returns the process, its base URL (from uvicorn's start-up line) and its log lines."""
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", "0"],
+                            cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    found: list[str] = []
+
+    def read() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            lines.append(line)
+            m = re.search(r"Uvicorn running on (http://[0-9.]+:[0-9]+)", line)
+            if m:
+                found.append(m.group(1))
+
+    threading.Thread(target=read, daemon=True).start()
+    deadline = time.monotonic() + 120
+    while not found and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    assert found, "".join(lines)[-3000:]
+    return proc, found[0], lines
 
 
 def test_dempc_serve_answers_while_a_run_solves(tmp_path):
-    port = _free_port()
     env = os.environ | {"DATABASE_URL": f"sqlite:///{tmp_path / 'serve.db'}",
                         "DEMPC_OPERATOR_CLIENT_ID": OPERATOR_ID,
                         "DEMPC_OPERATOR_CLIENT_SECRET": OPERATOR_SECRET}
-    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(port)],
-                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
-    base = f"http://127.0.0.1:{port}"
+    proc, base, log_lines = _start_serve(env)
     try:
         with httpx.Client(base_url=base, timeout=30) as c:
-            for _ in range(300):
-                try:
-                    if c.get("/healthz").status_code == 200:
-                        break
-                except httpx.TransportError:
-                    time.sleep(0.1)
             health = c.get("/healthz").json()
             assert health == {"status": "ok", "database": True, "solver": True,
                               "feeder": "lebanon13", "detail": None}
@@ -294,10 +304,14 @@ def test_dempc_serve_answers_while_a_run_solves(tmp_path):
                                                  "client_id": OPERATOR_ID,
                                                  "client_secret": OPERATOR_SECRET}).json()
             op = {"Authorization": f"Bearer {tok['access_token']}"}
-            p = c.post("/v1/participants", json={"name": "school", "bus": 6}, headers=op).json()
+            p = c.post("/v1/participants", json={"name": "school", "bus": 6}, headers=op)
+            assert p.status_code == 201, p.text
+            p = p.json()
             ptok = c.post("/v1/auth/token", data={"grant_type": "client_credentials",
                                                   "client_id": p["client_id"],
-                                                  "client_secret": p["client_secret"]}).json()
+                                                  "client_secret": p["client_secret"]})
+            assert ptok.status_code == 200, ptok.text
+            ptok = ptok.json()
             r = c.post("/v1/bids", json=bid(None, 10.0, 20.0, 0.0, 0.3),
                        headers={"Authorization": f"Bearer {ptok['access_token']}"})
             assert r.status_code == 201, r.text
@@ -324,13 +338,13 @@ def test_dempc_serve_answers_while_a_run_solves(tmp_path):
     finally:
         proc.terminate()
         try:
-            _, err = proc.communicate(timeout=30)
+            proc.wait(timeout=30)
         except subprocess.TimeoutExpired:
             proc.kill()
-            _, err = proc.communicate()
     # Structured logs: one JSON object per line.
-    lines = [json.loads(x) for x in err.splitlines() if x.startswith("{")]
-    assert any("API docs at" in x["message"] for x in lines), err[-2000:]
+    entries = [json.loads(x) for x in log_lines if x.startswith("{")]
+    assert len(entries) == len(log_lines)
+    assert any("API docs at" in x["message"] for x in entries), log_lines[-20:]
 
 
 def _postgres_url() -> str | None:

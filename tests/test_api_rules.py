@@ -447,7 +447,9 @@ def test_a_participant_sees_only_its_own(tmp_path):
                                                       "participant_id": pb["id"]}, headers=ha)
         assert csv.status_code == 200, csv.text
         seen.append(csv.text)
-        assert "\nB," not in csv.text and f"\n{pb['id']}," not in csv.text
+        rows = [line.split(",") for line in csv.text.splitlines()[1:]]
+        assert {row[0] for row in rows} == {str(pa["id"]), ""}, csv.text
+        assert {row[1] for row in rows} == {"A", "all participants"}, csv.text
         st_op = m.client.get("/v1/settlements", params={"day": DAY}, headers=m.operator())
         assert [p["participant_id"] for p in st_op.json()["participants"]] == [pa["id"],
                                                                                pb["id"]]

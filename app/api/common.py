@@ -94,15 +94,14 @@ def idempotent(db: Session, who: Principal, key: str | None, body: Any, status: 
                           errors=[{"header": "Idempotency-Key", "detail": "reused"}])
         return JSONResponse(old.response, status_code=old.status_code,
                             headers={"Idempotent-Replayed": "true"})
-    record = IdempotencyRecord(client_pk=who.client_pk, key=key, request_hash=fingerprint,
-                               status_code=status, response=None, created_at=now)
+    # The answer first, then its record, in the request's one transaction: a refused request
+    # leaves nothing (no savepoint: SQLite's driver commits at a savepoint's release).
+    content = jsonable_encoder(produce())
+    db.add(IdempotencyRecord(client_pk=who.client_pk, key=key, request_hash=fingerprint,
+                             status_code=status, response=content, created_at=now))
     try:
-        with db.begin_nested():
-            db.add(record)
-            db.flush()
+        db.flush()
     except IntegrityError:
         raise Conflict("a request with this Idempotency-Key is in progress; retry") from None
-    content = jsonable_encoder(produce())
-    record.response = content
     return JSONResponse(content, status_code=status)
 

@@ -39,7 +39,9 @@ def get_db(market: MarketDep) -> Iterator[Session]:
         yield db
 
 
-DbDep = Annotated[Session, Depends(get_db)]
+# scope="function": the transaction commits before the response is sent, so a client that
+# got 201 finds its data (the default scope would commit after the response).
+DbDep = Annotated[Session, Depends(get_db, scope="function")]
 
 
 def get_principal(market: MarketDep, authorization: Annotated[str | None, Depends(oauth2)]

@@ -104,7 +104,9 @@ def install(app: FastAPI) -> None:
 def unauthorized(error: str, detail: str) -> JSONResponse:
     """401 with the Bearer challenge (RFC 6750)."""
     challenge = f'Bearer realm="dempc-market", error="{error}", error_description="{detail}"'
-    if error == "invalid_client":
+    if error == "invalid_request":  # no credentials at all: no error code (RFC 6750 3.1)
+        challenge = 'Bearer realm="dempc-market"'
+    elif error == "invalid_client":
         challenge = 'Basic realm="dempc-market"'
     return problem(401, "Unauthorized", detail, error.replace("_", "-"),
                    headers={"WWW-Authenticate": challenge}, error=error)

@@ -15,6 +15,7 @@ from pydantic import (
     ConfigDict,
     Discriminator,
     Field,
+    PlainSerializer,
     Tag,
 )
 
@@ -42,6 +43,9 @@ def _grid(v: datetime) -> datetime:
 
 
 Time = Annotated[datetime, BeforeValidator(_iso_text), AfterValidator(_aware)]
+# Exact decimal amounts as JSON strings in fixed-point notation ("0.000000000000", not "0E-12").
+Amount = Annotated[Decimal, PlainSerializer(lambda d: format(d, "f"), return_type=str,
+                                            when_used="json")]
 IntervalStart = Annotated[Time, AfterValidator(_grid)]
 Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0)]
@@ -367,19 +371,19 @@ class SettlementIntervalOut(BaseModel):
     bid_id: int | None
     lmp_usd_per_mwh: float
     virtual_generation_mw: float
-    payment_usd: Decimal
-    cost_usd: Decimal
-    surplus_usd: Decimal
+    payment_usd: Amount
+    cost_usd: Amount
+    surplus_usd: Amount
 
 
 class ParticipantStatementOut(BaseModel):
     participant_id: int
     name: str
     intervals: list[SettlementIntervalOut]
-    virtual_generation_mwh: Decimal
-    payment_usd: Decimal = Field(description="Day total, rounded to the cent")
-    cost_usd: Decimal
-    surplus_usd: Decimal
+    virtual_generation_mwh: Amount
+    payment_usd: Amount = Field(description="Day total, rounded to the cent")
+    cost_usd: Amount
+    surplus_usd: Amount
 
 
 class StatementOut(BaseModel):
@@ -389,9 +393,9 @@ class StatementOut(BaseModel):
     end: datetime
     hours: float = Field(description="24, or 23 / 25 on the DST days")
     participants: list[ParticipantStatementOut]
-    payment_usd: Decimal
-    cost_usd: Decimal
-    surplus_usd: Decimal
+    payment_usd: Amount
+    cost_usd: Amount
+    surplus_usd: Amount
 
 
 class HealthOut(BaseModel):

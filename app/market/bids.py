@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session
 from app.auth import Principal
 from app.clock import iso
 from app.feeder import Feeder
-from app.market.errors import Forbidden, GateClosed, Invalid, NotFound
+from app.market.errors import Conflict, Forbidden, GateClosed, Invalid, NotFound
 from app.market.gate import gate_open
 from app.models import Bid, Participant
 
@@ -79,7 +79,7 @@ def withdraw(db: Session, feeder: Feeder, who: Principal, bid_id: int, now: date
              lead_s: float) -> Bid:
     b = get(db, who, bid_id)
     if status(b) != "active":
-        raise GateClosed(f"bid {bid_id} is {status(b)}; only an active bid can be withdrawn")
+        raise Conflict(f"bid {bid_id} is {status(b)}; only an active bid can be withdrawn")
     if b.interval_start is not None and not gate_open(db, feeder.id, b.interval_start, now,
                                                       lead_s):
         raise GateClosed(f"the gate of interval {iso(b.interval_start)} has closed")

@@ -21,7 +21,6 @@ from typing import Any
 import casadi as ca
 import numpy as np
 from sqlalchemy import select
-from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.auth import Principal
@@ -127,15 +126,8 @@ def request_run(db: Session, feeder: Feeder, who: Principal | str, now: datetime
               requested_by=who if isinstance(who, str) else who.client_id,
               solver_version=solver_version(),
               settings={"method": method, "horizon": horizon, "gate_lead_seconds": lead_s})
-    try:
-        with db.begin_nested():
-            db.add(run)
-            db.flush()
-    except IntegrityError:
-        db.expunge(run)
-        existing = run_for(db, feeder.id, t)
-        raise Conflict(f"interval {iso(t)} already has a run", None,
-                       run_id=existing.id if existing else None) from None
+    db.add(run)
+    db.flush()  # the unique (feeder, interval) row: a concurrent request fails here
     audit(db, who, "run.request", f"run/{run.id}", now, {"interval_start": iso(t)})
     return run
 

@@ -20,7 +20,7 @@ from datetime import datetime, timedelta
 from typing import Any
 
 import numpy as np
-from sqlalchemy import select
+from sqlalchemy import or_, select
 from sqlalchemy.orm import Session
 
 from app.clock import DT_H, INTERVAL, intervals, iso
@@ -44,15 +44,19 @@ def _parse(t: str) -> datetime:
 
 
 def _latest_forecast(db: Session, feeder: Feeder, bus: int, quantity: str, t: datetime,
-                     as_of: datetime, operator: bool | None, before: bool = False
-                     ) -> Forecast | None:
+                     as_of: datetime, operator: bool | None, before: bool = False,
+                     participants: list[int] | None = None) -> Forecast | None:
+    """The latest value posted (by the operator, by one of ``participants``, or either)."""
     q = select(Forecast).where(Forecast.feeder_id == feeder.id, Forecast.bus == bus,
                                Forecast.quantity == quantity, Forecast.created_at <= as_of)
     q = q.where(Forecast.interval_start < t) if before else q.where(Forecast.interval_start == t)
     if operator is True:
         q = q.where(Forecast.participant_id.is_(None))
     elif operator is False:
-        q = q.where(Forecast.participant_id.is_not(None))
+        q = q.where(Forecast.participant_id.in_(participants or []))
+    else:
+        q = q.where(or_(Forecast.participant_id.is_(None),
+                        Forecast.participant_id.in_(participants or [])))
     return db.scalar(q.order_by(Forecast.interval_start.desc(), Forecast.id.desc()).limit(1))
 
 
@@ -77,16 +81,18 @@ def _nominal(feeder: Feeder, bus: int, quantity: str) -> float:
 
 
 def _forecast(db: Session, feeder: Feeder, bus: int, quantity: str, t: datetime,
-              as_of: datetime) -> dict[str, Any]:
+              as_of: datetime, participants: list[int]) -> dict[str, Any]:
     rec = {"interval_start": iso(t), "bus": bus, "quantity": quantity}
     for operator, source in ((True, "posted"), (False, "participant")):
-        f = _latest_forecast(db, feeder, bus, quantity, t, as_of, operator)
+        f = _latest_forecast(db, feeder, bus, quantity, t, as_of, operator,
+                             participants=participants)
         if f is not None:
             return rec | {"value": f.value, "source": source, "forecast_id": f.id}
     v = _profile_value(feeder, bus, quantity, t)
     if v is not None:
         return rec | {"value": v, "source": "profile", "forecast_id": None}
-    f = _latest_forecast(db, feeder, bus, quantity, t, as_of, None, before=True)
+    f = _latest_forecast(db, feeder, bus, quantity, t, as_of, None, before=True,
+                         participants=participants)
     if f is not None:
         return rec | {"value": f.value, "source": "persisted", "forecast_id": f.id}
     return rec | {"value": _nominal(feeder, bus, quantity), "source": "case", "forecast_id": None}
@@ -199,16 +205,17 @@ def resolve(db: Session, feeder: Feeder, participants: list[Participant], t: dat
     ts = intervals(t, T)
     load_buses = sorted({int(feeder.net.buses.ids[i]) for i in feeder.net.loads.bus})
     forecasts, bids = [], []
+    active = [p.id for p in participants]  # a disabled participant's forecasts are not used
     for k in ts:
         load_p: dict[int, float] = {}
         for bus in load_buses:
             for q in ("load_p_mw", "load_q_mvar"):
-                rec = _forecast(db, feeder, bus, q, k, as_of)
+                rec = _forecast(db, feeder, bus, q, k, as_of, active)
                 forecasts.append(rec)
                 if q == "load_p_mw":
                     load_p[bus] = rec["value"]
         for bus in feeder.solar_buses:
-            forecasts.append(_forecast(db, feeder, bus, "pv_p_mw", k, as_of))
+            forecasts.append(_forecast(db, feeder, bus, "pv_p_mw", k, as_of, active))
         bids.extend(_bids(db, participants, k, as_of, load_p))
     return {
         "intervals": [iso(k) for k in ts],

@@ -75,7 +75,8 @@ def statement(db: Session, feeder_id: str, tz: ZoneInfo, day: date,
     for pid, rs in per.items():
         parts.append({
             "participant_id": pid, "name": names.get(pid, ""), "intervals": rs,
-            "virtual_generation_mwh": sum(dec(r.virtual_generation_mw) for r in rs) * HOURS,
+            "virtual_generation_mwh": (sum(dec(r.virtual_generation_mw) for r in rs)
+                                       * HOURS).quantize(STORED),
             "payment_usd": cents(sum((r.payment_usd for r in rs), Decimal(0))),
             "cost_usd": cents(sum((r.cost_usd for r in rs), Decimal(0))),
             "surplus_usd": cents(sum((r.surplus_usd for r in rs), Decimal(0))),

@@ -6,7 +6,7 @@ import base64
 import binascii
 from typing import Annotated
 
-from fastapi import APIRouter, Form, Header
+from fastapi import APIRouter, Form, Header, Request
 from fastapi.responses import JSONResponse
 
 from app.api.common import errors
@@ -27,6 +27,7 @@ router = APIRouter(tags=["auth"])
     responses=errors(400, 401, 422, 429),
 )
 def token(
+    request: Request,
     market: MarketDep,
     grant_type: Annotated[str, Form(examples=["client_credentials"])],
     client_id: Annotated[str | None, Form(examples=["participant-1-3fa2c9d1"])] = None,
@@ -48,7 +49,8 @@ def token(
                        "invalid-request", error="invalid_request",
                        errors=[{"pointer": "/client_id" if not client_id else "/client_secret",
                                 "detail": "required"}])
-    wait = market.limiter.check("token:" + client_id)
+    # Keyed on the caller's address, so no one can use up another client's token requests.
+    wait = market.limiter.check("token:" + (request.client.host if request.client else ""))
     if wait is not None:
         return problem(429, "Too many requests", "too many token requests; retry later",
                        headers={"Retry-After": str(int(wait) + 1)})

@@ -19,7 +19,7 @@ def _check(market: MarketDep) -> HealthOut:
         database, detail = True, None
     except Exception as exc:
         database, detail = False, f"database unreachable: {type(exc).__name__}"
-    solver = market.feeder.net.n_bus > 0 and not market.executor._shutdown
+    solver = market.feeder.net.n_bus > 0 and not market.closed
     ok = database and solver
     return HealthOut(status="ok" if ok else "unavailable", database=database, solver=solver,
                      feeder=market.feeder.id, detail=detail)

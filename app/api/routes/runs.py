@@ -7,6 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, Body, Query
 from fastapi.responses import JSONResponse
 from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
 
 from app.api.common import AUTH_ERRORS, cursor_of, errors, local
 from app.api.deps import DbDep, MarketDep, OperatorDep, PrincipalDep
@@ -57,17 +58,24 @@ def post(market: MarketDep, who: OperatorDep,
             run = request_run(db, market.feeder, who, market.clock.now(),
                               market.settings.gate_lead_seconds, market.settings.method,
                               market.settings.horizon, body.interval_start if body else None)
+    except IntegrityError:  # another request created t's run meanwhile
+        return _conflict(market, None, Conflict("this interval already has a run"))
     except Conflict as exc:
-        existing = None
-        if exc.extra.get("run_id") is not None:
-            with market.factory() as db:
-                r = db.get(Run, exc.extra["run_id"])
-                existing = out(r, market.feeder.tz).model_dump(mode="json") if r else None
-        return problem(409, exc.title, exc.detail, "conflict", errors=exc.errors or None,
-                       run=existing)
+        return _conflict(market, exc.extra.get("run_id"), exc)
     market.submit_run(run.id)
     return JSONResponse(out(run, market.feeder.tz).model_dump(mode="json"), status_code=202,
                         headers={"Location": f"/v1/runs/{run.id}"})
+
+
+def _conflict(market: MarketDep, run_id: int | None, exc: Conflict) -> JSONResponse:
+    """409 with the existing run of the interval."""
+    existing = None
+    with market.factory() as db:
+        r = db.get(Run, run_id) if run_id is not None else db.scalar(
+            select(Run).where(Run.feeder_id == market.feeder.id).order_by(Run.id.desc()))
+        existing = out(r, market.feeder.tz).model_dump(mode="json") if r else None
+    return problem(409, exc.title, exc.detail, "conflict", errors=exc.errors or None,
+                   run=existing)
 
 
 @router.get("/runs", response_model=Page[RunOut], summary="List runs (newest first)",

@@ -31,7 +31,8 @@ def settlements(db: DbDep, market: MarketDep, who: PrincipalDep,
                 day: Annotated[date, Query(description="YYYY-MM-DD, the feeder's local day",
                                            examples=["2026-07-15"])],
                 participant_id: int | None = None,
-                format: Annotated[str | None, Query(pattern="^(json|csv)$")] = None,
+                as_format: Annotated[str | None, Query(alias="format",
+                                                       pattern="^(json|csv)$")] = None,
                 accept: Annotated[str | None, Header(include_in_schema=False)] = None,
                 ) -> Response:
     if not who.is_operator:
@@ -53,7 +54,7 @@ def settlements(db: DbDep, market: MarketDep, who: PrincipalDep,
                 virtual_generation_mw=r.virtual_generation_mw, payment_usd=r.payment_usd,
                 cost_usd=r.cost_usd, surplus_usd=r.surplus_usd) for r in p["intervals"]],
         ) for p in st["participants"]])
-    want_csv = format == "csv" or (format is None and accept is not None
+    want_csv = as_format == "csv" or (as_format is None and accept is not None
                                    and "text/csv" in accept)
     if not want_csv:
         return Response(body.model_dump_json(), media_type="application/json")
@@ -67,11 +68,11 @@ def settlements(db: DbDep, market: MarketDep, who: PrincipalDep,
             w.writerow([p.participant_id, p.name, r.interval_start.isoformat(),
                         r.interval_start_local.isoformat(), r.run_id, r.bid_id,
                         repr(r.lmp_usd_per_mwh), repr(r.virtual_generation_mw),
-                        r.payment_usd, r.cost_usd, r.surplus_usd])
-        w.writerow([p.participant_id, p.name, "day total", "", "", "", "",
-                    "", p.payment_usd, p.cost_usd, p.surplus_usd])
-    w.writerow(["", "all participants", "day total", "", "", "", "", "", body.payment_usd,
-                body.cost_usd, body.surplus_usd])
+                        *(format(x, "f") for x in (r.payment_usd, r.cost_usd, r.surplus_usd))])
+        w.writerow([p.participant_id, p.name, "day total", "", "", "", "", "",
+                    *(format(x, "f") for x in (p.payment_usd, p.cost_usd, p.surplus_usd))])
+    w.writerow(["", "all participants", "day total", "", "", "", "", "",
+                *(format(x, "f") for x in (body.payment_usd, body.cost_usd, body.surplus_usd))])
     return Response(buf.getvalue(), media_type="text/csv",
                     headers={"Content-Disposition": f'attachment; filename="settlements-'
                              f'{day.isoformat()}.csv"'})
