@@ -22,13 +22,25 @@ from typing import Any
 import httpx
 import pytest
 import schemathesis
-from hypothesis import HealthCheck, settings
+from hypothesis import HealthCheck, given, settings
 from market_api import STEP, T0, MarketClient, bid, market_client
 from schemathesis.checks import not_a_server_error
+from schemathesis.generation.modes import GenerationMode
 from sqlalchemy import func, select
 
 from app.clock import iso
-from app.models import IdempotencyRecord, Measurement, Run, WholesalePrice
+from app.models import (
+    AuditEntry,
+    Bid,
+    Client,
+    Forecast,
+    IdempotencyRecord,
+    Measurement,
+    Participant,
+    Run,
+    Settlement,
+    WholesalePrice,
+)
 
 PROBLEM = "application/problem+json"
 JSON = {"content-type": "application/json"}
@@ -57,18 +69,23 @@ def shared(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Shared]:
         yield Shared(m, m.operator(), m.login(m.register(bus=2)))
 
 
-def stored(s: Shared) -> dict[str, Any]:
-    """What the market holds: bids, forecasts, participants and runs as the operator GETs
-    them; wholesale prices, measurements and idempotency records (no GET) from the database."""
-    c = s.m.client
+TABLES = (Participant, Client, Bid, Forecast, WholesalePrice, Measurement, Run, Settlement,
+          IdempotencyRecord, AuditEntry)
+LISTS = ("/v1/bids", "/v1/forecasts", "/v1/prices/wholesale", "/v1/measurements",
+         "/v1/participants", "/v1/runs")
+
+
+def stored(s: Shared, path: str | None = None) -> dict[str, Any]:
+    """What the market holds: the rows of every table a request could write, and what the
+    operator GETs from ``path`` (the resource a POST there would add to)."""
     out: dict[str, Any] = {}
-    for path in ("/v1/bids", "/v1/forecasts", "/v1/participants", "/v1/runs"):
-        r = c.get(path, params={"limit": 1000}, headers=s.op)
+    with s.m.app.state.market.factory() as db:
+        for model in TABLES:
+            out[model.__name__] = db.scalar(select(func.count()).select_from(model))
+    if path in LISTS:
+        r = s.m.client.get(path, params={"limit": 1000}, headers=s.op)
         assert r.status_code == 200, r.text
         out[path] = r.json()["items"]
-    with s.m.app.state.market.factory() as db:
-        for model in (WholesalePrice, Measurement, IdempotencyRecord, Run):
-            out[model.__name__] = db.scalar(select(func.count()).select_from(model))
     return out
 
 
@@ -107,9 +124,9 @@ def check_problem(r: httpx.Response, status: int | tuple[int, ...],
 def rejected(s: Shared, who: str | None, method: str, path: str, kw: dict[str, Any],
              status: int | tuple[int, ...], where: dict[str, Any] | None) -> dict[str, Any]:
     """Send; the answer is the problem; nothing was stored."""
-    before = stored(s)
+    before = stored(s, path)
     body = check_problem(send(s, who, method, path, **kw), status, where)
-    assert stored(s) == before, "a rejected request changed what is stored"
+    assert stored(s, path) == before, "a rejected request changed what is stored"
     return body
 
 
@@ -140,6 +157,7 @@ def param(p: str | tuple[str, ...]) -> dict[str, Any]:
 # ------------------------------------------------------------------------ POST /v1/bids
 
 GOOD = bid(T0)
+STANDING = bid(None)
 BID_CASES = (
     [pytest.param(raw(GOOD, f, lit), f, id=f"{f}={lit}")
      for f in FIELDS for lit in ("NaN", "Infinity", "-Infinity", "1e400")]
@@ -153,8 +171,11 @@ BID_CASES = (
     + [pytest.param({"json": GOOD | {"colour": "red"}}, "colour", id="unknown-field"),
        pytest.param({"json": GOOD | {"A_usd_per_mw2h": 1.0}}, "A_usd_per_mw2h",
                     id="unknown-field-case"),
-       pytest.param({"json": GOOD | {"standing": "yes"}}, "standing", id="standing=yes"),
-       pytest.param({"json": GOOD | {"standing": 1}}, "standing", id="standing=1")]
+       # a standing bid whose standing is not a JSON boolean
+       pytest.param({"json": STANDING | {"standing": "yes"}}, "standing", id="standing='yes'"),
+       pytest.param({"json": STANDING | {"standing": "true"}}, "standing",
+                    id="standing='true'"),
+       pytest.param({"json": STANDING | {"standing": 1}}, "standing", id="standing=1")]
     + [pytest.param({"json": GOOD | {"interval_start": v}}, "interval_start",
                     id=f"interval_start={v!r}")
        for v in ("2026-07-15T15:02:00Z", "2026-07-15T15:00:30Z", "2026-07-15T15:00:00.5Z",
@@ -254,7 +275,7 @@ def test_disabled_participant_token_is_401(shared: Shared) -> None:
     r = s.m.client.post(f"/v1/participants/{p['id']}/disable", json={"reason": "test"},
                         headers=s.op)
     assert r.status_code == 200, r.text
-    before = stored(s)
+    before = stored(s, "/v1/bids")
     for method, path, kw in (("POST", "/v1/bids", {"json": bid(T0 + STEP)}),
                              ("POST", "/v1/bids", {"json": {"bids": [bid(None)]}}),
                              ("POST", "/v1/forecasts", {"json": {
@@ -267,7 +288,7 @@ def test_disabled_participant_token_is_401(shared: Shared) -> None:
                                                 "client_id": p["client_id"],
                                                 "client_secret": p["client_secret"]})
     check_problem(r, 401)
-    assert stored(s) == before
+    assert stored(s, "/v1/bids") == before
     assert [b for b in before["/v1/bids"] if b["participant_id"] == p["id"]] == []
 
 
@@ -282,8 +303,6 @@ MALFORMED = [
     pytest.param(b"not json at all", id="not-json"),
     pytest.param(b"{'a_usd_per_mw2h': 40}", id="single-quotes"),
     pytest.param(b'{"a_usd_per_mw2h": 40} {"b": 1}', id="two-documents"),
-    pytest.param(b"\xff\xfe{\x00}\x00", id="not-utf8"),
-    pytest.param(b'{"a_usd_per_mw2h": 4' + b"0" * 5000 + b"}", id="5000-digit-number"),
     pytest.param(b"{", id="open-brace"),
 ]
 
@@ -291,10 +310,22 @@ MALFORMED = [
 @pytest.mark.parametrize("content", MALFORMED)
 def test_malformed_json_is_422(shared: Shared, content: bytes) -> None:
     """Not JSON: 422 whose error is about the whole body (pointer "/"), not a character
-    offset dressed as a pointer, and not FastAPI's bare 400."""
+    offset dressed as a pointer ("/62")."""
     body = rejected(shared, "participant", "POST", "/v1/bids",
                     {"content": content, "headers": JSON}, 422, ptr("/"))
     assert "json" in body["errors"][0]["detail"].lower(), body
+
+
+@pytest.mark.parametrize("content", [
+    pytest.param(b'{"a_usd_per_mw2h": "\xff"}', id="not-utf8"),
+    pytest.param(b'{"a_usd_per_mw2h": 4' + b"0" * 5000 + b"}", id="5000-digit-number"),
+])
+def test_unparsable_body_is_422(shared: Shared, content: bytes) -> None:
+    """JSON that Python's parser refuses (bytes that are not UTF-8; an integer past Python's
+    4300-digit limit): 422 naming the body or the field, not FastAPI's bare 400 "There was
+    an error parsing the body" without errors[]."""
+    rejected(shared, "participant", "POST", "/v1/bids", {"content": content, "headers": JSON},
+             422, ptr(("/", "/a_usd_per_mw2h")))
 
 
 TOP_LEVEL = [
@@ -576,8 +607,14 @@ def test_participant_registration_by_a_participant_is_403(shared: Shared) -> Non
                  id="horizon-past-year-9999"),
     pytest.param({"horizon": 3}, "/horizon", id="unknown-field"),
 ])
-def test_bad_run_request(shared: Shared, body: dict[str, Any], pointer: str) -> None:
-    rejected(shared, "operator", "POST", "/v1/runs", {"json": body}, 422, ptr(pointer))
+def test_bad_run_request(tmp_path: Path, body: dict[str, Any], pointer: str) -> None:
+    """Its own market: a run stored for an impossible interval would break GET /v1/runs."""
+    with market_client(tmp_path) as m:
+        op = m.operator()
+        check_problem(m.client.post("/v1/runs", json=body, headers=op), 422, ptr(pointer))
+        r = m.client.get("/v1/runs", headers=op)
+        assert r.status_code == 200, r.text
+        assert r.json()["items"] == []
 
 
 # ------------------------------------------------------------------------ query parameters
@@ -618,6 +655,7 @@ QUERY_CASES = [
     pytest.param("/v1/bids", {"limit": 100_000}, "limit", id="bids-limit=100000"),
     pytest.param("/v1/bids", {"status": "pending"}, "status", id="bids-status-unknown"),
     pytest.param("/v1/bids", {"start": "2026-07-15"}, "start", id="bids-start-date-only"),
+    pytest.param("/v1/bids", {"start": "1784127600"}, "start", id="bids-start-unix-time"),
     pytest.param("/v1/bids", {"end": "0001-01-01T00:00:00+01:00"}, "end",
                  id="bids-end-before-year-1-in-utc"),
     pytest.param("/v1/forecasts", {"bus": "two"}, "bus", id="forecasts-bus-string"),
@@ -649,6 +687,10 @@ def test_bad_query_parameter(shared: Shared, path: str, params: dict[str, Any],
                  id="forecasts-bus"),
     pytest.param("participant", "GET", "/v1/prices", {"bus": HUGE}, (200, 422), "bus",
                  id="prices-bus"),
+    pytest.param("participant", "GET", "/v1/prices", {"run_id": HUGE}, (200, 422), "run_id",
+                 id="prices-run_id"),
+    pytest.param("participant", "GET", "/v1/dispatch", {"run_id": HUGE}, (200, 422),
+                 "run_id", id="dispatch-run_id"),
     pytest.param("operator", "GET", "/v1/bids", {"participant_id": HUGE}, (200, 422),
                  "participant_id", id="bids-participant_id"),
     pytest.param("participant", "GET", "/v1/bids", {"cursor": _cursor(f"id:{HUGE}")},
@@ -739,34 +781,53 @@ def test_bad_idempotency_key(shared: Shared, who: str, path: str, body: dict[str
     pytest.param({"Authorization": "Bearer " + "x" * 5000}, id="5000-char-token"),
 ])
 def test_bad_authorization_is_401(shared: Shared, headers: dict[str, str]) -> None:
-    before = stored(shared)
+    before = stored(shared, "/v1/bids")
     r = shared.m.client.post("/v1/bids", json=bid(T0), headers=headers)
     check_problem(r, 401)
     assert "www-authenticate" in r.headers
-    assert stored(shared) == before
+    assert stored(shared, "/v1/bids") == before
 
 
 def test_operator_cannot_bid(shared: Shared) -> None:
     rejected(shared, "operator", "POST", "/v1/bids", {"json": bid(T0)}, 403, None)
 
 
-def test_rejected_request_leaves_its_idempotency_key_unused(shared: Shared) -> None:
-    """A 409 with an Idempotency-Key stores neither the bid nor the key: the corrected
-    request with the same key is accepted (not "key reused with another body")."""
+@pytest.mark.parametrize(("body", "pointer"), [
+    pytest.param(bid(PAST), "/interval_start", id="409-past-interval"),
+    pytest.param(bid(T0) | {"standing": True}, "/interval_start", id="422-interval-and-standing"),
+])
+def test_rejected_request_stores_no_idempotency_record(shared: Shared, body: dict[str, Any],
+                                                       pointer: str) -> None:
+    """Failing with an Idempotency-Key stores neither the bid nor the key."""
+    h = shared.m.login(shared.m.register(bus=10, name="idempotent-" + pointer))
+    status = 409 if body["interval_start"] == iso(PAST) else 422
+    rejected(shared, None, "POST", "/v1/bids",
+             {"json": body, "headers": h | {"Idempotency-Key": "first-try"}}, status,
+             ptr(pointer))
+
+
+def test_retry_of_a_rejected_request_is_rejected_again(shared: Shared) -> None:
+    """The same rejected request again with the same key: the same 409, not a replayed
+    "201 Created" (with a null body) as though the first had been accepted."""
+    h = shared.m.login(shared.m.register(bus=11, name="retry"))
+    key = {"Idempotency-Key": "retry-the-409"}
+    for _ in range(2):
+        rejected(shared, None, "POST", "/v1/bids", {"json": bid(PAST), "headers": h | key},
+                 409, ptr("/interval_start"))
+
+
+def test_corrected_request_may_reuse_the_key_of_a_rejected_one(shared: Shared) -> None:
+    """After a 409, the corrected request with the same key is accepted (not "this key was
+    used with another body"); then another body with that key is 422 naming the header."""
     s = shared
-    h = s.m.login(s.m.register(bus=9, name="idempotent"))
+    h = s.m.login(s.m.register(bus=12, name="corrected"))
     key = {"Idempotency-Key": "retry-after-409"}
-    before = stored(s)
     check_problem(s.m.client.post("/v1/bids", json=bid(PAST), headers=h | key), 409,
                   ptr("/interval_start"))
-    assert stored(s) == before
     r = s.m.client.post("/v1/bids", json=bid(T0 + 2 * STEP), headers=h | key)
     assert r.status_code == 201, r.text
-    # the same key with another body: 422 naming the header, nothing more stored
-    before = stored(s)
-    check_problem(s.m.client.post("/v1/bids", json=bid(T0 + 3 * STEP), headers=h | key), 422,
-                  {"header": "Idempotency-Key"})
-    assert stored(s) == before
+    rejected(s, None, "POST", "/v1/bids", {"json": bid(T0 + 3 * STEP), "headers": h | key},
+             422, {"header": "Idempotency-Key"})
 
 
 # ------------------------------------------------------------------------ schemathesis
@@ -786,21 +847,28 @@ def fuzz(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fuzz]:
 
 @pytest.fixture(scope="module")
 def api_schema(fuzz: Fuzz) -> Any:
-    schema = schemathesis.openapi.from_asgi("/openapi.json", fuzz.m.app)
-    schema.config.generation.update(max_examples=30, deterministic=True)
-    return schema
+    return schemathesis.openapi.from_asgi("/openapi.json", fuzz.m.app)
 
 
-FUZZED = (schemathesis.pytest.from_fixture("api_schema")
-          .include(method="POST", path=["/v1/bids", "/v1/forecasts"])
-          .include(method="GET", path=["/v1/bids", "/v1/forecasts", "/v1/prices",
-                                       "/v1/dispatch", "/v1/runs", "/v1/participants",
-                                       "/v1/settlements"]))
+FUZZED = [("POST", "/v1/bids"), ("POST", "/v1/forecasts")] + [
+    ("GET", p) for p in ("/v1/bids", "/v1/forecasts", "/v1/prices/wholesale", "/v1/prices",
+                         "/v1/dispatch", "/v1/runs", "/v1/participants", "/v1/settlements")]
 
 
-@FUZZED.parametrize()
-@settings(max_examples=30, deadline=None, derandomize=True, database=None,
-          suppress_health_check=list(HealthCheck))
-def test_schemathesis_no_server_error(case: Any, fuzz: Fuzz) -> None:
-    """Generated (valid and invalid) requests with a participant's token: never a 5xx."""
-    case.call_and_validate(headers=fuzz.h, checks=[not_a_server_error])
+@pytest.mark.parametrize(("method", "path"), FUZZED, ids=[f"{m} {p}" for m, p in FUZZED])
+def test_schemathesis_no_server_error(api_schema: Any, fuzz: Fuzz, method: str,
+                                      path: str) -> None:
+    """Requests schemathesis generates from the OpenAPI document, fitting it and not, with a
+    participant's token: never a 5xx. (Hypothesis drives the operation's strategy here:
+    schemathesis' own pytest loaders need pytest < 9.)"""
+    operation = api_schema[path][method]
+    strategy = (operation.as_strategy(GenerationMode.POSITIVE)
+                | operation.as_strategy(GenerationMode.NEGATIVE))
+
+    @given(case=strategy)
+    @settings(max_examples=30, deadline=None, derandomize=True, database=None,
+              suppress_health_check=list(HealthCheck))
+    def no_server_error(case: Any) -> None:
+        case.call_and_validate(headers=fuzz.h, checks=[not_a_server_error])
+
+    no_server_error()

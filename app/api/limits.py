@@ -65,7 +65,7 @@ class BodyLimits:
             if not message.get("more_body", False):
                 break
         body = b"".join(chunks)
-        ctype = headers.get(b"content-type", b"").split(b";")[0].strip()
+        ctype = headers.get(b"content-type", b"").split(b";")[0].strip().lower()
         if ctype.endswith(b"json") and json_depth(body, self.max_depth) > self.max_depth:
             await self._problem(send, 422, "Invalid request",
                                 f"JSON nested deeper than {self.max_depth} levels",

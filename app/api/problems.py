@@ -21,6 +21,7 @@ from app.market.errors import MarketError
 
 log = logging.getLogger("dempc.api")
 PROBLEM = "application/problem+json"
+UNION_TAGS = ("One", "Batch")  # app.api.schemas' discriminator tags
 TYPES = "https://dempc-market.example/problems/"
 
 
@@ -37,11 +38,9 @@ def _pointer(loc: tuple[Any, ...]) -> dict[str, str]:
     path = "".join("/" + str(p).replace("~", "~0").replace("/", "~1") for p in rest)
     if where == "body":
         return {"pointer": path or "/"}
-    if where == "query":
-        return {"parameter": str(rest[0]) if rest else "", "pointer": path}
     if where == "header":
-        return {"header": str(rest[0]) if rest else "", "pointer": path}
-    return {"parameter": str(rest[0]) if rest else str(where), "pointer": path}
+        return {"header": str(rest[0]) if rest else ""}
+    return {"parameter": str(rest[0]) if rest else str(where)}  # query, path
 
 
 def _message(err: dict[str, Any]) -> str:
@@ -62,8 +61,12 @@ def install(app: FastAPI) -> None:
         errors = []
         for e in exc.errors():
             loc = tuple(e.get("loc", ()))
-            # Union members (a bid or a batch) repeat the location with the model's name.
-            loc = tuple(p for p in loc if not (isinstance(p, str) and p[:1].isupper()))
+            if e.get("type") == "json_invalid":  # loc holds a character offset, not a field
+                errors.append({"pointer": "/", "detail": _message(e) + f" (at character "
+                               f"{loc[-1] if len(loc) > 1 else 0})"})
+                continue
+            # The shape of a one-or-batch body is named by its tag: not a field.
+            loc = tuple(p for p in loc if p not in UNION_TAGS)
             errors.append(_pointer(loc) | {"detail": _message(e)})
         seen, unique = set(), []
         for e in errors:
@@ -90,6 +93,10 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        if exc.status_code == 400 and exc.__cause__ is not None:  # a body no parser reads
+            return problem(422, "Invalid request", "the body is not JSON this service can "
+                           f"read: {type(exc.__cause__).__name__}", "invalid-request",
+                           errors=[{"pointer": "/", "detail": "unreadable body"}])
         titles = {404: "Not found", 405: "Method not allowed", 413: "Content too large",
                   415: "Unsupported media type", 429: "Too many requests"}
         return problem(exc.status_code, titles.get(exc.status_code, "Error"), str(exc.detail),

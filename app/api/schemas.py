@@ -4,7 +4,8 @@ ISO 8601 times with an offset, interval starts on the 5-minute grid."""
 from __future__ import annotations
 
 import base64
-from datetime import datetime
+import re
+from datetime import date, datetime
 from decimal import Decimal
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
@@ -21,11 +22,14 @@ from pydantic import (
 
 from app.clock import on_grid, to_utc
 
+_ISO = re.compile(r"^\d{4}-\d{2}-\d{2}[T ]\d{2}:\d{2}")
+MIN_YEAR, MAX_YEAR = 1900, 9000  # far from datetime's limits, so no shift can overflow
+
 
 def _iso_text(v: Any) -> Any:
     if isinstance(v, datetime):
         return v
-    if not isinstance(v, str):
+    if not isinstance(v, str) or not _ISO.match(v):
         raise ValueError("expected an ISO 8601 date-time string, e.g. 2026-07-15T15:00:00Z")
     return v
 
@@ -33,7 +37,15 @@ def _iso_text(v: Any) -> Any:
 def _aware(v: datetime) -> datetime:
     if v.tzinfo is None:
         raise ValueError("the time needs a UTC offset (Z or +HH:MM)")
+    if not MIN_YEAR <= v.year <= MAX_YEAR:
+        raise ValueError(f"the year must be within {MIN_YEAR}..{MAX_YEAR}")
     return to_utc(v)
+
+
+def _day(v: date) -> date:
+    if not MIN_YEAR <= v.year <= MAX_YEAR:
+        raise ValueError(f"the year must be within {MIN_YEAR}..{MAX_YEAR}")
+    return v
 
 
 def _grid(v: datetime) -> datetime:
@@ -47,7 +59,12 @@ Time = Annotated[datetime, BeforeValidator(_iso_text), AfterValidator(_aware)]
 Amount = Annotated[Decimal, PlainSerializer(lambda d: format(d, "f"), return_type=str,
                                             when_used="json")]
 IntervalStart = Annotated[Time, AfterValidator(_grid)]
+Day = Annotated[date, AfterValidator(_day)]
 Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+# Ids and bus numbers as the database stores them (64-bit signed): in paths and queries, and
+# (strict: a JSON integer, not a string) in bodies.
+Id = Annotated[int, Field(ge=-(2**63), le=2**63 - 1)]
+BodyId = Annotated[int, Field(strict=True, ge=-(2**63), le=2**63 - 1)]
 NonNegative = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0)]
 
 
@@ -76,7 +93,7 @@ def decode_cursor(cursor: str | None) -> int:
     try:
         text = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode()
         kind, value = text.split(":")
-        if kind != "id":
+        if kind != "id" or not value.isdigit() or int(value) >= 2**63:
             raise ValueError
         return int(value)
     except Exception:
@@ -97,9 +114,9 @@ class TokenOut(BaseModel):
 
 
 class ParticipantIn(Strict):
-    name: str = Field(min_length=1, max_length=200, examples=["Lebanon High School"])
-    bus: int = Field(strict=True, description="The case's bus number; it must have load",
-                     examples=[2])
+    name: str = Field(min_length=1, max_length=200, pattern=r"^[^\x00-\x1f\x7f]+$",
+                      examples=["Lebanon High School"], description="No control characters")
+    bus: BodyId = Field(description="The case's bus number; it must have load", examples=[2])
     kind: Literal["flexible_load"] = "flexible_load"
 
     model_config = ConfigDict(extra="forbid", json_schema_extra={
@@ -122,7 +139,7 @@ class ParticipantCredentials(ParticipantOut):
 
 
 class DisableIn(Strict):
-    reason: str | None = Field(None, max_length=500)
+    reason: str | None = Field(None, max_length=500, pattern=r"^[^\x00]*$")
 
 
 # ------------------------------------------------------------------------ bids
@@ -137,7 +154,8 @@ class BidIn(Strict):
 
     interval_start: IntervalStart | None = Field(
         None, description="The interval (UTC, on the 5-minute grid); omit with standing=true")
-    standing: bool = Field(False, description="A standing bid covers intervals with none")
+    standing: bool = Field(False, strict=True,
+                           description="A standing bid covers intervals with none")
     a_usd_per_mw2h: Finite = Field(description="A, $/MW^2h")
     b_usd_per_mwh: Finite = Field(description="B, $/MWh")
     c_usd_per_h: Finite = Field(description="C, $/h")
@@ -181,7 +199,7 @@ class ForecastIn(Strict):
     """Forecasts of one bus for one interval: its load (P, Q) and/or its PV output."""
 
     interval_start: IntervalStart
-    bus: int = Field(strict=True)
+    bus: BodyId
     load_p_mw: NonNegative | None = None
     load_q_mvar: Finite | None = None
     pv_p_mw: NonNegative | None = None
@@ -235,12 +253,12 @@ class WholesalePricesOut(BaseModel):
 
 
 class BusStateIn(Strict):
-    bus: int = Field(strict=True)
+    bus: BodyId
     energy_state_pu_h: Finite
 
 
 class GeneratorStateIn(Strict):
-    generator: str
+    generator: str = Field(max_length=100)
     p_mw: Finite
 
 

@@ -54,9 +54,11 @@ def post_forecasts(db: Session, feeder: Feeder, who: Principal, items: list[Fore
                             f"{where}/bus")
         values = {q: getattr(f, q) for q in QUANTITIES if getattr(f, q) is not None}
         if not values:
-            raise Invalid("a forecast needs at least one of " + ", ".join(QUANTITIES), where)
-        if ("load_p_mw" in values or "load_q_mvar" in values) and f.bus not in load_buses:
-            raise Invalid(f"bus {f.bus} has no load", f"{where}/load_p_mw")
+            raise Invalid("a forecast needs at least one of " + ", ".join(QUANTITIES),
+                          where or "/")
+        for q in ("load_p_mw", "load_q_mvar"):
+            if q in values and f.bus not in load_buses:
+                raise Invalid(f"bus {f.bus} has no load", f"{where}/{q}")
         if "pv_p_mw" in values and f.bus not in solar_buses:
             raise Invalid(f"bus {f.bus} has no PV (PV buses: "
                           f"{', '.join(map(str, sorted(solar_buses))) or 'none'})",

@@ -9,7 +9,17 @@ from fastapi.responses import JSONResponse
 
 from app.api.common import AUTH_ERRORS, cursor_of, errors, idempotent, local
 from app.api.deps import DbDep, MarketDep, PrincipalDep
-from app.api.schemas import BidBatchIn, BidBody, BidIn, BidOut, BidsOut, Page, Time, encode_cursor
+from app.api.schemas import (
+    BidBatchIn,
+    BidBody,
+    BidIn,
+    BidOut,
+    BidsOut,
+    Id,
+    Page,
+    Time,
+    encode_cursor,
+)
 from app.market import bids as svc
 from app.market.errors import Invalid
 from app.models import Bid
@@ -70,7 +80,7 @@ def listing(db: DbDep, market: MarketDep, who: PrincipalDep,
             start: Annotated[Time | None, Query()] = None,
             end: Annotated[Time | None, Query()] = None,
             status: Annotated[str | None, Query(pattern="^(active|replaced|withdrawn)$")] = None,
-            participant_id: int | None = None,
+            participant_id: Id | None = None,
             limit: Annotated[int, Query(ge=1, le=1000)] = 100,
             cursor: str | None = None) -> Page[BidOut]:
     rows = svc.listing(db, who, cursor_of(cursor), limit, start, end, participant_id,
@@ -81,14 +91,14 @@ def listing(db: DbDep, market: MarketDep, who: PrincipalDep,
 
 @router.get("/bids/{bid_id}", response_model=BidOut, summary="One bid",
             responses=errors(*AUTH_ERRORS, 404))
-def one(bid_id: int, db: DbDep, market: MarketDep, who: PrincipalDep) -> BidOut:
+def one(bid_id: Id, db: DbDep, market: MarketDep, who: PrincipalDep) -> BidOut:
     return out(svc.get(db, who, bid_id), market.feeder.tz)
 
 
 @router.delete("/bids/{bid_id}", response_model=BidOut, summary="Withdraw a bid",
                description="Only before the interval's gate closes (else 409).",
                responses=errors(*AUTH_ERRORS, 404, 409))
-def withdraw(bid_id: int, db: DbDep, market: MarketDep, who: PrincipalDep) -> BidOut:
+def withdraw(bid_id: Id, db: DbDep, market: MarketDep, who: PrincipalDep) -> BidOut:
     b = svc.withdraw(db, market.feeder, who, bid_id, market.clock.now(),
                      market.settings.gate_lead_seconds)
     return out(b, market.feeder.tz)

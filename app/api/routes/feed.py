@@ -15,6 +15,7 @@ from app.api.schemas import (
     ForecastBody,
     ForecastOut,
     ForecastsOut,
+    Id,
     MeasurementIn,
     MeasurementOut,
     Page,
@@ -69,7 +70,7 @@ def post_forecasts(body: Annotated[ForecastBody, Body()], db: DbDep,
             responses=errors(*AUTH_ERRORS, 422))
 def list_forecasts(db: DbDep, market: MarketDep, who: PrincipalDep,
                    start: Annotated[Time | None, Query()] = None,
-                   end: Annotated[Time | None, Query()] = None, bus: int | None = None,
+                   end: Annotated[Time | None, Query()] = None, bus: Id | None = None,
                    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
                    cursor: str | None = None) -> Page[ForecastOut]:
     rows = svc.list_forecasts(db, market.feeder, who, cursor_of(cursor), limit, start, end, bus)

@@ -11,6 +11,7 @@ from app.api.common import AUTH_ERRORS, cursor_of, errors
 from app.api.deps import DbDep, MarketDep, OperatorDep, PrincipalDep
 from app.api.schemas import (
     DisableIn,
+    Id,
     Page,
     ParticipantCredentials,
     ParticipantIn,
@@ -56,7 +57,7 @@ def listing(db: DbDep, market: MarketDep, who: PrincipalDep,
 
 @router.get("/participants/{participant_id}", response_model=ParticipantOut,
             summary="One participant", responses=errors(*AUTH_ERRORS, 404))
-def one(participant_id: int, db: DbDep, market: MarketDep, who: PrincipalDep
+def one(participant_id: Id, db: DbDep, market: MarketDep, who: PrincipalDep
         ) -> ParticipantOut:
     p = svc.get(db, market.feeder, who, participant_id)
     return out(p, svc.client_of(db, p.id))
@@ -66,7 +67,7 @@ def one(participant_id: int, db: DbDep, market: MarketDep, who: PrincipalDep
              summary="Disable a participant (operator)",
              description="It leaves the market from the next run; its tokens stop working.",
              responses=errors(*AUTH_ERRORS, 404, 422))
-def disable(participant_id: int, db: DbDep, market: MarketDep, who: OperatorDep,
+def disable(participant_id: Id, db: DbDep, market: MarketDep, who: OperatorDep,
             body: Annotated[DisableIn | None, Body()] = None) -> ParticipantOut:
     p = svc.disable(db, market.feeder, who, participant_id, market.clock.now(),
                     body.reason if body else None)
@@ -77,7 +78,7 @@ def disable(participant_id: int, db: DbDep, market: MarketDep, who: OperatorDep,
              summary="Rotate a participant's client secret (operator)",
              description="A new secret, shown once; the old one and its tokens stop working.",
              responses=errors(*AUTH_ERRORS, 404))
-def rotate(participant_id: int, db: DbDep, market: MarketDep, who: OperatorDep
+def rotate(participant_id: Id, db: DbDep, market: MarketDep, who: OperatorDep
            ) -> ParticipantCredentials:
     p, c, secret = svc.rotate(db, market.feeder, who, participant_id, market.clock.now())
     return ParticipantCredentials(**out(p, c).model_dump(), client_secret=secret)

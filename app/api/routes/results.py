@@ -13,6 +13,7 @@ from app.api.schemas import (
     BusDispatchOut,
     DispatchOut,
     GeneratorDispatchOut,
+    Id,
     Page,
     PriceOut,
     Time,
@@ -59,8 +60,8 @@ def _offset(cursor: str | None) -> int:
 def prices(db: DbDep, market: MarketDep, who: PrincipalDep,
            start: Annotated[Time | None, Query()] = None,
            end: Annotated[Time | None, Query()] = None,
-           bus: int | None = None, binding: bool | None = None,
-           run_id: Annotated[int | None, Query(description="One run's own prices")] = None,
+           bus: Id | None = None, binding: bool | None = None,
+           run_id: Annotated[Id | None, Query(description="One run's own prices")] = None,
            limit: Annotated[int, Query(ge=1, le=10000)] = 1000,
            cursor: str | None = None) -> Page[PriceOut]:
     start, end = _window(market, start, end)
@@ -87,7 +88,7 @@ def prices(db: DbDep, market: MarketDep, who: PrincipalDep,
 def dispatch(db: DbDep, market: MarketDep, who: PrincipalDep,
              start: Annotated[Time | None, Query()] = None,
              end: Annotated[Time | None, Query()] = None, binding: bool | None = None,
-             run_id: Annotated[int | None, Query(description="One run's own dispatch")] = None,
+             run_id: Annotated[Id | None, Query(description="One run's own dispatch")] = None,
              limit: Annotated[int, Query(ge=1, le=1000)] = 100,
              cursor: str | None = None) -> Page[DispatchOut]:
     start, end = _window(market, start, end)

@@ -13,6 +13,7 @@ from app.api.common import AUTH_ERRORS, cursor_of, errors, local
 from app.api.deps import DbDep, MarketDep, OperatorDep, PrincipalDep
 from app.api.problems import problem
 from app.api.schemas import (
+    Id,
     Page,
     RunHistoryOut,
     RunIn,
@@ -112,7 +113,7 @@ def _get(db: DbDep, market: MarketDep, run_id: int) -> Run:
 
 @router.get("/runs/{run_id}", response_model=RunOut, summary="One run",
             responses=errors(*AUTH_ERRORS, 404))
-def one(run_id: int, db: DbDep, market: MarketDep, who: PrincipalDep) -> RunOut:
+def one(run_id: Id, db: DbDep, market: MarketDep, who: PrincipalDep) -> RunOut:
     return out(_get(db, market, run_id), market.feeder.tz)
 
 
@@ -122,13 +123,13 @@ def one(run_id: int, db: DbDep, market: MarketDep, who: PrincipalDep) -> RunOut:
             "share), forecasts and wholesale prices (posted, participant, profile, persisted "
             "or case) and the measured state; `dempc rerun` solves them again.",
             responses=errors(*AUTH_ERRORS, 404))
-def inputs(run_id: int, db: DbDep, market: MarketDep, who: OperatorDep) -> RunInputsOut:
+def inputs(run_id: Id, db: DbDep, market: MarketDep, who: OperatorDep) -> RunInputsOut:
     return RunInputsOut(run_id=run_id, inputs=_get(db, market, run_id).inputs)
 
 
 @router.get("/runs/{run_id}/history", response_model=RunHistoryOut,
             summary="The solver's iterations (ALADIN: objective, consensus, step per "
             "iteration)", responses=errors(*AUTH_ERRORS, 404))
-def history(run_id: int, db: DbDep, market: MarketDep, who: PrincipalDep) -> RunHistoryOut:
+def history(run_id: Id, db: DbDep, market: MarketDep, who: PrincipalDep) -> RunHistoryOut:
     r = _get(db, market, run_id)
     return RunHistoryOut(run_id=r.id, method=r.method, iterations=r.history or [])

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import io
-from datetime import date
 from typing import Annotated
 
 from fastapi import APIRouter, Header, Query
@@ -12,7 +11,7 @@ from fastapi.responses import Response
 
 from app.api.common import AUTH_ERRORS, errors, local
 from app.api.deps import DbDep, MarketDep, PrincipalDep
-from app.api.schemas import ParticipantStatementOut, SettlementIntervalOut, StatementOut
+from app.api.schemas import Day, Id, ParticipantStatementOut, SettlementIntervalOut, StatementOut
 from app.market.settlement import statement
 
 router = APIRouter(tags=["settlements"])
@@ -28,9 +27,9 @@ router = APIRouter(tags=["settlements"])
         "text/csv": {"schema": {"type": "string"}}}}},
 )
 def settlements(db: DbDep, market: MarketDep, who: PrincipalDep,
-                day: Annotated[date, Query(description="YYYY-MM-DD, the feeder's local day",
+                day: Annotated[Day, Query(description="YYYY-MM-DD, the feeder's local day",
                                            examples=["2026-07-15"])],
-                participant_id: int | None = None,
+                participant_id: Id | None = None,
                 as_format: Annotated[str | None, Query(alias="format",
                                                        pattern="^(json|csv)$")] = None,
                 accept: Annotated[str | None, Header(include_in_schema=False)] = None,
