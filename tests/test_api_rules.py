@@ -10,6 +10,7 @@ from datetime import UTC, datetime, timedelta
 from typing import Any
 from zoneinfo import ZoneInfo
 
+import pytest
 from market_api import LOAD_BUSES, OPERATOR_SECRET, START, STEP, T0, bid, market_client
 
 from app.clock import iso
@@ -710,3 +711,56 @@ def test_forecast_rules_and_precedence(tmp_path):
             assert (rec["source"], rec["forecast_id"]) == ("profile", None), rec
             assert rec["value"] >= 0.0
         assert forecast_record(inp, 6, "load_p_mw", T0)["value"] > 0.0
+
+
+def test_participants_at_one_bus_share_its_load_in_proportion_to_their_offers(tmp_path):
+    with market_client(tmp_path, **FAST) as m:
+        op = m.operator()
+        # The operator's forecast of bus 6's load over the run: 0.3 MW (the substation's
+        # ramp limit, 0.5 MW an interval, keeps the load and the offers steady over it).
+        assert m.client.post("/v1/forecasts", headers=op, json={"forecasts": [
+            {"interval_start": iso(T0 + k * STEP), "bus": 6, "load_p_mw": 0.3,
+             "load_q_mvar": 0.15} for k in range(5)]}).status_code == 201
+        big, small, alone = m.register(6), m.register(6), m.register(2)
+        for p, flex in ((big, 0.4), (small, 0.2), (alone, 0.05)):
+            r = m.client.post("/v1/bids", json=bid(None, 0.0, 1.0, 0.0, flex),
+                              headers=m.login(p))
+            assert r.status_code == 201, r.text
+        run = m.clear()
+        assert run["status"] == "succeeded", run["failure_reason"]
+        recs = {b["participant_id"]: b for b in m.client.get(
+            f"/v1/runs/{run['id']}/inputs", headers=op).json()["inputs"]["bids"]
+            if b["interval_start"] == iso(T0)}
+        # min(p_flex_mw, share of the bus load): 0.3 x 2/3 and 0.3 x 1/3; bus 2's own offer.
+        assert recs[big["id"]]["offered_mw"] == pytest.approx(0.2)
+        assert recs[small["id"]]["offered_mw"] == pytest.approx(0.1)
+        assert recs[alone["id"]]["offered_mw"] == pytest.approx(0.05)
+        vg = {v["participant_id"]: v["p_mw"] for v in m.client.get(
+            "/v1/dispatch", headers=op, params={"run_id": run["id"], "binding": "true"}
+        ).json()["items"][0]["virtual_generation"]}
+        # At 1 $/MWh everything offered clears, and never more.
+        assert vg[big["id"]] == pytest.approx(0.2, abs=1e-6)
+        assert vg[small["id"]] == pytest.approx(0.1, abs=1e-6)
+
+
+def test_lists_are_paginated_with_a_cursor(tmp_path):
+    with market_client(tmp_path, **FAST) as m:
+        p = m.register(2)
+        h = m.login(p)
+        r = m.client.post("/v1/bids", headers=h, json={"bids": [
+            bid(T0 + k * STEP) for k in range(5)]})
+        assert r.status_code == 201
+        ids, cursor, pages = [], None, 0
+        while True:
+            params = {"limit": 2} | ({"cursor": cursor} if cursor else {})
+            page = m.client.get("/v1/bids", params=params, headers=h).json()
+            ids += [b["id"] for b in page["items"]]
+            pages += 1
+            cursor = page["next_cursor"]
+            if cursor is None:
+                break
+        assert ids == [b["id"] for b in r.json()["bids"]] and pages == 3
+        # And filtered by time: [T0 + 5 min, T0 + 15 min).
+        got = m.client.get("/v1/bids", headers=h, params={
+            "start": iso(T0 + STEP), "end": iso(T0 + 3 * STEP)}).json()["items"]
+        assert [b["interval_start"] for b in got] == [iso(T0 + STEP), iso(T0 + 2 * STEP)]

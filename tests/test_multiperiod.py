@@ -228,3 +228,32 @@ def test_time_varying_bids_move_vg(tmp_path):
     # The bid costs are in J: A P^2 + B P per interval plus the generator's 40 $/MWh.
     bid_cost = a * p**2 + np.array([35.0, 25.0]) * p
     assert res.objective == pytest.approx(float((40.0 * res.pg_mw[:, 0] + bid_cost).sum()))
+
+
+def test_offered_mw_per_interval_replace_the_fraction_rule(tmp_path):
+    """The market's offers (``vg_max_mw``, MW per interval) bound VG, not 20 % of the load."""
+    net = _net(tmp_path, _vg_case())
+    inp = _with_bids(_inputs(net, 3), 0.0, 10.0)  # cheap: VG clears at its bound
+    res = _solve(net, replace(inp, vg_max_mw=np.array([[0.3], [0.0], [1.7]])))[1]
+    np.testing.assert_allclose(res.pvg_mw[:, 0], [0.3, 0.0, 1.7], atol=1e-6)
+
+
+def test_offered_mw_bound_aladin_as_the_centralized_solve(lebanon13, lebanon13_profiles):
+    from solver.aladin import AladinSolver
+    from solver.centralized import CentralizedSolver
+    from solver.inputs import window
+
+    net, prof = lebanon13, lebanon13_profiles
+    inp = window(net, prof, 150, 5)
+    cheap = replace(inp, bid_a=np.zeros_like(inp.bid_a), bid_b=np.full_like(inp.bid_b, 1.0))
+    caps = np.full((5, net.demand.n), 0.05)
+    caps[:, 0] = 0.0  # DC1 offers nothing
+    caps[2, 3] = 0.01
+    offered = replace(cheap, vg_max_mw=caps)
+    c = CentralizedSolver(net, 5, inp.dt_h).solve(offered)
+    with AladinSolver(net, 5, inp.dt_h) as al:
+        a = al.solve(offered)
+    assert c.ok and a.ok
+    np.testing.assert_allclose(c.pvg_mw, caps, atol=1e-6)  # 1 $/MWh: everything offered clears
+    np.testing.assert_allclose(a.pvg_mw, c.pvg_mw, atol=1e-6)
+    np.testing.assert_allclose(a.lmp_usd_per_mwh, c.lmp_usd_per_mwh, atol=1e-4)
