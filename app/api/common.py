@@ -16,7 +16,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.api.problems import PROBLEM
-from app.api.schemas import decode_cursor
+from app.api.schemas import decode_cursor, encode_cursor
 from app.auth import Principal
 from app.market.errors import Conflict, Invalid
 from app.models import IdempotencyRecord
@@ -65,6 +65,12 @@ AUTH_ERRORS = (401, 403, 429)
 
 def local(t: datetime | None, tz: Any) -> datetime | None:
     return None if t is None else t.astimezone(tz)
+
+
+def page(rows: list[Any], limit: int, convert: Callable[[Any], Any]) -> dict[str, Any]:
+    """A page of ``rows`` (ordered by id, at most ``limit``), with the next page's cursor."""
+    nxt = encode_cursor(rows[-1].id) if len(rows) == limit else None
+    return {"items": [convert(r) for r in rows], "next_cursor": nxt}
 
 
 def cursor_of(cursor: str | None) -> int:

@@ -9,9 +9,9 @@ from fastapi import APIRouter, Query
 from pydantic import BaseModel
 from sqlalchemy import select
 
-from app.api.common import AUTH_ERRORS, cursor_of, errors
+from app.api.common import AUTH_ERRORS, cursor_of, errors, page
 from app.api.deps import DbDep, OperatorDep
-from app.api.schemas import Page, Time, encode_cursor
+from app.api.schemas import Page, Time
 from app.models import AuditEntry
 
 router = APIRouter(tags=["audit"])
@@ -39,7 +39,5 @@ def audit_log(db: DbDep, who: OperatorDep, start: Annotated[Time | None, Query()
     if end is not None:
         q = q.where(AuditEntry.at < end)
     rows = list(db.scalars(q.order_by(AuditEntry.id).limit(limit)))
-    nxt = encode_cursor(rows[-1].id) if len(rows) == limit else None
-    return Page[AuditOut](items=[AuditOut(id=r.id, at=r.at, actor=r.actor, action=r.action,
-                                          subject=r.subject, detail=r.detail) for r in rows],
-                          next_cursor=nxt)
+    return Page[AuditOut](**page(rows, limit, lambda r: AuditOut(
+        id=r.id, at=r.at, actor=r.actor, action=r.action, subject=r.subject, detail=r.detail)))

@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, Body, Header, Query
 from fastapi.responses import JSONResponse
 
-from app.api.common import AUTH_ERRORS, cursor_of, errors, idempotent, local
+from app.api.common import AUTH_ERRORS, cursor_of, errors, idempotent, local, page
 from app.api.deps import DbDep, MarketDep, PrincipalDep
 from app.api.schemas import (
     BidBatchIn,
@@ -18,7 +18,6 @@ from app.api.schemas import (
     Id,
     Page,
     Time,
-    encode_cursor,
 )
 from app.market import bids as svc
 from app.market.errors import Invalid
@@ -85,8 +84,7 @@ def listing(db: DbDep, market: MarketDep, who: PrincipalDep,
             cursor: str | None = None) -> Page[BidOut]:
     rows = svc.listing(db, who, cursor_of(cursor), limit, start, end, participant_id,
                        status)
-    nxt = encode_cursor(rows[-1].id) if len(rows) == limit else None
-    return Page[BidOut](items=[out(b, market.feeder.tz) for b in rows], next_cursor=nxt)
+    return Page[BidOut](**page(rows, limit, lambda b: out(b, market.feeder.tz)))
 
 
 @router.get("/bids/{bid_id}", response_model=BidOut, summary="One bid",

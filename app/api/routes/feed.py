@@ -8,7 +8,7 @@ from typing import Annotated
 from fastapi import APIRouter, Body, Header, Query
 from fastapi.responses import JSONResponse
 
-from app.api.common import AUTH_ERRORS, cursor_of, errors, idempotent, local
+from app.api.common import AUTH_ERRORS, cursor_of, errors, idempotent, local, page
 from app.api.deps import DbDep, MarketDep, OperatorDep, PrincipalDep
 from app.api.schemas import (
     ForecastBatchIn,
@@ -24,7 +24,6 @@ from app.api.schemas import (
     WholesalePriceBody,
     WholesalePriceOut,
     WholesalePricesOut,
-    encode_cursor,
 )
 from app.market import forecasts as svc
 from app.market.errors import Invalid
@@ -74,8 +73,7 @@ def list_forecasts(db: DbDep, market: MarketDep, who: PrincipalDep,
                    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
                    cursor: str | None = None) -> Page[ForecastOut]:
     rows = svc.list_forecasts(db, market.feeder, who, cursor_of(cursor), limit, start, end, bus)
-    nxt = encode_cursor(rows[-1].id) if len(rows) == limit else None
-    return Page[ForecastOut](items=[_fout(f, market.feeder.tz) for f in rows], next_cursor=nxt)
+    return Page[ForecastOut](**page(rows, limit, lambda f: _fout(f, market.feeder.tz)))
 
 
 def _pout(r: WholesalePrice, tz: object) -> WholesalePriceOut:
@@ -99,9 +97,7 @@ def list_prices(db: DbDep, market: MarketDep, who: PrincipalDep,
                 limit: Annotated[int, Query(ge=1, le=1000)] = 100,
                 cursor: str | None = None) -> Page[WholesalePriceOut]:
     rows = svc.list_prices(db, market.feeder, cursor_of(cursor), limit, start, end)
-    nxt = encode_cursor(rows[-1].id) if len(rows) == limit else None
-    return Page[WholesalePriceOut](items=[_pout(r, market.feeder.tz) for r in rows],
-                                   next_cursor=nxt)
+    return Page[WholesalePriceOut](**page(rows, limit, lambda r: _pout(r, market.feeder.tz)))
 
 
 @router.get("/measurements", response_model=Page[MeasurementOut],
@@ -112,9 +108,7 @@ def list_measurements(db: DbDep, market: MarketDep, who: OperatorDep,
                       limit: Annotated[int, Query(ge=1, le=1000)] = 100,
                       cursor: str | None = None) -> Page[MeasurementOut]:
     rows = svc.list_measurements(db, market.feeder, cursor_of(cursor), limit, start, end)
-    nxt = encode_cursor(rows[-1].id) if len(rows) == limit else None
-    return Page[MeasurementOut](items=[_mout(m, market.feeder.tz) for m in rows],
-                                next_cursor=nxt)
+    return Page[MeasurementOut](**page(rows, limit, lambda m: _mout(m, market.feeder.tz)))
 
 
 @router.post(

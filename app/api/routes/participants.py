@@ -7,7 +7,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Body, Query
 
-from app.api.common import AUTH_ERRORS, cursor_of, errors
+from app.api.common import AUTH_ERRORS, cursor_of, errors, page
 from app.api.deps import DbDep, MarketDep, OperatorDep, PrincipalDep
 from app.api.schemas import (
     DisableIn,
@@ -16,7 +16,6 @@ from app.api.schemas import (
     ParticipantCredentials,
     ParticipantIn,
     ParticipantOut,
-    encode_cursor,
 )
 from app.market import participants as svc
 from app.models import Client, Participant
@@ -50,9 +49,7 @@ def listing(db: DbDep, market: MarketDep, who: PrincipalDep,
             cursor: Annotated[str | None, Query(description="From `next_cursor`")] = None,
             enabled: bool | None = None) -> Page[ParticipantOut]:
     rows = svc.listing(db, market.feeder, who, cursor_of(cursor), limit, enabled)
-    items = [out(p, svc.client_of(db, p.id)) for p in rows]
-    nxt = encode_cursor(rows[-1].id) if len(rows) == limit else None
-    return Page[ParticipantOut](items=items, next_cursor=nxt)
+    return Page[ParticipantOut](**page(rows, limit, lambda p: out(p, svc.client_of(db, p.id))))
 
 
 @router.get("/participants/{participant_id}", response_model=ParticipantOut,

@@ -9,7 +9,7 @@ from fastapi.responses import JSONResponse
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
-from app.api.common import AUTH_ERRORS, cursor_of, errors, local
+from app.api.common import AUTH_ERRORS, cursor_of, errors, local, page
 from app.api.deps import DbDep, MarketDep, OperatorDep, PrincipalDep
 from app.api.problems import problem
 from app.api.schemas import (
@@ -20,7 +20,6 @@ from app.api.schemas import (
     RunInputsOut,
     RunOut,
     Time,
-    encode_cursor,
 )
 from app.clock import intervals
 from app.db import transaction
@@ -100,8 +99,7 @@ def listing(db: DbDep, market: MarketDep, who: PrincipalDep,
     if status is not None:
         q = q.where(Run.status == status)
     rows = list(db.scalars(q.order_by(Run.id.desc()).limit(limit)))
-    nxt = encode_cursor(rows[-1].id) if len(rows) == limit else None
-    return Page[RunOut](items=[out(r, market.feeder.tz) for r in rows], next_cursor=nxt)
+    return Page[RunOut](**page(rows, limit, lambda r: out(r, market.feeder.tz)))
 
 
 def _get(db: DbDep, market: MarketDep, run_id: int) -> Run:
