@@ -455,3 +455,41 @@ def test_serve_refuses_a_bad_feeder_file_naming_the_line(tmp_path):
     assert out.returncode == 2
     assert "DEMPC_FEEDER" in out.stderr and f"{bad}:4" in out.stderr, out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_the_measured_state_is_carried_forward_through_the_binding_plans(tmp_path):
+    with market_client(tmp_path, method="centralized") as m:
+        op = m.operator()
+        first = m.clear()  # T0
+        m.clock.advance(STEP)
+        second = m.clear()  # T0 + 5 min
+        m.clock.advance(STEP)  # 15:08:30: T0 has ended, T0 + 5 min has not
+        # SCADA at the end of T0: an energy state of 1e-4 p.u.h at bus 1, the substation's P.
+        buses = [{"bus": b, "energy_state_pu_h": 1e-4 if b == 1 else 0.0} for b in range(13)]
+        r = m.client.post("/v1/measurements", headers=op, json={
+            "interval_start": iso(T0), "buses": buses,
+            "generators": [{"generator": "SUB", "p_mw": 4.0}]})
+        assert r.status_code == 201, r.text
+        late = m.client.post("/v1/measurements", headers=op, json={
+            "interval_start": iso(T0 + STEP), "buses": buses,
+            "generators": [{"generator": "SUB", "p_mw": 4.0}]})
+        assert late.status_code == 409  # T0 + 5 min has not ended
+        third = m.clear()  # T0 + 10 min
+        assert third["status"] == "succeeded"
+        ins = {r["id"]: m.client.get(f"/v1/runs/{r['id']}/inputs", headers=op).json()["inputs"]
+               for r in (first, second, third)}
+        assert ins[first["id"]]["state"]["source"] == "initial"
+        assert ins[second["id"]]["state"]["source"] == "previous_plan"
+        st = ins[third["id"]]["state"]
+        assert st["source"] == "measured_carried_forward"
+        assert st["measurement_id"] == r.json()["id"]
+        assert st["carried_through_run_ids"] == [second["id"]]
+        disp = m.client.get("/v1/dispatch", headers=op, params={
+            "run_id": second["id"], "binding": "true"}).json()["items"][0]
+        x1 = {b["bus"]: b["energy_state_pu_h"] for b in disp["buses"]}
+        x0 = {int(k): v for k, v in ins[second["id"]]["state"]["energy_state_pu_h"].items()}
+        for b in range(13):
+            measured = 1e-4 if b == 1 else 0.0
+            assert st["energy_state_pu_h"][str(b)] == pytest.approx(
+                measured + x1[b] - x0[b], abs=1e-12)
+        assert st["generator_p_mw"]["SUB"] == pytest.approx(disp["generators"][0]["pg_mw"])
