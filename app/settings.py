@@ -7,6 +7,7 @@ uses. Read once at start-up (``get_settings``); tests build their own ``Settings
 from __future__ import annotations
 
 from functools import lru_cache
+from typing import Literal
 
 from pydantic import AliasChoices, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -27,7 +28,8 @@ class Settings(BaseSettings):
     timezone: str = Field(
         "America/New_York", description="The feeder's local time (settlement days, *_local)"
     )
-    method: str = Field("aladin", description="How runs solve: aladin or centralized")
+    method: Literal["aladin", "centralized"] = Field(
+        "aladin", description="How runs solve: aladin or centralized")
     horizon: int = Field(5, ge=1, le=288, description="T, intervals per run (t binding)")
     gate_lead_seconds: float = Field(
         60.0, ge=0, description="An interval's gate closes this long before it starts"

@@ -47,7 +47,7 @@ _EXAMPLES = {
 def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
     """OpenAPI ``responses`` entries for these problem statuses."""
     out: dict[int | str, dict[str, Any]] = {}
-    for c in codes:
+    for c in sorted(set(codes)):
         title, detail = _EXAMPLES[c]
         example = {"type": "https://dempc-market.example/problems/" +
                    title.lower().replace(" ", "-"), "title": title, "status": c,
@@ -60,7 +60,8 @@ def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
     return out
 
 
-AUTH_ERRORS = (401, 403, 429)
+# Every authenticated operation can answer these (422: any bad parameter, path or body).
+AUTH_ERRORS = (401, 403, 422, 429)
 
 
 def local(t: datetime | None, tz: Any) -> datetime | None:
