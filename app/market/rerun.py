@@ -8,7 +8,7 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.clock import intervals
+from app.clock import intervals, iso
 from app.feeder import Feeder
 from app.market import inputs as run_inputs
 from app.market.errors import Invalid, NotFound
@@ -32,7 +32,7 @@ def rerun(db: Session, feeder: Feeder, run_id: int, method: str | None = None
         res = solver.solve(inp)
     finally:
         solver.close()
-    out: dict[str, Any] = {"run_id": run.id, "interval_start": run.interval_start.isoformat(),
+    out: dict[str, Any] = {"run_id": run.id, "interval_start": iso(run.interval_start),
                            "stored_status": run.status, "method": method,
                            "status": res.status, "iterations": res.iterations,
                            "objective_usd_per_h": res.objective,
