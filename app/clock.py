@@ -8,6 +8,7 @@ the replay clock of the demo. Times are timezone-aware UTC datetimes.
 from __future__ import annotations
 
 import threading
+import time
 from datetime import UTC, datetime, timedelta
 from typing import Protocol
 
@@ -18,14 +19,40 @@ DT_H = INTERVAL.total_seconds() / 3600.0
 class Clock(Protocol):
     def now(self) -> datetime: ...
 
+    def wall_seconds(self, delta: timedelta) -> float:
+        """How long ``delta`` of this clock's time lasts in wall time (inf: it stands still
+        until it is set)."""
+        ...
+
 
 class WallClock:
     def now(self) -> datetime:
         return datetime.now(UTC)
 
+    def wall_seconds(self, delta: timedelta) -> float:
+        return delta.total_seconds()
+
+
+class ReplayClock:
+    """Simulated time that runs ``speed`` times faster than the wall clock from ``start``
+    (speed 60: five minutes in five seconds)."""
+
+    def __init__(self, start: datetime, speed: float) -> None:
+        if speed <= 0:
+            raise ValueError("a replay clock's speed is positive (0 is a stepped clock)")
+        self.start, self.speed = to_utc(start), float(speed)
+        self._wall0 = time.monotonic()
+
+    def now(self) -> datetime:
+        return self.start + timedelta(seconds=(time.monotonic() - self._wall0) * self.speed)
+
+    def wall_seconds(self, delta: timedelta) -> float:
+        return delta.total_seconds() / self.speed
+
 
 class SetClock:
-    """A clock that stands still until it is set or advanced (tests, replays)."""
+    """A clock that stands still until it is set or advanced (tests, and the replay at
+    speed 0, which the scheduler steps from gate to gate)."""
 
     def __init__(self, now: datetime) -> None:
         self._now = to_utc(now)
@@ -42,6 +69,9 @@ class SetClock:
     def advance(self, delta: timedelta) -> None:
         with self._lock:
             self._now += delta
+
+    def wall_seconds(self, delta: timedelta) -> float:
+        return float("inf")
 
 
 def to_utc(t: datetime) -> datetime:

@@ -206,6 +206,22 @@ class Run(Base):
     settings: Mapped[dict[str, Any]] = mapped_column(JSON)
     inputs: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     history: Mapped[list[dict[str, float]] | None] = mapped_column(JSON, nullable=True)
+    # Each step of the fallback chain: {"step", "status", "reason", "seconds"}.
+    attempts: Mapped[list[dict[str, Any]] | None] = mapped_column(JSON, nullable=True)
+    # The centralized solve of the same inputs (DEMPC_CENTRALIZED_CHECK): its objective,
+    # the relative deviation of the run's and the largest LMP difference.
+    centralized_check: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+
+
+class MarketState(Base):
+    """Whether the operator has suspended the feeder's market, and why."""
+
+    __tablename__ = "market_state"
+    feeder_id: Mapped[str] = mapped_column(String(100), primary_key=True)
+    suspended: Mapped[bool] = mapped_column(Boolean, default=False)
+    reason: Mapped[str | None] = mapped_column(Text, nullable=True)
+    changed_at: Mapped[datetime] = mapped_column(UtcDateTime)
+    changed_by: Mapped[str] = mapped_column(String(100))
 
 
 class BusResult(Base):

@@ -213,32 +213,69 @@ def test_rerun_reproduces_the_stored_prices(tmp_path, case):
     assert not (tmp_path / "nothing.db").exists()
 
 
-def test_a_failed_solve_is_recorded_and_the_last_good_prices_stay(tmp_path):
+def _infeasible_forecast(m, t):
+    """50 MW at bus 6: more than the substation can import (10 MW)."""
+    r = m.client.post("/v1/forecasts", headers=m.operator(), json={
+        "interval_start": iso(t), "bus": 6, "load_p_mw": 50.0, "load_q_mvar": 20.0})
+    assert r.status_code == 201
+
+
+def test_a_failed_solve_falls_back_to_the_previous_plan(tmp_path):
     with market_client(tmp_path, method="centralized") as m:
         op = m.operator()
         good = m.clear()
-        assert good["status"] == "succeeded"
-        # 50 MW at bus 6 in the next interval: more than the substation can import (10 MW).
-        r = m.client.post("/v1/forecasts", headers=op, json={
-            "interval_start": iso(T0 + STEP), "bus": 6, "load_p_mw": 50.0, "load_q_mvar": 20.0})
-        assert r.status_code == 201
+        assert good["status"] == "succeeded" and good["price_source"] == "centralized"
+        _infeasible_forecast(m, T0 + STEP)
         m.clock.advance(STEP)
         bad = m.clear()
+        # Published all the same, from the previous run's plan, and marked so.
+        assert bad["status"] == "succeeded" and bad["price_source"] == "previous_plan"
+        assert bad["fallback"] is True
+        steps = [(a["step"], a["status"]) for a in bad["attempts"]]
+        assert steps == [("centralized", "infeasible"), ("previous_plan", "optimal")]
+        assert "infeasible" in bad["attempts"][0]["reason"]
+        listed = m.client.get("/v1/runs", headers=op).json()["items"]
+        assert [(x["id"], x["fallback"]) for x in listed] == [(bad["id"], True),
+                                                              (good["id"], False)]
+        window = {"start": iso(T0 + STEP), "end": iso(T0 + 2 * STEP)}
+        prices = m.client.get("/v1/prices", headers=op, params=window).json()["items"]
+        before = m.client.get("/v1/prices", headers=op, params=window | {
+            "run_id": good["id"]}).json()["items"]
+        assert len(prices) == 13 and all(p["run_id"] == bad["id"] and p["binding"]
+                                         for p in prices)
+        assert [p["lmp_usd_per_mwh"] for p in prices] == \
+            [p["lmp_usd_per_mwh"] for p in before]  # the advisory prices, now binding
+        # The market goes on: the next interval clears again.
+        m.clock.advance(STEP)
+        assert m.clear()["price_source"] == "centralized"
+
+
+def test_a_failed_solve_without_an_earlier_plan_is_recorded_with_its_reason(tmp_path):
+    with market_client(tmp_path, method="centralized") as m:
+        op = m.operator()
+        _infeasible_forecast(m, T0)
+        bad = m.clear()
         assert bad["status"] == "failed" and bad["price_source"] is None
-        assert "infeasible" in bad["failure_reason"] or "centralized" in bad["failure_reason"]
+        assert "infeasible" in bad["failure_reason"]
+        assert "no earlier run" in bad["failure_reason"]
         listed = m.client.get("/v1/runs", params={"status": "failed"}, headers=op).json()
         assert [x["id"] for x in listed["items"]] == [bad["id"]]
         prices = m.client.get("/v1/prices", headers=op, params={
-            "start": iso(T0 + STEP), "end": iso(T0 + 2 * STEP)}).json()["items"]
-        assert len(prices) == 13
-        assert all(p["run_id"] == good["id"] and p["stale"] and not p["binding"]
-                   for p in prices)
-        only_binding = m.client.get("/v1/prices", headers=op, params={
-            "start": iso(T0 + STEP), "end": iso(T0 + 2 * STEP), "binding": "true"}).json()
-        assert only_binding["items"] == []
-        # The market goes on: the next interval clears again.
-        m.clock.advance(STEP)
-        assert m.clear()["status"] == "succeeded"
+            "start": iso(T0), "end": iso(T0 + STEP)}).json()["items"]
+        assert prices == []
+
+
+def test_aladin_that_does_not_converge_falls_back_to_the_centralized_solve(tmp_path):
+    from app.market.clearing import ClearingEngine
+
+    with market_client(tmp_path) as m:
+        market = m.app.state.market
+        market.engine = ClearingEngine(market.feeder, "aladin", 5, max_iter=1)
+        run = m.clear()
+        assert run["status"] == "succeeded" and run["price_source"] == "centralized"
+        assert [(a["step"], a["status"]) for a in run["attempts"]] == [
+            ("aladin", "max_iterations"), ("centralized", "optimal")]
+        assert run["fallback"] is True
 
 
 def test_migrations_build_the_schema_from_an_empty_database(tmp_path):

@@ -315,6 +315,13 @@ class RunOut(BaseModel):
     solve_seconds: float | None
     build_seconds: float | None
     failure_reason: str | None
+    fallback: bool = Field(description="true: the prices are not the market method's own "
+                           "(a centralized solve or the previous plan; see attempts)")
+    attempts: list[dict[str, Any]] = Field(
+        description="Each step of the fallback chain: step, status, reason, seconds")
+    centralized_check: dict[str, Any] | None = Field(
+        description="The centralized solve of the same inputs, when the service checks: its "
+        "objective, relative_deviation and max_lmp_deviation_usd_per_mwh")
     solver_version: str
     settings: dict[str, Any]
 

@@ -63,50 +63,65 @@ class _Compiled:
     build_seconds: float
 
 
+class EngineBusy(Exception):
+    """The solver was still busy with an earlier run when this one's time ran out."""
+
+
 class ClearingEngine:
-    """The compiled solver (rebuilt only when the set of participants changes) and the
-    previous run's solution, kept between runs. One solve at a time."""
+    """The compiled solvers of the market's method and of the centralized fallback (each
+    rebuilt only when the set of participants changes) and each one's previous solution,
+    kept between runs for the warm start. One solve at a time."""
 
     def __init__(self, feeder: Feeder, method: str, horizon: int,
-                 max_iter: int | None = None) -> None:
+                 max_iter: int | None = None, check: bool = False) -> None:
         self.feeder, self.method, self.horizon, self.max_iter = feeder, method, horizon, max_iter
-        self._compiled: _Compiled | None = None
-        self._prev: tuple[int, datetime, tuple[int, ...], EmpcResult] | None = None
+        self.check = check  # also solve centrally, to report ALADIN's deviation
+        self._compiled: dict[str, _Compiled] = {}
+        self._prev: dict[str, tuple[int, datetime, tuple[int, ...], EmpcResult]] = {}
         self.lock = threading.Lock()
 
-    def _solver(self, key: tuple[int, ...], net: Network) -> tuple[Any, float]:
-        c = self._compiled
+    def _solver(self, method: str, key: tuple[int, ...], net: Network) -> tuple[Any, float]:
+        c = self._compiled.get(method)
         if c is not None and c.key == key:
             return c.solver, 0.0
         if c is not None:
             c.solver.close()
         t0 = time.perf_counter()
-        solver = make_solver(self.method, net, self.horizon, run_inputs.DT_H,
-                             max_iter=self.max_iter)
-        self._compiled = _Compiled(key, solver, time.perf_counter() - t0)
-        self._prev = None
-        log.info("compiled the %s solver for %d participants in %.2f s", self.method,
-                 len(key), self._compiled.build_seconds)
-        return solver, self._compiled.build_seconds
+        solver = make_solver(method, net, self.horizon, run_inputs.DT_H,
+                             max_iter=self.max_iter if method == self.method else None)
+        self._compiled[method] = _Compiled(key, solver, time.perf_counter() - t0)
+        self._prev.pop(method, None)
+        log.info("compiled the %s solver for %d participants in %.2f s", method, len(key),
+                 self._compiled[method].build_seconds)
+        return solver, self._compiled[method].build_seconds
 
     def solve(self, run_id: int, t: datetime, key: tuple[int, ...], net: Network,
-              inp: EmpcInputs) -> tuple[EmpcResult, float, int | None]:
-        """Solve; returns (result, build seconds, the run it was warm-started from)."""
-        with self.lock:
-            solver, build = self._solver(key, net)
+              inp: EmpcInputs, method: str | None = None, timeout_s: float = float("inf")
+              ) -> tuple[EmpcResult, float, int | None]:
+        """Solve by ``method`` (the market's by default); returns (result, build seconds,
+        the run it was warm-started from). EngineBusy if another solve holds the solver
+        for longer than ``timeout_s`` wall seconds."""
+        method = method or self.method
+        if not self.lock.acquire(timeout=-1 if timeout_s == float("inf") else max(timeout_s, 0)):
+            raise EngineBusy(f"the solver was still busy with an earlier run after "
+                             f"{max(timeout_s, 0):.1f} s")
+        try:
+            solver, build = self._solver(method, key, net)
             warm, warm_from = None, None
-            prev = self._prev
+            prev = self._prev.get(method)
             if prev is not None and prev[2] == key and prev[1] == t - INTERVAL:
                 warm, warm_from = solver.shifted(prev[3]), prev[0]
             res = solver.solve(inp, warm)
             if res.ok:
-                self._prev = (run_id, t, key, res)
+                self._prev[method] = (run_id, t, key, res)
             return res, build, warm_from
+        finally:
+            self.lock.release()
 
     def close(self) -> None:
-        if self._compiled is not None:
-            self._compiled.solver.close()
-            self._compiled = None
+        for c in self._compiled.values():
+            c.solver.close()
+        self._compiled.clear()
 
 
 def request_run(db: Session, feeder: Feeder, who: Principal | str, now: datetime,
@@ -147,7 +162,13 @@ def abandon_interrupted(db: Session, feeder_id: str, now: datetime) -> list[int]
 
 def execute_run(factory: sessionmaker[Session], engine: ClearingEngine, run_id: int,
                 clock: Clock) -> Run:
-    """Resolve the inputs, solve and store the outcome; never raises for a failed solve."""
+    """Resolve the inputs, solve, fall back if need be, and store the outcome; never raises
+    for a failed solve.
+
+    The fallback chain (market.md), each step recorded in ``attempts`` with its reason: the
+    market's method (ALADIN) -> the centralized solve of the same inputs -> the previous
+    run's plan shifted one interval. A solve still waiting for the solver when interval t
+    starts gives up (the next step is taken), so a late run never delays the next."""
     feeder = engine.feeder
     with factory() as db, db.begin():
         run = db.get(Run, run_id)
@@ -159,25 +180,50 @@ def execute_run(factory: sessionmaker[Session], engine: ClearingEngine, run_id: 
         run.inputs = run_inputs.resolve(db, feeder, participants, run.interval_start,
                                         run.horizon, started)
         rec, t = run.inputs, run.interval_start
-    log.info("run %d: clearing %s with %d participants", run_id, iso(t), len(participants))
+    ctx = {"run_id": run_id, "interval_start": iso(t)}
+    log.info("run %d: clearing %s with %d participants", run_id, iso(t), len(participants),
+             extra=ctx)
+    attempts: list[dict[str, Any]] = []
     result: EmpcResult | None = None
-    reason = None
     build, warm_from = 0.0, None
+    key = tuple(int(p["bus"]) for p in rec["participants"])
+    steps = [engine.method] + (["centralized"] if engine.method != "centralized" else [])
     try:
         net, inp = run_inputs.to_empc(feeder, rec)
-        key = tuple(int(p["bus"]) for p in rec["participants"])
-        result, build, warm_from = engine.solve(run_id, t, key, net, inp)
-        if not result.ok:
-            reason = f"{result.method} solve ended {result.status}: {result.message}".strip()
-    except Exception as exc:  # a numerical breakdown is a failed run, not a crash
-        log.exception("run %d: the solve raised", run_id)
-        reason = f"the solve raised {type(exc).__name__}: {exc}"
+    except Exception as exc:  # inputs the solver cannot take: straight to the last fallback
+        log.exception("run %d: its inputs cannot be solved", run_id, extra=ctx)
+        attempts.append({"step": "inputs", "status": "error", "reason": str(exc)})
+        steps = []
+    for method in steps:
+        t0 = time.perf_counter()
+        try:
+            res, b, w = engine.solve(run_id, t, key, net, inp, method,
+                                     clock.wall_seconds(t - clock.now()))
+        except EngineBusy as exc:
+            attempts.append({"step": method, "status": "busy", "reason": str(exc),
+                             "seconds": time.perf_counter() - t0})
+            continue
+        except Exception as exc:  # a numerical breakdown is a failed step, not a crash
+            log.exception("run %d: the %s solve raised", run_id, method, extra=ctx)
+            attempts.append({"step": method, "status": "error", "seconds":
+                             time.perf_counter() - t0,
+                             "reason": f"the solve raised {type(exc).__name__}: {exc}"})
+            continue
+        build += b
+        attempts.append({"step": method, "status": res.status, "iterations": res.iterations,
+                         "seconds": time.perf_counter() - t0,
+                         "reason": None if res.ok else f"{method} solve ended {res.status}: "
+                         f"{res.message}".strip()})
+        if result is None or method == engine.method:
+            result, warm_from = res, w  # the market method's numbers, also when it failed
+        if res.ok:
+            result, warm_from = res, w
+            break
     with factory() as db, db.begin():
         run = db.get(Run, run_id)
         assert run is not None
-        finished = clock.now()
-        run.finished_at, run.late = finished, finished > t
         run.build_seconds = build
+        run.attempts = json_safe(attempts)
         run.settings = run.settings | {"warm_start_from_run_id": warm_from}
         if result is not None:
             run.iterations = int(result.iterations)
@@ -185,13 +231,115 @@ def execute_run(factory: sessionmaker[Session], engine: ClearingEngine, run_id: 
             run.objective_usd_per_h = _finite(result.objective)
             run.solve_seconds = float(result.solve_seconds)
             run.history = json_safe(list(result.history))
-        if reason is None and result is not None:
+        if result is not None and result.ok:
             persist_results(db, feeder, run, rec, net, result)
             run.status, run.price_source = "succeeded", result.method
         else:
-            run.status, run.failure_reason = "failed", reason
-            log.warning("run %d (%s) failed: %s", run_id, iso(t), reason)
+            prev = shift_previous_plan(db, feeder, run, rec)
+            if prev is not None:
+                attempts.append({"step": "previous_plan", "status": "optimal",
+                                 "reason": None, "from_run_id": prev.id})
+                run.attempts = json_safe(attempts)
+                run.status, run.price_source = "succeeded", "previous_plan"
+            else:
+                attempts.append({"step": "previous_plan", "status": "unavailable",
+                                 "reason": "no earlier run's plan covers this interval"})
+                run.attempts = json_safe(attempts)
+                run.status = "failed"
+                run.failure_reason = "; ".join(a["reason"] for a in attempts if a["reason"])
+        finished = clock.now()
+        run.finished_at, run.late = finished, finished > t
+        level = logging.INFO if run.price_source == engine.method else logging.WARNING
+        log.log(level, "run %d (%s): %s, prices from %s%s", run_id, iso(t), run.status,
+                run.price_source, " (late)" if run.late else "", extra=ctx | {
+                    "status": run.status, "price_source": run.price_source,
+                    "attempts": run.attempts})
+    if engine.check and result is not None and result.ok and result.method != "centralized":
+        _centralized_check(factory, engine, run_id, t, key, net, inp, result)
     return run
+
+
+def _centralized_check(factory: sessionmaker[Session], engine: ClearingEngine, run_id: int,
+                       t: datetime, key: tuple[int, ...], net: Network, inp: EmpcInputs,
+                       result: EmpcResult) -> None:
+    """The centralized solve of the run's inputs, after publication: how far the
+    distributed solve is from it (the paper's cost deviation, and the LMPs)."""
+    try:
+        ref, _, _ = engine.solve(run_id, t, key, net, inp, "centralized")
+    except Exception as exc:
+        check: dict[str, Any] = {"status": "error", "reason": str(exc)}
+    else:
+        check = {"status": ref.status, "objective_usd_per_h": ref.objective,
+                 "seconds": ref.solve_seconds}
+        if ref.ok:
+            check["relative_deviation"] = abs(result.objective - ref.objective) / max(
+                abs(ref.objective), 1e-12)
+            check["max_lmp_deviation_usd_per_mwh"] = float(np.max(np.abs(
+                result.lmp_usd_per_mwh - ref.lmp_usd_per_mwh)))
+    with factory() as db, db.begin():
+        run = db.get(Run, run_id)
+        if run is not None:
+            run.centralized_check = json_safe(check)
+
+
+def shift_previous_plan(db: Session, feeder: Feeder, run: Run, rec: dict[str, Any]
+                        ) -> Run | None:
+    """The last fallback: the latest good run's plan (advisory for t) as run's results,
+    one interval on (its last interval repeated), t binding and settled. None if no earlier
+    run's plan covers t."""
+    prev = db.scalar(select(Run).where(
+        Run.feeder_id == feeder.id, Run.status == "succeeded",
+        Run.interval_start < run.interval_start,
+        Run.interval_start > run.interval_start - run.horizon * INTERVAL,
+    ).order_by(Run.interval_start.desc()).limit(1))
+    if prev is None:
+        return None
+    prev_ts = intervals(prev.interval_start, prev.horizon)
+    bids = {(b["interval_start"], b["participant_id"]): b for b in rec["bids"]}
+    for k, t in enumerate(intervals(run.interval_start, run.horizon)):
+        src = t if t in prev_ts else prev_ts[-1]
+        binding = k == 0
+        for r in db.scalars(select(BusResult).where(BusResult.run_id == prev.id,
+                                                    BusResult.interval_start == src)):
+            db.add(BusResult(run_id=run.id, interval_start=t, bus=r.bus, binding=binding,
+                             vm_pu=r.vm_pu, va_deg=r.va_deg, lmp_usd_per_mwh=r.lmp_usd_per_mwh,
+                             lmp_q_usd_per_mvarh=r.lmp_q_usd_per_mvarh,
+                             energy_state_pu_h=r.energy_state_pu_h))
+        for g in db.scalars(select(GeneratorResult).where(GeneratorResult.run_id == prev.id,
+                                                          GeneratorResult.interval_start == src)):
+            db.add(GeneratorResult(run_id=run.id, interval_start=t, generator=g.generator,
+                                   bus=g.bus, binding=binding, pg_mw=g.pg_mw,
+                                   qg_mvar=g.qg_mvar))
+        tot = db.get(IntervalResult, (prev.id, src))
+        if tot is not None:
+            db.add(IntervalResult(run_id=run.id, interval_start=t, binding=binding,
+                                  losses_mw=tot.losses_mw, demand_mw=tot.demand_mw,
+                                  virtual_generation_mw=tot.virtual_generation_mw))
+        for v in db.scalars(select(ClearedVirtualGeneration).where(
+                ClearedVirtualGeneration.run_id == prev.id,
+                ClearedVirtualGeneration.interval_start == src)):
+            bid = bids.get((iso(t), v.participant_id))
+            if bid is None:  # no longer a participant: nothing of it is dispatched
+                continue
+            vg = min(v.p_mw, bid["offered_mw"])  # never more than it offers now
+            db.add(ClearedVirtualGeneration(
+                run_id=run.id, interval_start=t, participant_id=v.participant_id,
+                binding=binding, bus=v.bus, p_mw=vg, q_mvar=v.q_mvar * (vg / v.p_mw)
+                if v.p_mw else 0.0, offered_mw=bid["offered_mw"],
+                lmp_usd_per_mwh=v.lmp_usd_per_mwh))
+            if binding and bid["source"] != "none":
+                _settle(db, feeder, run, t, v.participant_id, bid, v.lmp_usd_per_mwh, vg)
+    return prev
+
+
+def _settle(db: Session, feeder: Feeder, run: Run, t: datetime, participant_id: int,
+            bid: dict[str, Any], lmp: float, vg: float) -> None:
+    amt = interval_amounts(lmp, vg, bid["a_usd_per_mw2h"], bid["b_usd_per_mwh"],
+                           bid["c_usd_per_h"])
+    db.add(Settlement(feeder_id=feeder.id, run_id=run.id, participant_id=participant_id,
+                      interval_start=t, bid_id=bid["bid_id"], lmp_usd_per_mwh=lmp,
+                      virtual_generation_mw=vg, payment_usd=amt.payment_usd,
+                      cost_usd=amt.cost_usd, surplus_usd=amt.surplus_usd))
 
 
 def _finite(x: float) -> float | None:
@@ -230,10 +378,4 @@ def persist_results(db: Session, feeder: Feeder, run: Run, rec: dict[str, Any], 
                 binding=binding, bus=p["bus"], p_mw=vg, q_mvar=float(res.qvg_mvar[k, j]),
                 offered_mw=float(bid["offered_mw"]), lmp_usd_per_mwh=lmp))
             if binding and bid["source"] != "none":
-                amt = interval_amounts(lmp, vg, bid["a_usd_per_mw2h"], bid["b_usd_per_mwh"],
-                                       bid["c_usd_per_h"])
-                db.add(Settlement(feeder_id=feeder.id, run_id=run.id,
-                                  participant_id=p["participant_id"], interval_start=t,
-                                  bid_id=bid["bid_id"], lmp_usd_per_mwh=lmp,
-                                  virtual_generation_mw=vg, payment_usd=amt.payment_usd,
-                                  cost_usd=amt.cost_usd, surplus_usd=amt.surplus_usd))
+                _settle(db, feeder, run, t, p["participant_id"], bid, lmp, vg)

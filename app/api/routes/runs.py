@@ -40,7 +40,9 @@ def out(r: Run, tz: object) -> RunOut:
         started_at=r.started_at, finished_at=r.finished_at, iterations=r.iterations,
         consensus_violation=r.consensus_violation, objective_usd_per_h=r.objective_usd_per_h,
         solve_seconds=r.solve_seconds, build_seconds=r.build_seconds,
-        failure_reason=r.failure_reason, solver_version=r.solver_version, settings=r.settings)
+        failure_reason=r.failure_reason, solver_version=r.solver_version, settings=r.settings,
+        fallback=r.price_source is not None and r.price_source != r.method,
+        attempts=r.attempts or [], centralized_check=r.centralized_check)
 
 
 @router.post(
