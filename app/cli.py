@@ -326,9 +326,12 @@ class _JsonLogs(logging.Formatter):
         entry = {"time": datetime.fromtimestamp(record.created).astimezone().isoformat(),
                  "level": record.levelname.lower(), "logger": record.name,
                  "message": record.getMessage()}
+        for key in ("run_id", "interval_start", "status", "price_source", "attempts"):
+            if hasattr(record, key):
+                entry[key] = getattr(record, key)
         if record.exc_info:
             entry["error"] = self.formatException(record.exc_info)
-        return json.dumps(entry)
+        return json.dumps(entry, default=str)
 
 
 def _service_logging() -> None:
@@ -338,6 +341,7 @@ def _service_logging() -> None:
     root.handlers[:] = [handler]
     root.setLevel(logging.INFO)
     logging.getLogger("alembic.runtime.plugins").setLevel(logging.WARNING)
+    logging.getLogger("dempc.aladin").setLevel(logging.WARNING)  # per iteration: in history
     for name in ("uvicorn", "uvicorn.error", "uvicorn.access"):
         logging.getLogger(name).handlers[:] = []
         logging.getLogger(name).propagate = True
@@ -372,28 +376,122 @@ def _safe_url(url: str) -> str:
     return make_url(url).render_as_string(hide_password=True)
 
 
+def _replay_clock(replay: str, start: str, speed: float, tz: str, lead_s: float):  # noqa: ANN202
+    """The simulated clock of a replay of day ``replay`` from local ``start``: it begins
+    five minutes before the first interval, so devices can bid for it."""
+    from datetime import timedelta
+
+    from app.clock import ReplayClock, SetClock
+
+    try:
+        day = datetime.strptime(replay, "%Y-%m-%d")
+    except ValueError:
+        _fail(f"--replay: expected a day YYYY-MM-DD, got {replay!r}", 2)
+    try:
+        hh, mm = (int(x) for x in start.split(":"))
+        first = day.replace(hour=hh, minute=mm, tzinfo=ZoneInfo(tz))
+    except ValueError:
+        _fail(f"--start: expected HH:MM, got {start!r}", 2)
+    if first.minute % 5:
+        _fail(f"--start: {start} is not on the 5-minute grid", 2)
+    if speed < 0:
+        _fail("--speed: 0 (as fast as the solves allow) or more", 2)
+    begin = first - timedelta(minutes=5)
+    return SetClock(begin) if speed == 0 else ReplayClock(begin, speed)
+
+
+def _market_setup(replay: str | None, start: str, speed: float, scheduler: bool
+                  ):  # noqa: ANN202
+    """Settings and clock of a service process (a replay gets a fresh temporary database
+    unless DATABASE_URL is set, so it never collides with another or with ./dempc.db)."""
+    import tempfile
+
+    s = _settings()
+    clock = None
+    update: dict = {"scheduler": scheduler}
+    if replay is not None:
+        clock = _replay_clock(replay, start, speed, s.timezone, s.gate_lead_seconds)
+        if not ({"DATABASE_URL", "DEMPC_DATABASE_URL"} & set(os.environ)):
+            folder = tempfile.mkdtemp(prefix="dempc-replay-")
+            update["database_url"] = f"sqlite:///{Path(folder) / 'replay.db'}"
+    return s.model_copy(update=update), clock
+
+
+ReplayOpt = Annotated[str | None, typer.Option(
+    "--replay", help="Run the market on a simulated clock over this day (YYYY-MM-DD)")]
+StartOpt = Annotated[str, typer.Option("--start", help="With --replay: the first interval, "
+                                       "HH:MM local time")]
+SpeedOpt = Annotated[float, typer.Option("--speed", help="With --replay: simulated seconds "
+                                         "per wall second (0: as fast as the solves allow)")]
+
+
 @app.command()
 def serve(
     host: Annotated[str, typer.Option(help="Interface to listen on")] = "127.0.0.1",
-    port: Annotated[int, typer.Option(help="TCP port")] = 8000,
+    port: Annotated[int, typer.Option(help="TCP port (0: any free one)")] = 8000,
+    replay: ReplayOpt = None,
+    start: StartOpt = "00:00",
+    speed: SpeedOpt = 60.0,
+    no_scheduler: Annotated[bool, typer.Option(
+        "--no-scheduler", help="Serve the API only (run `dempc scheduler` elsewhere)")] = False,
 ) -> None:
-    """Run the market service (REST API under /v1, docs at /docs). Settings come from the
-    environment: DATABASE_URL, DEMPC_FEEDER, DEMPC_OPERATOR_CLIENT_ID, ... (README)."""
+    """Run the market service: the REST API under /v1 (docs at /docs) and the 5-minute
+    market clock. Settings come from the environment: DATABASE_URL, DEMPC_FEEDER,
+    DEMPC_OPERATOR_CLIENT_ID, ... (README)."""
     import uvicorn
 
     from app.service import create_app
 
     _service_logging()
-    s = _settings()
+    s, clock = _market_setup(replay, start, speed, not no_scheduler)
     try:
-        api = create_app(s)
+        api = create_app(s, clock)
     except CaseError as exc:
         _fail(f"DEMPC_FEEDER: {exc}", 2)
     except ValueError as exc:
         _fail(str(exc), 2)
-    log.info("dempc-market: feeder %s, database %s, API docs at http://%s:%d/docs",
-             s.feeder, _safe_url(s.database_url), host, port)
+    what = f"replay of {replay} from {start} at speed {speed:g}" if replay else "wall clock"
+    log.info("dempc-market: feeder %s, database %s, %s, API docs at http://%s:%d/docs",
+             s.feeder, _safe_url(s.database_url), what, host, port)
     uvicorn.run(api, host=host, port=port, log_config=None)
+
+
+@app.command()
+def scheduler(
+    replay: ReplayOpt = None,
+    start: StartOpt = "00:00",
+    speed: SpeedOpt = 60.0,
+) -> None:
+    """Run only the market clock (no API): for deployments that serve the API with
+    `dempc serve --no-scheduler` and clear the market in another process."""
+    import signal
+    import threading
+
+    from app.scheduler import Scheduler
+    from app.service import open_market
+
+    _service_logging()
+    s, clock = _market_setup(replay, start, speed, True)
+    try:
+        market = open_market(s, clock)
+    except CaseError as exc:
+        _fail(f"DEMPC_FEEDER: {exc}", 2)
+    except ValueError as exc:
+        _fail(str(exc), 2)
+    wait = tuple(w.strip() for w in s.replay_wait_for.split(",") if w.strip())
+    sched = Scheduler(market, wait_for=wait)
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    log.info("dempc-market scheduler: feeder %s, database %s", s.feeder,
+             _safe_url(s.database_url))
+    sched.start()
+    try:
+        while not done.wait(0.5):
+            pass
+    except KeyboardInterrupt:
+        pass
+    sched.stop()
+    market.close()
 
 
 @app.command()

@@ -32,8 +32,10 @@ class Market:
     factory: sessionmaker[Session]
     engine: ClearingEngine
     limiter: RateLimiter
+    # Runs start on time even while an earlier one still solves (they share one solver,
+    # and a run still waiting for it when its interval starts falls back).
     executor: ThreadPoolExecutor = field(
-        default_factory=lambda: ThreadPoolExecutor(1, thread_name_prefix="dempc-run"))
+        default_factory=lambda: ThreadPoolExecutor(4, thread_name_prefix="dempc-run"))
 
     def submit_run(self, run_id: int) -> Future:
         """Solve a queued run on the solver thread (the event loop keeps answering)."""
@@ -64,7 +66,8 @@ def open_market(settings: Settings, clock: Clock | None = None) -> Market:
                     "can sign in")
     with transaction(factory) as db:
         abandon_interrupted(db, feeder.id, clock.now())
-    engine = ClearingEngine(feeder, settings.method, settings.horizon)
+    engine = ClearingEngine(feeder, settings.method, settings.horizon,
+                            check=settings.centralized_check)
     return Market(settings, feeder, clock, factory, engine,
                   RateLimiter(settings.rate_limit_per_minute))
 
@@ -77,9 +80,20 @@ def create_app(settings: Settings | None = None, clock: Clock | None = None) -> 
     settings = settings or Settings()
     market = open_market(settings, clock)
 
+    scheduler = None
+    if settings.scheduler:
+        from app.scheduler import Scheduler
+
+        wait = tuple(w.strip() for w in settings.replay_wait_for.split(",") if w.strip())
+        scheduler = Scheduler(market, wait_for=wait)
+
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if scheduler is not None:
+            scheduler.start()
         yield
+        if scheduler is not None:
+            scheduler.stop()
         market.close()
 
     app = FastAPI(
@@ -100,6 +114,7 @@ def create_app(settings: Settings | None = None, clock: Clock | None = None) -> 
         lifespan=lifespan,
     )
     app.state.market = market
+    app.state.scheduler = scheduler
     install(app)
     routes.include(app)
     app.add_middleware(BodyLimits, max_bytes=settings.max_body_bytes,

@@ -45,6 +45,14 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(1_000_000, ge=1024, description="Larger request bodies: 413")
     max_json_depth: int = Field(32, ge=4, description="Deeper JSON nesting: 422")
     max_batch: int = Field(2000, ge=1, description="Most bids in one batch")
+    scheduler: bool = Field(
+        False, description="Run the 5-minute market clock in this process (dempc serve turns "
+        "it on; --no-scheduler for an API-only process)")
+    centralized_check: bool = Field(
+        False, description="Also solve each ALADIN run centrally, to report its deviation")
+    replay_wait_for: str = Field(
+        "bids", description="At replay speed 0, what the clock waits for before each gate: "
+        "a comma list of bids, prices, forecasts, measurements")
 
 
 @lru_cache

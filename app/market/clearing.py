@@ -32,6 +32,7 @@ from app.market.errors import Conflict, GateClosed, NotFound
 from app.market.gate import gate_open, next_open_interval, run_for
 from app.market.participants import active
 from app.market.settlement import interval_amounts
+from app.market.state import suspended
 from app.models import (
     BusResult,
     ClearedVirtualGeneration,
@@ -136,14 +137,26 @@ def request_run(db: Session, feeder: Feeder, who: Principal | str, now: datetime
                        None, run_id=existing.id)
     if not gate_open(db, feeder.id, t, now, lead_s):
         raise GateClosed(f"the gate of interval {iso(t)} has closed", "/interval_start")
-    run = Run(feeder_id=feeder.id, interval_start=t, horizon=horizon, status="queued",
+    if suspended(db, feeder.id):
+        raise Conflict("the market is suspended: no run clears until it is resumed")
+    run = new_run(db, feeder, who, now, lead_s, method, horizon, t)
+    audit(db, who, "run.request", f"run/{run.id}", now, {"interval_start": iso(t)})
+    return run
+
+
+def new_run(db: Session, feeder: Feeder, who: Principal | str, now: datetime, lead_s: float,
+            method: str, horizon: int, t: datetime, status: str = "queued",
+            reason: str | None = None) -> Run:
+    """The run row of interval t: unique per feeder and interval, so of two processes
+    creating it one fails here (IntegrityError) and the interval is cleared once."""
+    run = Run(feeder_id=feeder.id, interval_start=t, horizon=horizon, status=status,
               method=method, late=False, created_at=now,
               requested_by=who if isinstance(who, str) else who.client_id,
-              solver_version=solver_version(),
+              solver_version=solver_version(), failure_reason=reason,
+              finished_at=None if status == "queued" else now,
               settings={"method": method, "horizon": horizon, "gate_lead_seconds": lead_s})
     db.add(run)
-    db.flush()  # the unique (feeder, interval) row: a concurrent request fails here
-    audit(db, who, "run.request", f"run/{run.id}", now, {"interval_start": iso(t)})
+    db.flush()
     return run
 
 

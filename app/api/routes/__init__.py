@@ -10,6 +10,7 @@ from app.api.routes import (
     bids,
     feed,
     health,
+    market,
     participants,
     results,
     runs,
@@ -19,5 +20,5 @@ from app.api.routes import (
 
 def include(app: FastAPI) -> None:
     app.include_router(health.router)
-    for r in (auth, participants, bids, feed, runs, results, settlements, audit):
+    for r in (auth, participants, bids, feed, runs, results, settlements, market, audit):
         app.include_router(r.router, prefix="/v1")

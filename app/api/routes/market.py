@@ -1,0 +1,89 @@
+"""The market's state and clock: suspend and resume (operator), what time it is."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Literal
+
+from fastapi import APIRouter
+from pydantic import BaseModel, Field
+
+from app.api.common import AUTH_ERRORS, errors, local
+from app.api.deps import DbDep, MarketDep, OperatorDep, PrincipalDep
+from app.api.schemas import Strict
+from app.clock import ReplayClock, SetClock
+from app.market import state as svc
+from app.market.gate import next_open_interval
+
+router = APIRouter(tags=["market"])
+
+
+class ReasonIn(Strict):
+    reason: str = Field(min_length=1, max_length=500, pattern=r"^[^\x00]*$",
+                        examples=["feeder maintenance at bus 6"])
+
+
+class MarketOut(BaseModel):
+    feeder_id: str
+    suspended: bool
+    reason: str | None
+    changed_at: datetime | None
+    changed_by: str | None
+    next_open_interval: datetime
+    next_open_interval_local: datetime
+
+
+class ClockOut(BaseModel):
+    now: datetime
+    now_local: datetime
+    kind: Literal["wall", "replay", "stepped"] = Field(
+        description="wall: real time; replay: simulated, `speed` x real time; stepped: "
+        "simulated, moved gate to gate as runs publish (replay at speed 0)")
+    speed: float | None
+    gate_lead_seconds: float
+    next_open_interval: datetime = Field(description="The next interval still taking bids")
+
+
+def _out(market: MarketDep, db: DbDep) -> MarketOut:
+    s = svc.state(db, market.feeder.id)
+    nxt = next_open_interval(market.clock.now(), market.settings.gate_lead_seconds)
+    return MarketOut(feeder_id=market.feeder.id, suspended=bool(s and s.suspended),
+                     reason=s.reason if s else None, changed_at=s.changed_at if s else None,
+                     changed_by=s.changed_by if s else None, next_open_interval=nxt,
+                     next_open_interval_local=local(nxt, market.feeder.tz))
+
+
+@router.get("/market", response_model=MarketOut, summary="The market's state",
+            responses=errors(*AUTH_ERRORS))
+def get_market(market: MarketDep, db: DbDep, who: PrincipalDep) -> MarketOut:
+    return _out(market, db)
+
+
+@router.post("/market/suspend", response_model=MarketOut, summary="Suspend the market "
+             "(operator)", description="Until resumed, intervals are recorded as suspended and "
+             "no prices are published as binding. The reason goes to the audit log.",
+             responses=errors(*AUTH_ERRORS, 409))
+def suspend(body: ReasonIn, market: MarketDep, db: DbDep, who: OperatorDep) -> MarketOut:
+    svc.set_suspended(db, market.feeder.id, who, True, body.reason, market.clock.now())
+    return _out(market, db)
+
+
+@router.post("/market/resume", response_model=MarketOut, summary="Resume the market "
+             "(operator)", responses=errors(*AUTH_ERRORS, 409))
+def resume(body: ReasonIn, market: MarketDep, db: DbDep, who: OperatorDep) -> MarketOut:
+    svc.set_suspended(db, market.feeder.id, who, False, body.reason, market.clock.now())
+    return _out(market, db)
+
+
+@router.get("/clock", response_model=ClockOut, summary="The market's clock",
+            description="What time it is for the market (a replay runs on simulated time); "
+            "devices read it to know which intervals are open.")
+def clock(market: MarketDep) -> ClockOut:
+    c = market.clock
+    kind = "replay" if isinstance(c, ReplayClock) else "stepped" if isinstance(
+        c, SetClock) else "wall"
+    now = c.now()
+    return ClockOut(now=now, now_local=local(now, market.feeder.tz), kind=kind,
+                    speed=c.speed if isinstance(c, ReplayClock) else 0.0 if kind == "stepped"
+                    else None, gate_lead_seconds=market.settings.gate_lead_seconds,
+                    next_open_interval=next_open_interval(now, market.settings.gate_lead_seconds))
