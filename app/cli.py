@@ -495,6 +495,30 @@ def scheduler(
 
 
 @app.command()
+def demo(
+    intervals: Annotated[int, typer.Option(help="Stop after this many cleared intervals")] = 24,
+    start: Annotated[str, typer.Option(help="The first interval, HH:MM local time")] = "11:00",
+    speed: Annotated[float, typer.Option(help="Simulated seconds per wall second (0: as "
+                                         "fast as the solves allow)")] = 60.0,
+    date: Annotated[str, typer.Option(help="The replayed day")] = "2026-07-15",
+) -> None:
+    """The market running by itself on the shipped day: the service on a replay clock and
+    simulated devices (7 participants, an operator feed, a field simulator) that speak HTTP
+    only. Prints one line per cleared interval and a summary."""
+    from app.demo import run_demo
+
+    if intervals < 1:
+        _fail("--intervals: at least 1", 2)
+    _replay_clock(date, start, speed, "America/New_York", 60.0)  # checks the options
+    try:
+        summary = run_demo(intervals, start, speed, date, out=typer.echo)
+    except RuntimeError as exc:
+        _fail(str(exc), 1)
+    if summary["succeeded"] < summary["intervals"]:
+        raise typer.Exit(1)
+
+
+@app.command()
 def rerun(
     run_id: Annotated[int, typer.Argument(help="The run to solve again")],
     method: Annotated[str | None, typer.Option(help="Solve with another method")] = None,

@@ -19,15 +19,23 @@ from app.api.schemas import (
     Time,
     VirtualGenerationOut,
 )
+from app.clock import INTERVAL
 from app.market import results as svc
 from app.market.errors import Invalid
+from app.models import Run
 
 router = APIRouter(tags=["prices and dispatch"])
 MAX_WINDOW_H = 7 * 24
 
 
-def _window(market: MarketDep, start: datetime | None, end: datetime | None
-            ) -> tuple[datetime, datetime]:
+def _window(market: MarketDep, start: datetime | None, end: datetime | None,
+            db: DbDep | None = None, run_id: int | None = None) -> tuple[datetime, datetime]:
+    """The window asked for; without one, the run's horizon (with ``run_id``) or the
+    current interval through the next two hours."""
+    if run_id is not None and start is None and end is None and db is not None:
+        run = db.get(Run, run_id)
+        if run is not None:
+            return run.interval_start, run.interval_start + run.horizon * INTERVAL
     d0, d1 = svc.default_window(market.clock.now())
     start = start or (d0 if end is None else end - (d1 - d0))
     end = end or start + (d1 - d0)
@@ -54,7 +62,8 @@ def _offset(cursor: str | None) -> int:
     description="Per bus and interval, from the latest good run that covers the interval: "
     "`binding` if that run cleared it, advisory otherwise; `stale` if a newer run for it "
     "failed. Default window: the current interval through the next two hours. With "
-    "`run_id`, that run's own prices for every interval it solved.",
+    "`run_id`, that run's own prices for every interval it solved (its whole horizon "
+    "unless `start` / `end` say otherwise).",
     responses=errors(*AUTH_ERRORS, 422),
 )
 def prices(db: DbDep, market: MarketDep, who: PrincipalDep,
@@ -64,7 +73,7 @@ def prices(db: DbDep, market: MarketDep, who: PrincipalDep,
            run_id: Annotated[Id | None, Query(description="One run's own prices")] = None,
            limit: Annotated[int, Query(ge=1, le=10000)] = 1000,
            cursor: str | None = None) -> Page[PriceOut]:
-    start, end = _window(market, start, end)
+    start, end = _window(market, start, end, db, run_id)
     rows = svc.prices(db, market.feeder.id, start, end, bus, binding, run_id)
     off = _offset(cursor)
     page = rows[off:off + limit]
@@ -91,7 +100,7 @@ def dispatch(db: DbDep, market: MarketDep, who: PrincipalDep,
              run_id: Annotated[Id | None, Query(description="One run's own dispatch")] = None,
              limit: Annotated[int, Query(ge=1, le=1000)] = 100,
              cursor: str | None = None) -> Page[DispatchOut]:
-    start, end = _window(market, start, end)
+    start, end = _window(market, start, end, db, run_id)
     rows = svc.dispatch(db, market.feeder.id, start, end, binding,
                         None if who.is_operator else who.participant_id, run_id)
     off = _offset(cursor)
