@@ -14,7 +14,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import datetime, timedelta
 from importlib.metadata import version
 from typing import Any
 
@@ -210,8 +210,10 @@ def execute_run(factory: sessionmaker[Session], engine: ClearingEngine, run_id: 
     for method in steps:
         t0 = time.perf_counter()
         try:
+            # Give up a quarter of the lead before t, so a fallback still publishes on time.
+            margin = timedelta(seconds=run.settings.get("gate_lead_seconds", 60.0) / 4)
             res, b, w = engine.solve(run_id, t, key, net, inp, method,
-                                     clock.wall_seconds(t - clock.now()))
+                                     clock.wall_seconds(t - margin - clock.now()))
         except EngineBusy as exc:
             attempts.append({"step": method, "status": "busy", "reason": str(exc),
                              "seconds": time.perf_counter() - t0})
