@@ -119,6 +119,7 @@ class Scheduler:
                     self._step()
                 else:
                     self.tick()
+                    self.market.prepare()  # a new participant's solver: compiled now
                     self._sleep_to_next_gate()
             except Exception:  # the clock must keep going: log, wait a little, go on
                 log.exception("scheduler pass failed")
@@ -142,6 +143,7 @@ class Scheduler:
         t = floor_grid(clock.now() + self.lead) + INTERVAL
         deadline = time.monotonic() + self.ready_timeout_s
         while not self._stop.is_set() and not self.ready(t):
+            self.market.prepare()
             if time.monotonic() > deadline:
                 log.warning("interval %s: the devices have not all posted after %.0f s; "
                             "clearing it anyway", iso(t), self.ready_timeout_s,

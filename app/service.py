@@ -37,6 +37,14 @@ class Market:
     executor: ThreadPoolExecutor = field(
         default_factory=lambda: ThreadPoolExecutor(4, thread_name_prefix="dempc-run"))
 
+    def prepare(self) -> None:
+        """Compile the solvers for the current participants, so the next run does not."""
+        from app.market.participants import active
+
+        with self.factory() as db:
+            key = tuple(p.bus for p in active(db, self.feeder))
+        self.engine.prepare(key, self.feeder.with_participants(list(key)))
+
     def submit_run(self, run_id: int) -> Future:
         """Solve a queued run on the solver thread (the event loop keeps answering)."""
         return self.executor.submit(execute_run, self.factory, self.engine, run_id, self.clock)

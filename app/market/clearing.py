@@ -119,6 +119,20 @@ class ClearingEngine:
         finally:
             self.lock.release()
 
+    def prepare(self, key: tuple[int, ...], net: Network) -> float:
+        """Compile the solvers for this set of participants ahead of the next run (the market
+        method's and the centralized fallback's); returns the seconds it took. Skipped (0)
+        while a run holds the solver: the caller never waits."""
+        t0 = time.perf_counter()
+        if not self.lock.acquire(blocking=False):
+            return 0.0
+        try:
+            for method in dict.fromkeys((self.method, "centralized")):
+                self._solver(method, key, net)
+        finally:
+            self.lock.release()
+        return time.perf_counter() - t0
+
     def close(self) -> None:
         for c in self._compiled.values():
             c.solver.close()
