@@ -1,4 +1,5 @@
-"""The market clock in one process, pass by pass (``Scheduler.tick`` on a set clock): each
+"""The market clock in one process, pass by pass (``Scheduler.tick`` on a set clock), on
+SQLite and PostgreSQL (``database_url``): each
 interval's run starts at its gate exactly once, missed and suspended intervals are recorded,
 and a run that cannot get the solver in time falls back without delaying the next."""
 
@@ -26,8 +27,8 @@ def _wait(sched: Scheduler) -> None:
         f.result(timeout=300)
 
 
-def test_each_gate_starts_its_run_once_however_many_schedulers(tmp_path):
-    with market_client(tmp_path, method="centralized") as m:
+def test_each_gate_starts_its_run_once_however_many_schedulers(tmp_path, database_url):
+    with market_client(tmp_path, database_url=database_url, method="centralized") as m:
         one = Scheduler(m.app.state.market)
         other_market = open_market(m.settings, m.clock)  # a second process on the database
         two = Scheduler(other_market)
@@ -48,8 +49,8 @@ def test_each_gate_starts_its_run_once_however_many_schedulers(tmp_path):
         assert runs[0]["started_at"] == iso(T0 - GATE) and not runs[0]["late"]
 
 
-def test_intervals_without_a_run_are_missed_and_never_solved(tmp_path):
-    with market_client(tmp_path, method="centralized") as m:
+def test_intervals_without_a_run_are_missed_and_never_solved(tmp_path, database_url):
+    with market_client(tmp_path, database_url=database_url, method="centralized") as m:
         sched = Scheduler(m.app.state.market)
         m.clock.set(T0 - GATE)
         sched.tick()
@@ -68,8 +69,9 @@ def test_intervals_without_a_run_are_missed_and_never_solved(tmp_path):
         assert missed["started_at"] is None and missed["iterations"] is None
 
 
-def test_a_suspended_market_records_its_intervals_and_publishes_no_binding_prices(tmp_path):
-    with market_client(tmp_path, method="centralized") as m:
+def test_a_suspended_market_records_its_intervals_and_publishes_no_binding_prices(
+        tmp_path, database_url):
+    with market_client(tmp_path, database_url=database_url, method="centralized") as m:
         op = m.operator()
         sched = Scheduler(m.app.state.market)
         r = m.client.post("/v1/market/suspend", json={"reason": "maintenance"}, headers=op)
@@ -95,10 +97,10 @@ def test_a_suspended_market_records_its_intervals_and_publishes_no_binding_price
         assert "market.suspend" in audit and "market.resume" in audit
 
 
-def test_a_run_that_cannot_get_the_solver_in_time_falls_back_on_time(tmp_path):
+def test_a_run_that_cannot_get_the_solver_in_time_falls_back_on_time(tmp_path, database_url):
     """The solver is still busy (an earlier run running long): the next run starts at its
     gate, gives up before its interval starts, and publishes the previous plan shifted."""
-    with market_client(tmp_path, method="centralized") as m:
+    with market_client(tmp_path, database_url=database_url, method="centralized") as m:
         market = m.app.state.market
         sched = Scheduler(market)
         m.clock.set(T0 - GATE)
