@@ -376,6 +376,39 @@ def _safe_url(url: str) -> str:
     return make_url(url).render_as_string(hide_password=True)
 
 
+@db_app.command("backup")
+def db_backup(
+    path: Annotated[Path, typer.Argument(help="Where to write the copy")],
+    force: Annotated[bool, typer.Option("--force", help="Overwrite PATH if it exists")] = False,
+) -> None:
+    """A consistent copy of the SQLite database, taken while the service runs (SQLite's
+    online backup API). For PostgreSQL it prints the pg_dump command to use instead."""
+    import sqlite3
+
+    from sqlalchemy.engine import make_url
+
+    from app.db import backup_sqlite, pg_dump_command
+
+    s = _settings()
+    backend = make_url(s.database_url).get_backend_name()
+    if backend == "postgresql":
+        _fail("db backup copies SQLite databases; back up PostgreSQL with pg_dump:\n  "
+              + pg_dump_command(s.database_url, path), 2)
+    if backend != "sqlite":
+        _fail(f"db backup copies SQLite databases, not {backend}: use the database's own "
+              "backup tool", 2)
+    try:
+        out = backup_sqlite(s.database_url, path, overwrite=force)
+    except FileExistsError:
+        _fail(f"{path} exists (--force overwrites it)", 2)
+    except ValueError as exc:
+        _fail(str(exc), 2)
+    except (sqlite3.Error, OSError) as exc:
+        _fail(f"the backup failed: {exc}", 1)
+    typer.echo(f"dempc: backed up {_safe_url(s.database_url)} to {out} "
+               f"({out.stat().st_size:,} bytes)")
+
+
 def _replay_clock(replay: str, start: str, speed: float, tz: str, lead_s: float):  # noqa: ANN202
     """The simulated clock of a replay of day ``replay`` from local ``start``: it begins
     five minutes before the first interval, so devices can bid for it."""

@@ -81,3 +81,68 @@ def current_revision(engine: Engine) -> str | None:
             return conn.execute(text("SELECT version_num FROM alembic_version")).scalar()
         except Exception:
             return None
+
+
+def backup_sqlite(url: str, path: str | Path, overwrite: bool = False) -> Path:
+    """A consistent copy of the SQLite database of ``url`` at ``path``, taken online: SQLite's
+    backup API copies every page under one read transaction (in WAL mode the service goes on
+    writing meanwhile; what it commits after the copy began is not in it). The copy is
+    written beside ``path``, checked (``PRAGMA quick_check``), made a single file (rollback
+    journal, not WAL) and then renamed to ``path``: never a half-written file there.
+    ValueError for a URL that is not a SQLite file, FileExistsError for an existing
+    ``path`` unless ``overwrite``."""
+    import os
+    import sqlite3
+
+    from sqlalchemy.engine import make_url
+
+    u = make_url(url)
+    if u.get_backend_name() != "sqlite":
+        raise ValueError(f"{u.get_backend_name()}: backup_sqlite copies SQLite databases")
+    if u.database in (None, "", ":memory:") or u.query.get("mode") == "memory":
+        raise ValueError("DATABASE_URL: an in-memory SQLite database has no file to copy")
+    source = Path(u.database)
+    if not source.is_file():
+        raise ValueError(f"DATABASE_URL: no database file {source}")
+    target = Path(path)
+    if target.exists() and not overwrite:
+        raise FileExistsError(f"{target} exists")
+    if target.exists() and target.resolve() == source.resolve():
+        raise ValueError(f"{target} is the database itself")
+    partial = target.with_name(f".{target.name}.partial-{os.getpid()}")
+    partial.unlink(missing_ok=True)
+    try:
+        # Read-write, as the service opens it: a read-only connection would leave the -wal
+        # and -shm files behind when it is the last one to close.
+        src = sqlite3.connect(source, timeout=30)
+        try:
+            dst = sqlite3.connect(partial)
+            try:
+                src.backup(dst)  # every page in one step: one snapshot
+                dst.execute("PRAGMA journal_mode=DELETE")
+                check = dst.execute("PRAGMA quick_check").fetchone()[0]
+                if check != "ok":
+                    raise sqlite3.DatabaseError(f"the copy fails its check: {check}")
+            finally:
+                dst.close()
+        finally:
+            src.close()
+        os.replace(partial, target)
+    finally:
+        partial.unlink(missing_ok=True)
+    return target
+
+
+def pg_dump_command(url: str, path: str | Path) -> str:
+    """The ``pg_dump`` command that backs up the PostgreSQL database of ``url`` to ``path``
+    (a libpq URL: no SQLAlchemy driver, no password; libpq reads that from PGPASSWORD or
+    ~/.pgpass)."""
+    import shlex
+
+    from sqlalchemy.engine import URL, make_url
+
+    u = make_url(url)
+    u = URL.create("postgresql", username=u.username, host=u.host, port=u.port,
+                   database=u.database, query=u.query)
+    libpq = u.render_as_string(hide_password=False).replace("'", "'\\''")
+    return f"pg_dump --format=custom --file {shlex.quote(str(path))} '{libpq}'"

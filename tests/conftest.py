@@ -7,19 +7,28 @@ Helpers (plain functions, import them with ``from conftest import ...``):
 - ``two_bus_case()``: a small project-JSON case (as a dict) for hand-checkable solves,
   ``case_json(case)`` its text;
 - ``matpower_path(name)``: a case under tests/data/matpower.
+
+Fixtures ``database_url`` (per test) and ``module_database_url`` (per module): the market
+service's tests run on SQLite and, when ``DEMPC_TEST_POSTGRES_URL`` is set (e.g.
+``postgresql+psycopg://postgres@127.0.0.1:5432/test``), on PostgreSQL too, each in a fresh
+schema; ``fresh_database(kind, directory)`` makes one.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import os
 import subprocess
 import sys
+import uuid
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from hypothesis.configuration import set_hypothesis_home_dir
+from sqlalchemy.pool import NullPool
 
 from solver.cases import load_case
 from solver.network import Network
@@ -141,3 +150,72 @@ def lebanon13_profiles(lebanon13):
     from solver.inputs import read_profiles
 
     return read_profiles(case_profiles_path("lebanon13"), lebanon13)
+
+
+# ----------------------------------------------------------------------------- databases
+
+POSTGRES_ENV = "DEMPC_TEST_POSTGRES_URL"
+POSTGRES_SKIP = (f"set {POSTGRES_ENV}=postgresql+psycopg://user@host:5432/db to run on "
+                 "PostgreSQL")
+DATABASES = ["sqlite", "postgresql"]
+_schemas = iter(range(1, 10**9))
+
+
+@contextlib.contextmanager
+def fresh_database(kind: str, directory: Path) -> Iterator[str]:
+    """A ``DATABASE_URL`` of an empty database: a SQLite file in ``directory``, or a fresh
+    schema in ``$DEMPC_TEST_POSTGRES_URL``'s database (its own ``search_path``), dropped
+    afterwards with every connection still open to it."""
+    if kind == "sqlite":
+        yield f"sqlite:///{directory / 'market.db'}"
+        return
+    base = os.environ.get(POSTGRES_ENV)
+    if not base:
+        pytest.skip(POSTGRES_SKIP)
+    from sqlalchemy import create_engine, text
+    from sqlalchemy.engine import make_url
+
+    name = f"dempc_test_{os.getpid()}_{next(_schemas)}_{uuid.uuid4().hex[:6]}"
+    admin = create_engine(make_url(base), isolation_level="AUTOCOMMIT", poolclass=NullPool)
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE SCHEMA "{name}"'))
+    # application_name tags the test's connections, so that teardown can end them.
+    url = make_url(base).update_query_dict({"options": f"-csearch_path={name}",
+                                            "application_name": name})
+    try:
+        yield url.render_as_string(hide_password=False)
+    finally:
+        with admin.connect() as conn:
+            conn.execute(text("SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                              "WHERE application_name = :n AND pid <> pg_backend_pid()"),
+                         {"n": name})
+            conn.execute(text(f'DROP SCHEMA "{name}" CASCADE'))
+        admin.dispose()
+
+
+@pytest.fixture(params=DATABASES)
+def database_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    """Each test on SQLite (a file in tmp_path, ``tmp_path / 'market.db'``) and on
+    PostgreSQL (a fresh schema; skipped unless ``DEMPC_TEST_POSTGRES_URL`` is set)."""
+    with fresh_database(request.param, tmp_path) as url:
+        yield url
+
+
+@pytest.fixture(scope="module", params=DATABASES)
+def database_kind(request: pytest.FixtureRequest) -> str:
+    """"sqlite" or "postgresql", per module: for module-scoped markets (``fresh_database``)."""
+    if request.param == "postgresql" and not os.environ.get(POSTGRES_ENV):
+        pytest.skip(POSTGRES_SKIP)
+    return request.param
+
+
+@pytest.fixture(scope="module")
+def module_database_url(database_kind: str, tmp_path_factory: pytest.TempPathFactory
+                        ) -> Iterator[str]:
+    """``database_url`` shared by a module's tests (one database per module and kind)."""
+    with fresh_database(database_kind, tmp_path_factory.mktemp(database_kind)) as url:
+        yield url
+
+
+def is_sqlite(url: str) -> bool:
+    return url.startswith("sqlite")

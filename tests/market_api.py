@@ -8,12 +8,18 @@ driven through HTTP (Starlette's TestClient: httpx against the ASGI app).
         r = m.client.post("/v1/bids", json=bid(T0), headers=h)
         run = m.clear()                            # POST /v1/runs and wait until it is done
 
+``start_serve(env)`` runs ``dempc serve`` in a subprocess instead (``stop_serve`` ends it).
+
 ``T0`` (15:00 UTC, 11:00 EDT) is the interval the first run clears at the default clock:
 its gate closes at 14:59:00 (the lead is 60 s).
 """
 
 from __future__ import annotations
 
+import re
+import subprocess
+import sys
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -33,6 +39,7 @@ T0 = datetime(2026, 7, 15, 15, 0, tzinfo=UTC)  # 11:00 EDT, on the shipped day
 START = T0 - timedelta(seconds=90)  # 14:58:30: the next open gate is T0's
 LOAD_BUSES = (2, 3, 6, 9, 10, 11, 12)  # lebanon13's load buses L1..L7
 STEP = timedelta(minutes=5)
+REPO = Path(__file__).resolve().parent.parent
 
 
 def bid(t: datetime | None, a: float = 40.0, b: float = 35.0, c: float = 0.0,
@@ -92,8 +99,8 @@ class MarketClient:
 @contextmanager
 def market_client(tmp_path: Path, now: datetime = START, **settings: Any
                   ) -> Iterator[MarketClient]:
-    """A service on a fresh SQLite database in ``tmp_path`` (or ``database_url``) and a
-    set clock."""
+    """A service on a fresh SQLite database in ``tmp_path`` (or ``database_url``, e.g. the
+    ``database_url`` fixture's: SQLite and PostgreSQL) and a set clock."""
     settings.setdefault("database_url", f"sqlite:///{tmp_path / 'market.db'}")
     s = Settings(operator_client_id=OPERATOR_ID, operator_client_secret=OPERATOR_SECRET,
                  **settings)
@@ -104,3 +111,41 @@ def market_client(tmp_path: Path, now: datetime = START, **settings: Any
             yield MarketClient(client, clock, s, app)
     finally:
         app.state.market.close()
+        app.state.market.factory.kw["bind"].dispose()  # no connection left open
+
+
+def start_serve(env: dict[str, str], *args: str) -> tuple[subprocess.Popen, str, list[str]]:
+    """``dempc serve --port 0 [args]`` (the OS picks a free port, so no other server can be
+    hit); returns the process, its base URL (from uvicorn's start-up line) and its log
+    lines. ``stop_serve(proc)`` ends it."""
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", "0", *args],
+                            cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    found: list[str] = []
+
+    def read() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            lines.append(line)
+            m = re.search(r"Uvicorn running on (http://[0-9.]+:[0-9]+)", line)
+            if m:
+                found.append(m.group(1))
+
+    threading.Thread(target=read, daemon=True).start()
+    deadline = time.monotonic() + 120
+    while not found and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    if not found:
+        stop_serve(proc)
+    assert found, "".join(lines)[-3000:]
+    return proc, found[0], lines
+
+
+def stop_serve(proc: subprocess.Popen) -> None:
+    proc.terminate()
+    try:
+        proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=30)

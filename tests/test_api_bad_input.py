@@ -2,7 +2,8 @@
 ``application/problem+json`` (RFC 9457) whose ``status`` is the HTTP status and whose
 ``errors`` name the field (``pointer`` into the body, ``parameter`` for the query and path,
 ``header`` for headers) and say why; nothing of a rejected request is stored; no input gives
-a 500. Last, schemathesis fuzzes the bid, forecast and list operations for server errors.
+a 500. Last, schemathesis fuzzes every operation of the OpenAPI document, as a participant
+and as the operator: no 5xx, and every answer as the document declares it.
 
 Most cases share one market (``shared``: one database, the default clock at 14:58:30 UTC,
 no rate limit) and compare what is stored before and after each request; the cases that
@@ -22,9 +23,15 @@ from typing import Any
 import httpx
 import pytest
 import schemathesis
+from conftest import fresh_database
 from hypothesis import HealthCheck, given, settings
 from market_api import STEP, T0, MarketClient, bid, market_client
-from schemathesis.checks import not_a_server_error
+from schemathesis.checks import (
+    content_type_conformance,
+    not_a_server_error,
+    response_schema_conformance,
+    status_code_conformance,
+)
 from schemathesis.generation.modes import GenerationMode
 from sqlalchemy import func, select
 
@@ -64,8 +71,10 @@ class Shared:
 
 
 @pytest.fixture(scope="module")
-def shared(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Shared]:
-    with market_client(tmp_path_factory.mktemp("bad_input"), rate_limit_per_minute=0) as m:
+def shared(tmp_path_factory: pytest.TempPathFactory, module_database_url: str
+           ) -> Iterator[Shared]:
+    with market_client(tmp_path_factory.mktemp("bad_input"), database_url=module_database_url,
+                       rate_limit_per_minute=0) as m:
         yield Shared(m, m.operator(), m.login(m.register(bus=2)))
 
 
@@ -254,10 +263,10 @@ def test_bid_for_a_past_interval_is_409(shared: Shared) -> None:
     assert body["title"] == "Gate closed"
 
 
-def test_bid_for_a_closed_interval_is_409(tmp_path: Path) -> None:
+def test_bid_for_a_closed_interval_is_409(tmp_path: Path, database_url: str) -> None:
     """T0's gate closes at 14:59:00: at 14:59:30 a bid for T0 is 409 (alone or in a batch,
     whose open-interval bid is not stored either); T0 + 5 min still takes bids."""
-    with market_client(tmp_path) as m:
+    with market_client(tmp_path, database_url=database_url) as m:
         h = m.login(m.register(bus=3))
         m.clock.set(T0 - STEP / 10)
         for body, pointer in ((bid(T0), "/interval_start"),
@@ -385,10 +394,10 @@ def test_wrong_content_type_is_4xx(shared: Shared, kw: dict[str, Any]) -> None:
 # ------------------------------------------------------------------------ body size
 
 
-def test_body_over_the_limit_is_413(tmp_path: Path) -> None:
+def test_body_over_the_limit_is_413(tmp_path: Path, database_url: str) -> None:
     """max_body_bytes=2048: a 10 kB batch is 413 with Content-Length and sent chunked
     (a generator: no Content-Length), and none of its bids is stored."""
-    with market_client(tmp_path, max_body_bytes=2048) as m:
+    with market_client(tmp_path, database_url=database_url, max_body_bytes=2048) as m:
         h = m.login(m.register(bus=2))
         text = json.dumps({"bids": [bid(T0 + k * STEP) for k in range(80)]}).encode()
         assert len(text) > 10_000
@@ -607,9 +616,10 @@ def test_participant_registration_by_a_participant_is_403(shared: Shared) -> Non
                  id="horizon-past-year-9999"),
     pytest.param({"horizon": 3}, "/horizon", id="unknown-field"),
 ])
-def test_bad_run_request(tmp_path: Path, body: dict[str, Any], pointer: str) -> None:
+def test_bad_run_request(tmp_path: Path, database_url: str, body: dict[str, Any],
+                         pointer: str) -> None:
     """Its own market: a run stored for an impossible interval would break GET /v1/runs."""
-    with market_client(tmp_path) as m:
+    with market_client(tmp_path, database_url=database_url) as m:
         op = m.operator()
         check_problem(m.client.post("/v1/runs", json=body, headers=op), 422, ptr(pointer))
         r = m.client.get("/v1/runs", headers=op)
@@ -836,39 +846,148 @@ def test_corrected_request_may_reuse_the_key_of_a_rejected_one(shared: Shared) -
 @dataclass
 class Fuzz:
     m: MarketClient
-    h: dict[str, str]
+    tokens: dict[str, dict[str, str]]  # "participant", "operator": Authorization headers
+    ids: dict[str, Any]  # what the known-good requests name (KNOWN_GOOD)
 
 
 @pytest.fixture(scope="module")
-def fuzz(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fuzz]:
-    with market_client(tmp_path_factory.mktemp("fuzz"), rate_limit_per_minute=0) as m:
-        yield Fuzz(m, m.login(m.register(bus=2)))
+def fuzz(tmp_path_factory: pytest.TempPathFactory, database_kind: str) -> Iterator[Fuzz]:
+    """Its own market (the fuzzer registers, disables and suspends) with something in every
+    list: a participant's bids and forecast, a wholesale price, a measurement and a cleared
+    run (so prices, dispatch and settlements are served and their schemas checked); and a
+    second participant for the operator's known-good requests to disable and withdraw."""
+    directory = tmp_path_factory.mktemp("fuzz")
+    with fresh_database(database_kind, directory) as url, market_client(
+            directory, database_url=url, rate_limit_per_minute=0, method="centralized") as m:
+        op = m.operator()
+        p, other = m.register(bus=2), m.register(bus=3)
+        h = m.login(p)
+        r = m.client.post("/v1/bids", json={"bids": [bid(T0), bid(T0 + 12 * STEP), bid(None)]},
+                          headers=h)
+        assert r.status_code == 201, r.text
+        mine = [b["id"] for b in r.json()["bids"]]
+        r = m.client.post("/v1/bids", json=bid(T0 + 12 * STEP), headers=m.login(other))
+        assert r.status_code == 201, r.text
+        assert m.client.post("/v1/forecasts", json=fc(), headers=h).status_code == 201
+        assert m.client.post("/v1/prices/wholesale", json=wp(), headers=op).status_code == 201
+        assert m.client.post("/v1/measurements", json=meas(), headers=op).status_code == 201
+        run = m.clear()
+        assert run["status"] == "succeeded", run["failure_reason"]
+        yield Fuzz(m, {"participant": h, "operator": op}, {
+            "participant": p, "other": other["id"], "bid": mine[0], "withdraw": mine[1],
+            "other_bid": r.json()["bids"][0]["id"], "run": run["id"]})
+
+
+def _known_good(f: Fuzz, who: str, method: str, path: str
+                ) -> tuple[dict[str, Any], int] | None:
+    """A request that fits the document and names what exists, and the status it gets from
+    ``who``: so that the conformance checks see real 2xx bodies too, not only the 4xx of
+    generated ids and bodies. None for an operation without one."""
+    ids, op = f.ids, who == "operator"
+    runs = {"path_parameters": {"run_id": ids["run"]}}
+    table: dict[tuple[str, str], tuple[dict[str, Any], int, int]] = {
+        ("GET", "/healthz"): ({}, 200, 200),
+        ("GET", "/readyz"): ({}, 200, 200),
+        ("POST", "/v1/auth/token"): ({"body": {
+            "grant_type": "client_credentials", "client_id": ids["participant"]["client_id"],
+            "client_secret": ids["participant"]["client_secret"]},
+            "media_type": "application/x-www-form-urlencoded"}, 200, 200),
+        ("POST", "/v1/participants"): ({"body": {"name": "known", "bus": 6}}, 403, 201),
+        ("GET", "/v1/participants"): ({}, 200, 200),
+        ("GET", "/v1/participants/{participant_id}"): (
+            {"path_parameters": {"participant_id": ids["participant"]["id"]}}, 200, 200),
+        ("POST", "/v1/participants/{participant_id}/disable"): (
+            {"path_parameters": {"participant_id": ids["other"]}, "body": {"reason": "fuzz"}},
+            403, 200),
+        ("POST", "/v1/participants/{participant_id}/secret"): (
+            {"path_parameters": {"participant_id": ids["other"]}}, 403, 200),
+        ("POST", "/v1/bids"): ({"body": bid(T0 + 11 * STEP)}, 201, 403),
+        ("GET", "/v1/bids"): ({"query": {"status": "active"}}, 200, 200),
+        ("GET", "/v1/bids/{bid_id}"): ({"path_parameters": {"bid_id": ids["bid"]}}, 200, 200),
+        ("DELETE", "/v1/bids/{bid_id}"): ({"path_parameters": {
+            "bid_id": ids["other_bid"] if op else ids["withdraw"]}}, 200, 200),
+        ("POST", "/v1/forecasts"): ({"body": fc(t=T0 + STEP)}, 201, 201),
+        ("GET", "/v1/forecasts"): ({}, 200, 200),
+        ("POST", "/v1/prices/wholesale"): ({"body": wp(T0 + STEP)}, 403, 201),
+        ("GET", "/v1/prices/wholesale"): ({}, 200, 200),
+        ("POST", "/v1/measurements"): ({"body": meas(t=PAST - STEP)}, 403, 201),
+        ("GET", "/v1/measurements"): ({}, 403, 200),
+        ("POST", "/v1/runs"): ({"body": {"interval_start": iso(T0 + 6 * STEP)}}, 403, 202),
+        ("GET", "/v1/runs"): ({}, 200, 200),
+        ("GET", "/v1/runs/{run_id}"): (runs, 200, 200),
+        ("GET", "/v1/runs/{run_id}/inputs"): (runs, 403, 200),
+        ("GET", "/v1/runs/{run_id}/history"): (runs, 200, 200),
+        ("GET", "/v1/prices"): ({"query": {"run_id": ids["run"]}}, 200, 200),
+        ("GET", "/v1/dispatch"): ({"query": {"run_id": ids["run"]}}, 200, 200),
+        ("GET", "/v1/settlements"): ({"query": {"day": "2026-07-15"}}, 200, 200),
+        ("GET", "/v1/audit"): ({}, 403, 200),
+    }
+    if (method, path) not in table:
+        return None
+    kwargs, as_participant, as_operator = table[(method, path)]
+    return kwargs, as_operator if op else as_participant
 
 
 @pytest.fixture(scope="module")
 def api_schema(fuzz: Fuzz) -> Any:
-    return schemathesis.openapi.from_asgi("/openapi.json", fuzz.m.app)
+    app = fuzz.m.app
+
+    async def requests_only(scope: dict[str, Any], receive: Any, send: Any) -> None:
+        """The app without its lifespan: schemathesis' pytest plugin ends the lifespans it
+        started after each test, and the app's end closes the market (its solver thread)
+        that ``market_client`` opened for the whole module."""
+        if scope["type"] == "lifespan":
+            raise RuntimeError("the lifespan belongs to market_client")
+        await app(scope, receive, send)
+
+    return schemathesis.openapi.from_asgi("/openapi.json", requests_only)
 
 
-FUZZED = [("POST", "/v1/bids"), ("POST", "/v1/forecasts")] + [
-    ("GET", p) for p in ("/v1/bids", "/v1/forecasts", "/v1/prices/wholesale", "/v1/prices",
-                         "/v1/dispatch", "/v1/runs", "/v1/participants", "/v1/settlements")]
+def _operations() -> list[tuple[str, str]]:
+    """Every operation of the OpenAPI document (the routers on a bare app: no database),
+    the ones that take the fuzzer's participant or the market away last."""
+    from fastapi import FastAPI
+
+    from app.api import routes
+
+    bare = FastAPI()
+    routes.include(bare)
+    ops = [(method.upper(), path) for path, item in bare.openapi()["paths"].items()
+           for method in item]
+    last = ("/disable", "/secret", "/suspend")
+    return sorted(ops, key=lambda op: op[1].endswith(last))
 
 
-@pytest.mark.parametrize(("method", "path"), FUZZED, ids=[f"{m} {p}" for m, p in FUZZED])
-def test_schemathesis_no_server_error(api_schema: Any, fuzz: Fuzz, method: str,
-                                      path: str) -> None:
-    """Requests schemathesis generates from the OpenAPI document, fitting it and not, with a
-    participant's token: never a 5xx. (Hypothesis drives the operation's strategy here:
-    schemathesis' own pytest loaders need pytest < 9.)"""
+FUZZED = [(who, method, path) for method, path in _operations()
+          for who in ("participant", "operator")]
+CONFORMANCE = [not_a_server_error, status_code_conformance, content_type_conformance,
+               response_schema_conformance]
+
+
+@pytest.mark.parametrize(("who", "method", "path"), FUZZED,
+                         ids=[f"{m} {p} as {w}" for w, m, p in FUZZED])
+def test_schemathesis_every_operation_conforms(api_schema: Any, fuzz: Fuzz, who: str,
+                                               method: str, path: str) -> None:
+    """Requests schemathesis generates from the OpenAPI document, fitting it and not, to
+    every operation with a participant's token and with the operator's: never a 5xx, and
+    every answer's status, media type and body as the document declares them for that
+    operation. First a known-good request (a real 2xx body to check), then 15 generated
+    ones per operation and token, derandomized. (Hypothesis drives the operation's strategy
+    here: schemathesis' own pytest loaders need pytest < 9.)"""
     operation = api_schema[path][method]
+    headers = fuzz.tokens[who]
+    good = _known_good(fuzz, who, method, path)
+    if good is not None:
+        kwargs, status = good
+        r = operation.Case(**kwargs).call_and_validate(headers=headers, checks=CONFORMANCE)
+        assert r.status_code == status, (r.status_code, r.text[:500])
     strategy = (operation.as_strategy(GenerationMode.POSITIVE)
                 | operation.as_strategy(GenerationMode.NEGATIVE))
 
     @given(case=strategy)
-    @settings(max_examples=30, deadline=None, derandomize=True, database=None,
+    @settings(max_examples=15, deadline=None, derandomize=True, database=None,
               suppress_health_check=list(HealthCheck))
-    def no_server_error(case: Any) -> None:
-        case.call_and_validate(headers=fuzz.h, checks=[not_a_server_error])
+    def conforms(case: Any) -> None:
+        case.call_and_validate(headers=headers, checks=CONFORMANCE)
 
-    no_server_error()
+    conforms()

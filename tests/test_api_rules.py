@@ -133,8 +133,8 @@ def invalid_client(r: Any, detail: str) -> None:
 # ------------------------------------------------------------------------ 1. gate closure
 
 
-def test_gate_closes_lead_seconds_before_the_interval(tmp_path):
-    with market_client(tmp_path, **FAST) as m:
+def test_gate_closes_lead_seconds_before_the_interval(tmp_path, database_url):
+    with market_client(tmp_path, database_url=database_url, **FAST) as m:
         p = m.register(bus=2)
         h = m.login(p)
         r = m.client.post("/v1/bids", json=bid(T0), headers=h)
@@ -158,8 +158,8 @@ def test_gate_closes_lead_seconds_before_the_interval(tmp_path):
         assert bids_of(m, h)[0]["status"] == "active"
 
 
-def test_a_run_closes_its_gate_at_once(tmp_path):
-    with market_client(tmp_path, **FAST) as m:
+def test_a_run_closes_its_gate_at_once(tmp_path, database_url):
+    with market_client(tmp_path, database_url=database_url, **FAST) as m:
         h = m.login(m.register(bus=2))
         assert post_bid(m, h, bid(T0 + STEP))["status"] == "active"
         r = m.client.post("/v1/runs", headers=m.operator())  # at 14:58:30, before T0's gate
@@ -180,8 +180,8 @@ def test_a_run_closes_its_gate_at_once(tmp_path):
         assert post_bid(m, h, bid(T0 + STEP, b=30.0))["status"] == "active"
 
 
-def test_a_batch_with_one_closed_gate_stores_nothing(tmp_path):
-    with market_client(tmp_path, **FAST) as m:
+def test_a_batch_with_one_closed_gate_stores_nothing(tmp_path, database_url):
+    with market_client(tmp_path, database_url=database_url, **FAST) as m:
         h = m.login(m.register(bus=2))
         m.clock.set(GATE_T0)
         batch = {"bids": [bid(T0 + STEP), bid(None), bid(T0), bid(T0 + 2 * STEP)]}
@@ -199,8 +199,8 @@ def test_a_batch_with_one_closed_gate_stores_nothing(tmp_path):
 # ------------------------------------------------------------------------ 2 + 3. bids in a run
 
 
-def test_replacement_standing_bids_and_withdrawal_decide_what_the_run_uses(tmp_path):
-    with market_client(tmp_path, **FAST) as m:
+def test_replacement_standing_bids_and_withdrawal_decide_what_the_run_uses(tmp_path, database_url):
+    with market_client(tmp_path, database_url=database_url, **FAST) as m:
         pa, pb, pc, pd, pe = (m.register(bus=b) for b in (2, 3, 6, 9, 10))
         ha, hb, hc, hd, he = (m.login(p) for p in (pa, pb, pc, pd, pe))
 
@@ -278,8 +278,8 @@ def test_replacement_standing_bids_and_withdrawal_decide_what_the_run_uses(tmp_p
         assert bids_of(m, ha, status="active")[0]["id"] == a2["id"]
 
 
-def test_withdrawal_after_the_gate_is_refused(tmp_path):
-    with market_client(tmp_path, **FAST) as m:
+def test_withdrawal_after_the_gate_is_refused(tmp_path, database_url):
+    with market_client(tmp_path, database_url=database_url, **FAST) as m:
         h = m.login(m.register(bus=2))
         b0 = post_bid(m, h, bid(T0))
         b1 = post_bid(m, h, bid(T0 + STEP))
@@ -300,8 +300,8 @@ def test_withdrawal_after_the_gate_is_refused(tmp_path):
 # ------------------------------------------------------------------------ 4. Idempotency-Key
 
 
-def test_idempotent_retry_returns_the_first_answer_and_stores_once(tmp_path):
-    with market_client(tmp_path, **FAST) as m:
+def test_idempotent_retry_returns_the_first_answer_and_stores_once(tmp_path, database_url):
+    with market_client(tmp_path, database_url=database_url, **FAST) as m:
         pa, pb = m.register(bus=2), m.register(bus=3)
         ha, hb = m.login(pa), m.login(pb)
         key = {"Idempotency-Key": "retry-0001"}
@@ -343,10 +343,10 @@ def test_idempotent_retry_returns_the_first_answer_and_stores_once(tmp_path):
         assert len(bids_of(m, ha)) == 1
 
 
-def test_a_refused_request_is_refused_again_on_retry(tmp_path):
+def test_a_refused_request_is_refused_again_on_retry(tmp_path, database_url):
     """The retry of a refused request gets the refusal again (decided anew, or replayed as
     the first answer), never a 201 for a bid that was not stored."""
-    with market_client(tmp_path, **FAST) as m:
+    with market_client(tmp_path, database_url=database_url, **FAST) as m:
         h = m.login(m.register(bus=2))
         m.clock.set(GATE_T0)
         closed = {"Idempotency-Key": "refused-0001"}
@@ -367,8 +367,8 @@ def test_a_refused_request_is_refused_again_on_retry(tmp_path):
 # ------------------------------------------------------------------------ 5. batch atomicity
 
 
-def test_a_batch_is_all_or_nothing(tmp_path):
-    with market_client(tmp_path, **FAST) as m:
+def test_a_batch_is_all_or_nothing(tmp_path, database_url):
+    with market_client(tmp_path, database_url=database_url, **FAST) as m:
         h = m.login(m.register(bus=2))
         bad = {"bids": [bid(T0), bid(T0 + STEP), bid(T0 + 2 * STEP, p_flex_mw=-1.0)]}
         r = m.client.post("/v1/bids", json=bad, headers=h)
@@ -400,8 +400,8 @@ def test_a_batch_is_all_or_nothing(tmp_path):
 # ------------------------------------------------------------------------ 6. privacy
 
 
-def test_a_participant_sees_only_its_own(tmp_path):
-    with market_client(tmp_path, **FAST) as m:
+def test_a_participant_sees_only_its_own(tmp_path, database_url):
+    with market_client(tmp_path, database_url=database_url, **FAST) as m:
         pa, pb = m.register(bus=2, name="A"), m.register(bus=3, name="B")
         ha, hb = m.login(pa), m.login(pb)
         ba = post_bid(m, ha, bid(T0))
@@ -470,8 +470,8 @@ def test_a_participant_sees_only_its_own(tmp_path):
 # ------------------------------------------------------------------------ 7. auth
 
 
-def test_token_endpoint_errors_and_basic_auth(tmp_path):
-    with market_client(tmp_path, **FAST) as m:
+def test_token_endpoint_errors_and_basic_auth(tmp_path, database_url):
+    with market_client(tmp_path, database_url=database_url, **FAST) as m:
         p = m.register(bus=2)
         r = token_response(m, p["client_id"], "not-the-secret")
         invalid_client(r, "unknown client_id or wrong client_secret")
@@ -505,8 +505,8 @@ def test_token_endpoint_errors_and_basic_auth(tmp_path):
         invalid_client(r, "unknown client_id or wrong client_secret")
 
 
-def test_missing_garbage_and_expired_tokens_are_401(tmp_path):
-    with market_client(tmp_path, **FAST) as m:
+def test_missing_garbage_and_expired_tokens_are_401(tmp_path, database_url):
+    with market_client(tmp_path, database_url=database_url, **FAST) as m:
         p = m.register(bus=2)
         r = token_response(m, p["client_id"], p["client_secret"])
         assert r.status_code == 200, r.text
@@ -528,8 +528,8 @@ def test_missing_garbage_and_expired_tokens_are_401(tmp_path):
         assert m.client.get("/v1/bids", headers=m.login(p)).status_code == 200
 
 
-def test_operator_endpoints_refuse_a_participant_token(tmp_path):
-    with market_client(tmp_path, **FAST) as m:
+def test_operator_endpoints_refuse_a_participant_token(tmp_path, database_url):
+    with market_client(tmp_path, database_url=database_url, **FAST) as m:
         p = m.register(bus=2)
         h = m.login(p)
         measurement = {"interval_start": iso(T0 - 2 * STEP),
@@ -559,8 +559,8 @@ def test_operator_endpoints_refuse_a_participant_token(tmp_path):
         assert r.status_code == 201, r.text
 
 
-def test_disabling_a_participant(tmp_path):
-    with market_client(tmp_path, **FAST) as m:
+def test_disabling_a_participant(tmp_path, database_url):
+    with market_client(tmp_path, database_url=database_url, **FAST) as m:
         pa, pb = m.register(bus=2), m.register(bus=3)
         ha, hb = m.login(pa), m.login(pb)
         post_bid(m, ha, bid(T0))
@@ -589,8 +589,8 @@ def test_disabling_a_participant(tmp_path):
         assert [x["id"] for x in listed.json()["items"]] == [pa["id"]]
 
 
-def test_rotating_a_secret(tmp_path):
-    with market_client(tmp_path, **FAST) as m:
+def test_rotating_a_secret(tmp_path, database_url):
+    with market_client(tmp_path, database_url=database_url, **FAST) as m:
         p = m.register(bus=2)
         old_h = m.login(p)
         r = m.client.post(f"/v1/participants/{p['id']}/secret", headers=m.operator())
@@ -613,8 +613,8 @@ def test_rotating_a_secret(tmp_path):
 # ------------------------------------------------------------------------ 8. rate limit
 
 
-def test_rate_limit_per_client(tmp_path):
-    with market_client(tmp_path, rate_limit_per_minute=5, **FAST) as m:
+def test_rate_limit_per_client(tmp_path, database_url):
+    with market_client(tmp_path, database_url=database_url, rate_limit_per_minute=5, **FAST) as m:
         pa, pb = m.register(bus=2), m.register(bus=3)
         ha, hb = m.login(pa), m.login(pb)
         for _ in range(5):
@@ -639,8 +639,8 @@ def test_rate_limit_per_client(tmp_path):
 # ------------------------------------------------------------------------ 9. registration
 
 
-def test_registration_needs_a_bus_with_load(tmp_path):
-    with market_client(tmp_path, **FAST) as m:
+def test_registration_needs_a_bus_with_load(tmp_path, database_url):
+    with market_client(tmp_path, database_url=database_url, **FAST) as m:
         op = m.operator()
         with_load = ", ".join(map(str, LOAD_BUSES))
         for bus in (4, 0):
@@ -663,8 +663,8 @@ def test_registration_needs_a_bus_with_load(tmp_path):
 # ------------------------------------------------------------------------ 10. forecasts
 
 
-def test_forecast_rules_and_precedence(tmp_path):
-    with market_client(tmp_path, **FAST) as m:
+def test_forecast_rules_and_precedence(tmp_path, database_url):
+    with market_client(tmp_path, database_url=database_url, **FAST) as m:
         pa, pb = m.register(bus=2), m.register(bus=3)
         ha, hb, op = m.login(pa), m.login(pb), m.operator()
 
@@ -713,8 +713,9 @@ def test_forecast_rules_and_precedence(tmp_path):
         assert forecast_record(inp, 6, "load_p_mw", T0)["value"] > 0.0
 
 
-def test_participants_at_one_bus_share_its_load_in_proportion_to_their_offers(tmp_path):
-    with market_client(tmp_path, **FAST) as m:
+def test_participants_at_one_bus_share_its_load_in_proportion_to_their_offers(
+        tmp_path, database_url):
+    with market_client(tmp_path, database_url=database_url, **FAST) as m:
         op = m.operator()
         # The operator's forecast of bus 6's load over the run: 0.3 MW (the substation's
         # ramp limit, 0.5 MW an interval, keeps the load and the offers steady over it).
@@ -743,8 +744,8 @@ def test_participants_at_one_bus_share_its_load_in_proportion_to_their_offers(tm
         assert vg[small["id"]] == pytest.approx(0.1, abs=1e-6)
 
 
-def test_lists_are_paginated_with_a_cursor(tmp_path):
-    with market_client(tmp_path, **FAST) as m:
+def test_lists_are_paginated_with_a_cursor(tmp_path, database_url):
+    with market_client(tmp_path, database_url=database_url, **FAST) as m:
         p = m.register(2)
         h = m.login(p)
         r = m.client.post("/v1/bids", headers=h, json={"bids": [

@@ -61,10 +61,13 @@ Amount = Annotated[Decimal, PlainSerializer(lambda d: format(d, "f"), return_typ
 IntervalStart = Annotated[Time, AfterValidator(_grid)]
 Day = Annotated[date, AfterValidator(_day)]
 Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
-# Ids and bus numbers as the database stores them (64-bit signed): in paths and queries, and
-# (strict: a JSON integer, not a string) in bodies.
-Id = Annotated[int, Field(ge=-(2**63), le=2**63 - 1)]
-BodyId = Annotated[int, Field(strict=True, ge=-(2**63), le=2**63 - 1)]
+# Ids and bus numbers as every database stores them: the models' Integer columns are 32-bit
+# signed on PostgreSQL (a larger value in a query is an "integer out of range" error there,
+# not an empty result); in paths and queries, and (strict: a JSON integer, not a string) in
+# bodies.
+INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
+Id = Annotated[int, Field(ge=INT32_MIN, le=INT32_MAX)]
+BodyId = Annotated[int, Field(strict=True, ge=INT32_MIN, le=INT32_MAX)]
 NonNegative = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0)]
 
 
@@ -93,7 +96,7 @@ def decode_cursor(cursor: str | None) -> int:
     try:
         text = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode()
         kind, value = text.split(":")
-        if kind != "id" or not value.isdigit() or int(value) >= 2**63:
+        if kind != "id" or not value.isdigit() or int(value) > INT32_MAX:
             raise ValueError
         return int(value)
     except Exception:
