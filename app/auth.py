@@ -70,7 +70,9 @@ def create_client(
 
 
 def ensure_operator(db: Session, client_id: str, secret: str, now: datetime) -> None:
-    """The first operator, from the settings: created, or its secret brought up to date."""
+    """The first operator, from the settings: created, or its secret brought up to date.
+    (Processes starting together: the one whose insert loses fails with IntegrityError;
+    ``app.service.open_market`` tries again and finds it.)"""
     c = db.scalar(select(Client).where(Client.client_id == client_id))
     if c is None:
         create_client(db, client_id, OPERATOR, now, secret=secret)

@@ -46,6 +46,11 @@ class ReplayClock:
     def now(self) -> datetime:
         return self.start + timedelta(seconds=(time.monotonic() - self._wall0) * self.speed)
 
+    def restart(self) -> None:
+        """Begin again at ``start`` from this moment (when the market starts, not when the
+        clock was made)."""
+        self._wall0 = time.monotonic()
+
     def wall_seconds(self, delta: timedelta) -> float:
         return delta.total_seconds() / self.speed
 

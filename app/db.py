@@ -53,11 +53,24 @@ def alembic_config(url: str) -> Any:
     return cfg
 
 
-def upgrade(url: str, revision: str = "head") -> None:
-    """Apply the migrations up to ``revision`` (an empty database gets every table)."""
+def upgrade(url: str, revision: str = "head", attempts: int = 5) -> None:
+    """Apply the migrations up to ``revision`` (an empty database gets every table).
+
+    Several processes may start together: on PostgreSQL they take turns (an advisory lock in
+    ``migrations/env.py``); on SQLite the one that loses the race fails, waits and tries
+    again, and finds the database migrated."""
+    import time
+
     from alembic import command
 
-    command.upgrade(alembic_config(url), revision)
+    for k in range(attempts):
+        try:
+            command.upgrade(alembic_config(url), revision)
+            return
+        except Exception:
+            if k == attempts - 1:
+                raise
+            time.sleep(0.5 * (k + 1))
 
 
 def open_existing(url: str) -> Engine:

@@ -24,10 +24,10 @@ from datetime import datetime, timedelta
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 
-from app.clock import INTERVAL, SetClock, floor_grid, iso
+from app.clock import INTERVAL, ReplayClock, SetClock, floor_grid, iso
 from app.db import transaction
 from app.market.bids import bid_for
-from app.market.clearing import new_run
+from app.market.clearing import abandon_interrupted, new_run
 from app.market.gate import gate_time
 from app.market.participants import active
 from app.market.state import suspended
@@ -59,6 +59,8 @@ class Scheduler:
         """Record the missed intervals and start the due run; returns the runs started."""
         m = self.market
         now = m.clock.now()
+        with transaction(m.factory) as db:  # a replica that died mid-run leaves it open
+            abandon_interrupted(db, m.feeder.id, now - INTERVAL)
         due = floor_grid(now + self.lead)  # the latest interval whose gate has come
         with m.factory() as db:
             last = db.scalar(select(func.max(Run.interval_start)).where(
@@ -103,6 +105,10 @@ class Scheduler:
     # ------------------------------------------------------------------ the loop
 
     def start(self) -> None:
+        clock = self.market.clock
+        if isinstance(clock, ReplayClock):  # the replay begins now, not when it was made
+            clock.restart()
+        self.started = clock.now()
         self._thread = threading.Thread(target=self._loop, name="dempc-scheduler", daemon=True)
         self._thread.start()
 

@@ -10,6 +10,7 @@ from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 
 from fastapi import FastAPI
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.auth import RateLimiter, ensure_operator
@@ -66,14 +67,20 @@ def open_market(settings: Settings, clock: Clock | None = None) -> Market:
     if settings.operator_client_id and settings.operator_client_secret:
         if len(settings.operator_client_secret) < 16:
             raise ValueError("DEMPC_OPERATOR_CLIENT_SECRET needs at least 16 characters")
-        with transaction(factory) as db:
-            ensure_operator(db, settings.operator_client_id, settings.operator_client_secret,
-                            clock.now())
+        for k in range(3):  # another process starting now may create it first
+            try:
+                with transaction(factory) as db:
+                    ensure_operator(db, settings.operator_client_id,
+                                    settings.operator_client_secret, clock.now())
+                break
+            except IntegrityError:
+                if k == 2:
+                    raise
     else:
         log.warning("no DEMPC_OPERATOR_CLIENT_ID / DEMPC_OPERATOR_CLIENT_SECRET: no operator "
                     "can sign in")
     with transaction(factory) as db:
-        abandon_interrupted(db, feeder.id, clock.now())
+        abandon_interrupted(db, feeder.id, clock.now())  # only runs past their interval
     engine = ClearingEngine(feeder, settings.method, settings.horizon,
                             check=settings.centralized_check)
     return Market(settings, feeder, clock, factory, engine,

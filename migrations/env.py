@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from alembic import context
-from sqlalchemy import engine_from_config, pool
+from sqlalchemy import engine_from_config, pool, text
 
 from app.models import Base
 
@@ -25,11 +25,20 @@ def run_online() -> None:
         connectable = engine_from_config(config.get_section(config.config_ini_section, {}),
                                          prefix="sqlalchemy.", poolclass=pool.NullPool)
     with connectable.connect() as conn:
-        context.configure(connection=conn, target_metadata=target_metadata,
-                          render_as_batch=True)
-        with context.begin_transaction():
-            context.run_migrations()
-
+        pg = conn.dialect.name == "postgresql"
+        if pg:  # processes starting together migrate one after the other
+            conn.execute(text("SELECT pg_advisory_lock(7201505)"))
+            conn.commit()
+        try:
+            context.configure(connection=conn, target_metadata=target_metadata,
+                              render_as_batch=True)
+            with context.begin_transaction():
+                context.run_migrations()
+        finally:
+            if pg:
+                conn.rollback()
+                conn.execute(text("SELECT pg_advisory_unlock(7201505)"))
+                conn.commit()
 
 if context.is_offline_mode():
     run_offline()

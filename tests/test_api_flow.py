@@ -417,7 +417,9 @@ def test_a_restart_marks_interrupted_runs_abandoned(tmp_path, database_url):
             run = request_run(db, m.app.state.market.feeder, "test", m.clock.now(), 60.0,
                               "centralized", 5)
             run_id = run.id  # queued, never executed: as if the process died
-    with market_client(tmp_path, database_url=database_url, method="centralized") as m:
+    # Restarted after T0 began: the run, still queued, lost its process.
+    with market_client(tmp_path, now=T0 + timedelta(minutes=1), database_url=database_url,
+                       method="centralized") as m:
         got = m.client.get(f"/v1/runs/{run_id}", headers=m.operator()).json()
         assert got["status"] == "abandoned" and "stopped" in got["failure_reason"]
         r = m.client.post("/v1/runs", json={"interval_start": got["interval_start"]},

@@ -176,9 +176,12 @@ def new_run(db: Session, feeder: Feeder, who: Principal | str, now: datetime, le
 
 def abandon_interrupted(db: Session, feeder_id: str, now: datetime) -> list[int]:
     """Runs left queued or running by a process that stopped: marked abandoned (their
-    interval's gate stays closed; the past is never solved)."""
+    interval's gate stays closed; the past is never solved). Only runs whose interval has
+    begun: a live process (another replica) gives up on a run at its interval's start, so
+    a run still open after that has lost its process; younger ones may be another's."""
     left = list(db.scalars(select(Run).where(Run.feeder_id == feeder_id,
-                                             Run.status.in_(("queued", "running")))))
+                                             Run.status.in_(("queued", "running")),
+                                             Run.interval_start <= now)))
     for r in left:
         r.status, r.finished_at = "abandoned", now
         r.failure_reason = "the service stopped before this run finished"
@@ -251,6 +254,10 @@ def execute_run(factory: sessionmaker[Session], engine: ClearingEngine, run_id: 
     with factory() as db, db.begin():
         run = db.get(Run, run_id)
         assert run is not None
+        if run.status != "running":  # abandoned meanwhile (its process was taken for dead)
+            log.warning("run %d (%s) was marked %s while it solved: its result is dropped",
+                        run_id, iso(t), run.status, extra=ctx)
+            return run
         run.build_seconds = build
         run.attempts = json_safe(attempts)
         run.settings = run.settings | {"warm_start_from_run_id": warm_from}
