@@ -798,6 +798,20 @@ def test_bad_authorization_is_401(shared: Shared, headers: dict[str, str]) -> No
     assert stored(shared, "/v1/bids") == before
 
 
+@pytest.mark.parametrize("kw", [
+    pytest.param({"data": {"grant_type": "client_credentials", "client_id": "operator\x00",
+                           "client_secret": "x" * 20}}, id="form"),
+    pytest.param({"data": {"grant_type": "client_credentials"}, "headers": {
+        "Authorization": "Basic " + base64.b64encode(b"op\x00erator:secret").decode()}},
+        id="basic"),
+])
+def test_a_nul_in_the_client_id_is_401(shared: Shared, kw: dict[str, Any]) -> None:
+    """No client_id holds a NUL: 401 like any unknown one (PostgreSQL refuses NUL in text,
+    so the lookup must not reach it)."""
+    r = shared.m.client.post("/v1/auth/token", **kw)
+    assert check_problem(r, 401)["error"] == "invalid_client"
+
+
 def test_operator_cannot_bid(shared: Shared) -> None:
     rejected(shared, "operator", "POST", "/v1/bids", {"json": bid(T0)}, 403, None)
 

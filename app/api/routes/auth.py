@@ -54,6 +54,9 @@ def token(
     if wait is not None:
         return problem(429, "Too many requests", "too many token requests; retry later",
                        headers={"Retry-After": str(int(wait) + 1)})
+    if "\x00" in client_id:  # no client's id has one, and PostgreSQL text cannot hold it:
+        # the lookup would fail there (a 500), not find nothing.
+        return unauthorized("invalid_client", "unknown client_id or wrong client_secret")
     try:
         with transaction(market.factory) as db:
             access, ttl, scope = issue_token(db, client_id, client_secret, market.clock.now(),
