@@ -90,8 +90,7 @@ def issue_token(
     c = db.scalar(select(Client).where(Client.client_id == client_id))
     # Compare against a digest even for an unknown client, so timing tells nothing.
     known = c.secret_hash if c is not None else digest("")
-    ok = hmac.compare_digest(known, digest(secret)) and c is not None
-    if not ok or c is None:
+    if not hmac.compare_digest(known, digest(secret)) or c is None:
         raise AuthError("invalid_client", "unknown client_id or wrong client_secret")
     if not c.enabled or not _participant_enabled(db, c):
         raise AuthError("invalid_client", "this client is disabled")

@@ -7,10 +7,10 @@ import json
 import logging
 import os
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from datetime import datetime
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, TypeVar
 from zoneinfo import ZoneInfo
 
 import click
@@ -33,6 +33,7 @@ app = typer.Typer(
     ),
 )
 log = logging.getLogger("dempc")
+T = TypeVar("T")
 LOCAL_TZ = ZoneInfo("America/New_York")
 
 
@@ -450,6 +451,18 @@ def _market_setup(replay: str | None, start: str, speed: float, scheduler: bool
     return s.model_copy(update=update), clock
 
 
+def _started(start: Callable[[], T]) -> T:
+    """Start the market (``create_app`` / ``open_market``); a bad feeder file or setting is
+    a message naming it and exit code 2, not a traceback."""
+    try:
+        return start()
+    except CaseError as exc:
+        _fail(f"DEMPC_FEEDER: {exc}", 2)
+    except ValueError as exc:
+        _fail(str(exc), 2)
+    raise AssertionError("unreachable")
+
+
 ReplayOpt = Annotated[str | None, typer.Option(
     "--replay", help="Run the market on a simulated clock over this day (YYYY-MM-DD)")]
 StartOpt = Annotated[str, typer.Option("--start", help="With --replay: the first interval, "
@@ -477,12 +490,7 @@ def serve(
 
     _service_logging()
     s, clock = _market_setup(replay, start, speed, not no_scheduler)
-    try:
-        api = create_app(s, clock)
-    except CaseError as exc:
-        _fail(f"DEMPC_FEEDER: {exc}", 2)
-    except ValueError as exc:
-        _fail(str(exc), 2)
+    api = _started(lambda: create_app(s, clock))
     what = f"replay of {replay} from {start} at speed {speed:g}" if replay else "wall clock"
     log.info("dempc-market: feeder %s, database %s, %s, API docs at http://%s:%d/docs",
              s.feeder, _safe_url(s.database_url), what, host, port)
@@ -505,12 +513,7 @@ def scheduler(
 
     _service_logging()
     s, clock = _market_setup(replay, start, speed, True)
-    try:
-        market = open_market(s, clock)
-    except CaseError as exc:
-        _fail(f"DEMPC_FEEDER: {exc}", 2)
-    except ValueError as exc:
-        _fail(str(exc), 2)
+    market = _started(lambda: open_market(s, clock))
     wait = tuple(w.strip() for w in s.replay_wait_for.split(",") if w.strip())
     sched = Scheduler(market, wait_for=wait)
     done = threading.Event()

@@ -308,13 +308,10 @@ def run_demo(intervals: int, start: str, speed: float, day: str = "2026-07-15",
             r = op.call("POST", "/v1/participants", json={"name": f"DC{j + 1}", "bus": bus})
             r.raise_for_status()
             p = r.json()
-            devices.append(Device(Api(svc.url, p["client_id"], p["client_secret"]),
-                                  participant_poster(Api(svc.url, p["client_id"],
-                                                         p["client_secret"]), feeder, j),
-                                  stop, poll))
-        devices.append(Device(Api(svc.url, op_id, op_secret),
-                              operator_poster(Api(svc.url, op_id, op_secret), feeder),
-                              stop, poll))
+            api = Api(svc.url, p["client_id"], p["client_secret"])
+            devices.append(Device(api, participant_poster(api, feeder, j), stop, poll))
+        feed = Api(svc.url, op_id, op_secret)
+        devices.append(Device(feed, operator_poster(feed, feeder), stop, poll))
         devices.append(FieldSimulator(Api(svc.url, op_id, op_secret), feeder, stop, poll))
         for d in devices:
             d.start()

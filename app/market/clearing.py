@@ -259,7 +259,6 @@ def execute_run(factory: sessionmaker[Session], engine: ClearingEngine, run_id: 
                         run_id, iso(t), run.status, extra=ctx)
             return run
         run.build_seconds = build
-        run.attempts = json_safe(attempts)
         run.settings = run.settings | {"warm_start_from_run_id": warm_from}
         if result is not None:
             run.iterations = int(result.iterations)
@@ -275,14 +274,13 @@ def execute_run(factory: sessionmaker[Session], engine: ClearingEngine, run_id: 
             if prev is not None:
                 attempts.append({"step": "previous_plan", "status": "optimal",
                                  "reason": None, "from_run_id": prev.id})
-                run.attempts = json_safe(attempts)
                 run.status, run.price_source = "succeeded", "previous_plan"
             else:
                 attempts.append({"step": "previous_plan", "status": "unavailable",
                                  "reason": "no earlier run's plan covers this interval"})
-                run.attempts = json_safe(attempts)
                 run.status = "failed"
                 run.failure_reason = "; ".join(a["reason"] for a in attempts if a["reason"])
+        run.attempts = json_safe(attempts)
         finished = clock.now()
         run.finished_at, run.late = finished, finished > t
         level = logging.INFO if run.price_source == engine.method else logging.WARNING

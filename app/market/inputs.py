@@ -16,7 +16,7 @@ same problem.
 
 from __future__ import annotations
 
-from datetime import datetime, timedelta
+from datetime import datetime
 from typing import Any
 
 import numpy as np
@@ -268,7 +268,3 @@ def to_empc(feeder: Feeder, rec: dict[str, Any]) -> tuple[Network, EmpcInputs]:
                      bid_b=bid["b"], bid_c=bid["c"], x0_pu_h=x0, pg_prev_mw=pg,
                      vg_max_mw=bid["cap"])
     return net, inp
-
-
-def horizon_end(t: datetime, T: int) -> datetime:
-    return t + timedelta(minutes=5 * T)
