@@ -324,3 +324,64 @@ class AuditEntry(Base):
     action: Mapped[str] = mapped_column(String(60))
     subject: Mapped[str | None] = mapped_column(String(200), nullable=True)
     detail: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+
+
+class MarketEvent(Base):
+    """The market's outbox: one row when a run reaches its final state (succeeded, failed,
+    missed, suspended, abandoned), written in the run's transaction. ``GET /v1/stream``
+    serves these in id order (its event ids), OpenADR webhooks are called from them."""
+
+    __tablename__ = "market_events"
+    __table_args__ = (Index("ix_market_events_feeder", "feeder_id", "id"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    feeder_id: Mapped[str] = mapped_column(String(100))
+    kind: Mapped[str] = mapped_column(String(20))  # run
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"))
+    at: Mapped[datetime] = mapped_column(UtcDateTime)
+
+
+class OadrSubscription(Base):
+    """An OpenADR 3 subscription: the VEN's (or operator's) webhook for new objects."""
+
+    __tablename__ = "oadr_subscriptions"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    feeder_id: Mapped[str] = mapped_column(String(100), index=True)
+    client_pk: Mapped[int] = mapped_column(ForeignKey("clients.id"), index=True)
+    participant_id: Mapped[int | None] = mapped_column(
+        ForeignKey("participants.id"), nullable=True)  # None: an operator's
+    client_name: Mapped[str] = mapped_column(String(200))
+    program_id: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    # [{"objects": [...], "operations": [...], "callbackUrl": ..., "bearerToken": ...}]
+    object_operations: Mapped[list[dict[str, Any]]] = mapped_column(JSON)
+    targets: Mapped[list[str] | None] = mapped_column(JSON, nullable=True)
+    created_at: Mapped[datetime] = mapped_column(UtcDateTime)
+    modified_at: Mapped[datetime] = mapped_column(UtcDateTime)
+
+
+class OadrReport(Base):
+    """An OpenADR 3 report a VEN posted, as it posted it (its usage also goes to
+    :class:`UsageMeasurement`)."""
+
+    __tablename__ = "oadr_reports"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    feeder_id: Mapped[str] = mapped_column(String(100), index=True)
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id"), index=True)
+    event_id: Mapped[str] = mapped_column(String(128))
+    body: Mapped[dict[str, Any]] = mapped_column(JSON)
+    created_at: Mapped[datetime] = mapped_column(UtcDateTime)
+    modified_at: Mapped[datetime] = mapped_column(UtcDateTime)
+
+
+class UsageMeasurement(Base):
+    """A participant's measured energy use in one interval (from an OpenADR USAGE report).
+    The latest report for (participant, interval) is the measurement."""
+
+    __tablename__ = "usage_measurements"
+    __table_args__ = (Index("ix_usage_lookup", "participant_id", "interval_start"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    feeder_id: Mapped[str] = mapped_column(String(100))
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id"))
+    interval_start: Mapped[datetime] = mapped_column(UtcDateTime)
+    energy_kwh: Mapped[float] = mapped_column(Float)
+    report_id: Mapped[int] = mapped_column(ForeignKey("oadr_reports.id"))
+    created_at: Mapped[datetime] = mapped_column(UtcDateTime)

@@ -97,6 +97,7 @@ class Scheduler:
         ctx = {"run_id": run_id, "interval_start": iso(t)}
         if status != "queued":
             log.warning("interval %s %s: %s", iso(t), status, reason, extra=ctx)
+            m.metrics.interval_recorded(status)
             return None
         log.info("run %d for %s started at its gate", run_id, iso(t), extra=ctx)
         self.futures[run_id] = m.submit_run(run_id)

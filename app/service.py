@@ -4,6 +4,7 @@ application that exposes them (``create_app``)."""
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import AsyncIterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import asynccontextmanager
@@ -18,6 +19,9 @@ from app.clock import Clock, WallClock
 from app.db import make_engine, session_factory, transaction, upgrade
 from app.feeder import Feeder, load_feeder
 from app.market.clearing import ClearingEngine, abandon_interrupted, execute_run
+from app.metrics import Metrics
+from app.models import Run
+from app.openadr3.notify import Notifier
 from app.settings import Settings
 
 log = logging.getLogger("dempc.service")
@@ -33,6 +37,8 @@ class Market:
     factory: sessionmaker[Session]
     engine: ClearingEngine
     limiter: RateLimiter
+    metrics: Metrics
+    notifier: Notifier
     # Runs start on time even while an earlier one still solves (they share one solver,
     # and a run still waiting for it when its interval starts falls back).
     executor: ThreadPoolExecutor = field(
@@ -48,13 +54,32 @@ class Market:
 
     def submit_run(self, run_id: int) -> Future:
         """Solve a queued run on the solver thread (the event loop keeps answering)."""
-        return self.executor.submit(execute_run, self.factory, self.engine, run_id, self.clock)
+        future = self.executor.submit(self._execute, run_id)
+        future.add_done_callback(self._published)
+        return future
+
+    def _execute(self, run_id: int) -> tuple[Run, float]:
+        t0 = time.perf_counter()
+        run = execute_run(self.factory, self.engine, run_id, self.clock)
+        return run, time.perf_counter() - t0
+
+    def _published(self, future: Future) -> None:
+        """After a run's last write: count it, and notify the OpenADR subscribers."""
+        if future.cancelled() or future.exception() is not None:
+            return
+        run, seconds = future.result()
+        if run.status not in ("succeeded", "failed"):  # abandoned meanwhile
+            return
+        self.metrics.run_finished(run, self.engine.method, seconds)
+        if run.status == "succeeded" and not self.closed:
+            self.notifier.run_published(run.id)
 
     closed: bool = False
 
     def close(self) -> None:
         self.closed = True
         self.executor.shutdown(wait=True)
+        self.notifier.close()
         self.engine.close()
 
 
@@ -83,13 +108,17 @@ def open_market(settings: Settings, clock: Clock | None = None) -> Market:
         abandon_interrupted(db, feeder.id, clock.now())  # only runs past their interval
     engine = ClearingEngine(feeder, settings.method, settings.horizon,
                             check=settings.centralized_check)
+    metrics = Metrics()
+    notifier = Notifier(factory, feeder, on_delivery=lambda ok: metrics.webhooks.labels(
+        "delivered" if ok else "failed").inc())
     return Market(settings, feeder, clock, factory, engine,
-                  RateLimiter(settings.rate_limit_per_minute))
+                  RateLimiter(settings.rate_limit_per_minute), metrics, notifier)
 
 
 def create_app(settings: Settings | None = None, clock: Clock | None = None) -> FastAPI:
     from app.api import routes
     from app.api.limits import BodyLimits
+    from app.api.observe import Observe
     from app.api.problems import install
 
     settings = settings or Settings()
@@ -134,4 +163,5 @@ def create_app(settings: Settings | None = None, clock: Clock | None = None) -> 
     routes.include(app)
     app.add_middleware(BodyLimits, max_bytes=settings.max_body_bytes,
                        max_depth=settings.max_json_depth)
+    app.add_middleware(Observe, metrics=market.metrics)
     return app

@@ -114,6 +114,31 @@ def market_client(tmp_path: Path, now: datetime = START, **settings: Any
         app.state.market.factory.kw["bind"].dispose()  # no connection left open
 
 
+@contextmanager
+def live_market(tmp_path: Path, now: datetime = START, **settings: Any
+                ) -> Iterator[tuple[str, MarketClient]]:
+    """``market_client`` served over real HTTP too (uvicorn in a thread on a free port of
+    127.0.0.1), for clients that make their own connections; yields (base URL, client)."""
+    import uvicorn
+
+    with market_client(tmp_path, now, **settings) as m:
+        config = uvicorn.Config(m.app, host="127.0.0.1", port=0, log_level="warning",
+                                lifespan="off")
+        server = uvicorn.Server(config)
+        thread = threading.Thread(target=server.run, daemon=True)
+        thread.start()
+        deadline = time.monotonic() + 30
+        while not server.started and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert server.started, "uvicorn did not start"
+        port = server.servers[0].sockets[0].getsockname()[1]
+        try:
+            yield f"http://127.0.0.1:{port}", m
+        finally:
+            server.should_exit = True
+            thread.join(timeout=30)
+
+
 def start_serve(env: dict[str, str], *args: str) -> tuple[subprocess.Popen, str, list[str]]:
     """``dempc serve --port 0 [args]`` (the OS picks a free port, so no other server can be
     hit); returns the process, its base URL (from uvicorn's start-up line) and its log

@@ -11,6 +11,7 @@ from typing import Any
 
 from fastapi.encoders import jsonable_encoder
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -58,6 +59,16 @@ def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
         out[c] = {"description": title, "content": {PROBLEM: {"schema": _PROBLEM_SCHEMA,
                                                               "example": example}}}
     return out
+
+
+def one_or_batch(one: type[BaseModel], batch: type[BaseModel]) -> dict[str, dict[str, Any]]:
+    """``openapi_examples`` of a one-or-batch body: the models' own first examples."""
+    def first(model: type[BaseModel]) -> Any:
+        return model.model_json_schema(mode="validation")["examples"][0]
+
+    return {"one": {"summary": f"One ({one.__name__})", "value": first(one)},
+            "batch": {"summary": f"A batch, all or nothing ({batch.__name__})",
+                      "value": first(batch)}}
 
 
 # Every authenticated operation can answer these (422: any bad parameter, path or body).

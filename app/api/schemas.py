@@ -103,14 +103,43 @@ def decode_cursor(cursor: str | None) -> int:
         raise ValueError("not a cursor from this API") from None
 
 
+# ------------------------------------------------------------------------ examples
+# What the OpenAPI document shows (and the generated clients' docs): one consistent story,
+# a participant at bus 6 bidding for 11:00 EDT on the shipped day, its run and settlement.
+
+_T0, _T0_LOCAL = "2026-07-15T15:00:00Z", "2026-07-15T11:00:00-04:00"
+_NOW = "2026-07-15T14:52:03Z"
+
+
+def _examples(*examples: dict[str, Any]) -> ConfigDict:
+    return ConfigDict(json_schema_extra={"examples": list(examples)})
+
+
 # ------------------------------------------------------------------------ auth
+
+
+class TokenRequest(BaseModel):
+    """The OAuth2 client-credentials form (RFC 6749 4.4): or send client_id and
+    client_secret as HTTP Basic credentials."""
+
+    grant_type: str = Field(description="client_credentials", examples=["client_credentials"])
+    client_id: str | None = Field(None, examples=["participant-3-3fa2c9d1"])
+    client_secret: str | None = Field(None, examples=["m-QIbsD6bnqim9NN6XQk6mMpRf0iFl5SK"])
+
+    model_config = _examples({"grant_type": "client_credentials",
+                              "client_id": "participant-3-3fa2c9d1",
+                              "client_secret": "m-QIbsD6bnqim9NN6XQk6mMpRf0iFl5SK"})
 
 
 class TokenOut(BaseModel):
     access_token: str
     token_type: Literal["Bearer"] = "Bearer"
     expires_in: int = Field(description="Seconds until the token expires")
-    scope: str
+    scope: Literal["operator", "participant"]
+
+    model_config = _examples({"access_token": "FiuKVk7oYMxgcQb5KMyZBm1Fday-rS1OANtkAPvP33E",
+                              "token_type": "Bearer", "expires_in": 3600,
+                              "scope": "participant"})
 
 
 # ------------------------------------------------------------------------ participants
@@ -126,23 +155,36 @@ class ParticipantIn(Strict):
         "examples": [{"name": "Lebanon High School", "bus": 2, "kind": "flexible_load"}]})
 
 
+_PARTICIPANT = {"id": 3, "name": "Lebanon High School", "bus": 6, "kind": "flexible_load",
+                "enabled": True, "client_id": "participant-3-3fa2c9d1",
+                "created_at": "2026-07-15T14:40:12Z", "disabled_at": None}
+
+
 class ParticipantOut(BaseModel):
     id: int
     name: str
     bus: int
-    kind: str
+    kind: Literal["flexible_load"]
     enabled: bool
     client_id: str
     created_at: datetime
     disabled_at: datetime | None = None
 
+    model_config = _examples(_PARTICIPANT)
+
 
 class ParticipantCredentials(ParticipantOut):
     client_secret: str = Field(description="Shown this once; only its hash is stored")
 
+    model_config = _examples(_PARTICIPANT | {
+        "client_secret": "m-QIbsD6bnqim9NN6XQk6mMpRf0iFl5SK"})
+
 
 class DisableIn(Strict):
     reason: str | None = Field(None, max_length=500, pattern=r"^[^\x00]*$")
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={
+        "examples": [{"reason": "moved out of the CCA's territory"}]})
 
 
 # ------------------------------------------------------------------------ bids
@@ -190,6 +232,12 @@ class BidOut(BaseModel):
     replaced_by: int | None = None
     withdrawn_at: datetime | None = None
 
+    model_config = _examples({
+        "id": 17, "participant_id": 3, "interval_start": _T0,
+        "interval_start_local": _T0_LOCAL, "standing": False, "a_usd_per_mw2h": 40.7,
+        "b_usd_per_mwh": 39.2, "c_usd_per_h": 0.0, "p_flex_mw": 0.065, "status": "active",
+        "created_at": _NOW, "replaced_by": None, "withdrawn_at": None})
+
 
 class BidsOut(BaseModel):
     bids: list[BidOut]
@@ -213,7 +261,12 @@ class ForecastIn(Strict):
 
 
 class ForecastBatchIn(Strict):
-    forecasts: list[ForecastIn] = Field(min_length=1)
+    forecasts: list[ForecastIn] = Field(min_length=1, description="All accepted or none")
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"forecasts": [
+        {"interval_start": "2026-07-15T15:00:00Z", "bus": 2, "load_p_mw": 0.41,
+         "load_q_mvar": 0.29},
+        {"interval_start": "2026-07-15T15:00:00Z", "bus": 6, "pv_p_mw": 0.12}]}]})
 
 
 class ForecastOut(BaseModel):
@@ -225,6 +278,10 @@ class ForecastOut(BaseModel):
     value: float
     participant_id: int | None = Field(description="null: posted by the operator")
     created_at: datetime
+
+    model_config = _examples({
+        "id": 41, "interval_start": _T0, "interval_start_local": _T0_LOCAL, "bus": 2,
+        "quantity": "load_p_mw", "value": 0.41, "participant_id": None, "created_at": _NOW})
 
 
 class ForecastsOut(BaseModel):
@@ -240,7 +297,11 @@ class WholesalePriceIn(Strict):
 
 
 class WholesalePriceBatchIn(Strict):
-    prices: list[WholesalePriceIn] = Field(min_length=1)
+    prices: list[WholesalePriceIn] = Field(min_length=1, description="All accepted or none")
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"prices": [
+        {"interval_start": "2026-07-15T15:00:00Z", "price_usd_per_mwh": 52.3},
+        {"interval_start": "2026-07-15T15:05:00Z", "price_usd_per_mwh": 57.3}]}]})
 
 
 class WholesalePriceOut(BaseModel):
@@ -249,6 +310,10 @@ class WholesalePriceOut(BaseModel):
     interval_start_local: datetime
     price_usd_per_mwh: float
     created_at: datetime
+
+    model_config = _examples({"id": 8, "interval_start": _T0,
+                              "interval_start_local": _T0_LOCAL, "price_usd_per_mwh": 52.3,
+                              "created_at": _NOW})
 
 
 class WholesalePricesOut(BaseModel):
@@ -283,9 +348,16 @@ class MeasurementOut(BaseModel):
     id: int
     interval_start: datetime
     interval_start_local: datetime
-    energy_state_pu_h: dict[str, float]
-    generator_p_mw: dict[str, float]
+    energy_state_pu_h: dict[str, float] = Field(description="Per bus (the bus number as "
+                                                 "a string)")
+    generator_p_mw: dict[str, float] = Field(description="Per generator")
     created_at: datetime
+
+    model_config = _examples({
+        "id": 5, "interval_start": "2026-07-15T14:55:00Z",
+        "interval_start_local": "2026-07-15T10:55:00-04:00",
+        "energy_state_pu_h": {"0": 0.0, "1": 0.0002}, "generator_p_mw": {"SUB": 4.2},
+        "created_at": "2026-07-15T15:00:04Z"})
 
 
 # ------------------------------------------------------------------------ runs
@@ -294,6 +366,26 @@ class MeasurementOut(BaseModel):
 class RunIn(Strict):
     interval_start: IntervalStart | None = Field(
         None, description="Default: the next interval whose gate is still open")
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={
+        "examples": [{"interval_start": "2026-07-15T15:00:00Z"}]})
+
+
+_RUN = {
+    "id": 12, "feeder_id": "lebanon13", "interval_start": _T0,
+    "interval_start_local": _T0_LOCAL, "binding_interval": _T0,
+    "advisory_intervals": ["2026-07-15T15:05:00Z", "2026-07-15T15:10:00Z",
+                           "2026-07-15T15:15:00Z", "2026-07-15T15:20:00Z"],
+    "horizon": 5, "status": "succeeded", "method": "aladin", "price_source": "aladin",
+    "late": False, "created_at": "2026-07-15T14:59:00Z", "started_at": "2026-07-15T14:59:00Z",
+    "finished_at": "2026-07-15T14:59:01Z", "iterations": 13, "consensus_violation": 3.1e-10,
+    "objective_usd_per_h": 1756.59, "solve_seconds": 0.37, "build_seconds": 0.0,
+    "failure_reason": None, "fallback": False,
+    "attempts": [{"step": "aladin", "status": "optimal", "iterations": 13, "seconds": 0.6,
+                  "reason": None}],
+    "centralized_check": None, "solver_version": "dempc-market 0.1.0; casadi 3.8.2",
+    "settings": {"method": "aladin", "horizon": 5, "gate_lead_seconds": 60.0,
+                 "warm_start_from_run_id": 11}}
 
 
 class RunOut(BaseModel):
@@ -328,17 +420,38 @@ class RunOut(BaseModel):
     solver_version: str
     settings: dict[str, Any]
 
+    model_config = _examples(_RUN)
+
 
 class RunInputsOut(BaseModel):
     run_id: int
     inputs: dict[str, Any] | None = Field(
         description="Every bid, forecast, price and state value the run used and its source")
 
+    model_config = _examples({"run_id": 12, "inputs": {
+        "intervals": [_T0, "2026-07-15T15:05:00Z"], "dt_h": 0.0833333333,
+        "participants": [{"participant_id": 3, "bus": 6, "name": "Lebanon High School"}],
+        "bids": [{"interval_start": _T0, "participant_id": 3, "bus": 6, "bid_id": 17,
+                  "source": "interval", "a_usd_per_mw2h": 40.7, "b_usd_per_mwh": 39.2,
+                  "c_usd_per_h": 0.0, "p_flex_mw": 0.065, "offered_mw": 0.065}],
+        "forecasts": [{"interval_start": _T0, "bus": 2, "quantity": "load_p_mw",
+                       "value": 0.6736, "source": "profile", "forecast_id": None}],
+        "wholesale_prices": [{"interval_start": _T0, "price_usd_per_mwh": 52.3,
+                              "source": "posted", "price_id": 8}],
+        "state": {"source": "previous_plan", "measurement_id": None,
+                  "carried_through_run_ids": [], "energy_state_pu_h": {"0": 0.0},
+                  "generator_p_mw": {"SUB": 5.7}}}})
+
 
 class RunHistoryOut(BaseModel):
     run_id: int
     method: str
     iterations: list[dict[str, float | None]]
+
+    model_config = _examples({"run_id": 12, "method": "aladin", "iterations": [
+        {"iteration": 1.0, "objective": 1040.78, "consensus_violation": 0.0594,
+         "dual_residual": 4.08, "rho": 100.0, "mu": 1000.0, "step_norm": 1.28,
+         "step_size": 1.0}]})
 
 
 # ------------------------------------------------------------------------ results
@@ -355,12 +468,25 @@ class PriceOut(BaseModel):
     stale: bool = Field(description="true: a newer run for this interval failed; these are "
                                     "the last good run's prices")
 
+    model_config = _examples({
+        "interval_start": _T0, "interval_start_local": _T0_LOCAL, "bus": 6,
+        "lmp_usd_per_mwh": 62.108, "lmp_q_usd_per_mvarh": 2.543, "binding": True, "run_id": 12,
+        "stale": False})
+
+
+_BUS = {"bus": 6, "vm_pu": 0.9436, "va_deg": -3.012, "energy_state_pu_h": 0.0002}
+_GENERATOR = {"generator": "SUB", "bus": 0, "pg_mw": 5.7006, "qg_mvar": 3.5908}
+_VG = {"participant_id": 3, "bus": 6, "p_mw": 0.065, "q_mvar": 0.0372, "offered_mw": 0.065,
+       "lmp_usd_per_mwh": 62.108}
+
 
 class BusDispatchOut(BaseModel):
     bus: int
     vm_pu: float
     va_deg: float
     energy_state_pu_h: float
+
+    model_config = _examples(_BUS)
 
 
 class GeneratorDispatchOut(BaseModel):
@@ -369,14 +495,18 @@ class GeneratorDispatchOut(BaseModel):
     pg_mw: float
     qg_mvar: float
 
+    model_config = _examples(_GENERATOR)
+
 
 class VirtualGenerationOut(BaseModel):
     participant_id: int
     bus: int
-    p_mw: float
+    p_mw: float = Field(description="The cleared virtual generation (demand given up), MW")
     q_mvar: float
-    offered_mw: float
+    offered_mw: float = Field(description="What the bid offered after the bus's share, MW")
     lmp_usd_per_mwh: float
+
+    model_config = _examples(_VG)
 
 
 class DispatchOut(BaseModel):
@@ -387,9 +517,14 @@ class DispatchOut(BaseModel):
     stale: bool
     losses_mw: float | None = None
     demand_mw: float | None = None
-    buses: list[BusDispatchOut] = []
-    generators: list[GeneratorDispatchOut] = []
+    buses: list[BusDispatchOut] = Field([], description="The operator's view only")
+    generators: list[GeneratorDispatchOut] = Field([], description="The operator's view only")
     virtual_generation: list[VirtualGenerationOut]
+
+    model_config = _examples({
+        "interval_start": _T0, "interval_start_local": _T0_LOCAL, "run_id": 12,
+        "binding": True, "stale": False, "losses_mw": 0.2299, "demand_mw": 5.8171,
+        "buses": [_BUS], "generators": [_GENERATOR], "virtual_generation": [_VG]})
 
 
 class SettlementIntervalOut(BaseModel):
@@ -399,9 +534,15 @@ class SettlementIntervalOut(BaseModel):
     bid_id: int | None
     lmp_usd_per_mwh: float
     virtual_generation_mw: float
-    payment_usd: Amount
-    cost_usd: Amount
+    payment_usd: Amount = Field(description="LMP x VG x 5/60 h, unrounded")
+    cost_usd: Amount = Field(description="The bid's A VG^2 + B VG + C, x 5/60 h")
     surplus_usd: Amount
+
+    model_config = _examples({
+        "interval_start": _T0, "interval_start_local": _T0_LOCAL, "run_id": 12, "bid_id": 17,
+        "lmp_usd_per_mwh": 62.108, "virtual_generation_mw": 0.065,
+        "payment_usd": "0.336418333333", "cost_usd": "0.226662819444",
+        "surplus_usd": "0.109755513889"})
 
 
 class ParticipantStatementOut(BaseModel):
@@ -425,6 +566,18 @@ class StatementOut(BaseModel):
     cost_usd: Amount
     surplus_usd: Amount
 
+    model_config = _examples({
+        "day": "2026-07-15", "timezone": "America/New_York", "start": "2026-07-15T04:00:00Z",
+        "end": "2026-07-16T04:00:00Z", "hours": 24.0, "participants": [{
+            "participant_id": 3, "name": "Lebanon High School", "intervals": [{
+                "interval_start": _T0, "interval_start_local": _T0_LOCAL, "run_id": 12,
+                "bid_id": 17, "lmp_usd_per_mwh": 62.108, "virtual_generation_mw": 0.065,
+                "payment_usd": "0.336418333333", "cost_usd": "0.226662819444",
+                "surplus_usd": "0.109755513889"}],
+            "virtual_generation_mwh": "0.005416666667", "payment_usd": "0.34",
+            "cost_usd": "0.23", "surplus_usd": "0.11"}],
+        "payment_usd": "0.34", "cost_usd": "0.23", "surplus_usd": "0.11"})
+
 
 class HealthOut(BaseModel):
     status: Literal["ok", "unavailable"]
@@ -432,6 +585,9 @@ class HealthOut(BaseModel):
     solver: bool
     feeder: str
     detail: str | None = None
+
+    model_config = _examples({"status": "ok", "database": True, "solver": True,
+                              "feeder": "lebanon13", "detail": None})
 
 
 # ------------------------------------------------------------------------ one or a batch

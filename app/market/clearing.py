@@ -27,6 +27,7 @@ from app.auth import Principal
 from app.clock import INTERVAL, Clock, intervals, iso
 from app.feeder import Feeder
 from app.market import inputs as run_inputs
+from app.market.announcements import announce
 from app.market.audit import audit
 from app.market.errors import Conflict, GateClosed, NotFound
 from app.market.gate import gate_open, next_open_interval, run_for
@@ -171,6 +172,8 @@ def new_run(db: Session, feeder: Feeder, who: Principal | str, now: datetime, le
               settings={"method": method, "horizon": horizon, "gate_lead_seconds": lead_s})
     db.add(run)
     db.flush()
+    if status != "queued":  # missed or suspended: final at once
+        announce(db, run, now)
     return run
 
 
@@ -185,6 +188,7 @@ def abandon_interrupted(db: Session, feeder_id: str, now: datetime) -> list[int]
     for r in left:
         r.status, r.finished_at = "abandoned", now
         r.failure_reason = "the service stopped before this run finished"
+        announce(db, r, now)
         log.warning("run %d (%s) abandoned: the service stopped during it", r.id,
                     iso(r.interval_start))
     return [r.id for r in left]
@@ -283,6 +287,7 @@ def execute_run(factory: sessionmaker[Session], engine: ClearingEngine, run_id: 
         run.attempts = json_safe(attempts)
         finished = clock.now()
         run.finished_at, run.late = finished, finished > t
+        announce(db, run, finished)
         level = logging.INFO if run.price_source == engine.method else logging.WARNING
         log.log(level, "run %d (%s): %s, prices from %s%s", run_id, iso(t), run.status,
                 run.price_source, " (late)" if run.late else "", extra=ctx | {

@@ -1,4 +1,5 @@
-"""One router per resource; ``include`` mounts them under /v1 (health at the root)."""
+"""One router per resource; ``include`` mounts them under /v1 (health and metrics at the
+root, the OpenADR 3 view under /openadr3)."""
 
 from __future__ import annotations
 
@@ -11,14 +12,20 @@ from app.api.routes import (
     feed,
     health,
     market,
+    metrics,
+    openadr3,
     participants,
     results,
     runs,
     settlements,
+    stream,
 )
 
 
 def include(app: FastAPI) -> None:
     app.include_router(health.router)
-    for r in (auth, participants, bids, feed, runs, results, settlements, market, audit):
+    app.include_router(metrics.router)
+    for r in (auth, participants, bids, feed, runs, results, settlements, market, audit,
+              stream):
         app.include_router(r.router, prefix="/v1")
+    app.include_router(openadr3.router)

@@ -6,7 +6,7 @@ from datetime import datetime
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query
-from pydantic import BaseModel
+from pydantic import BaseModel, ConfigDict
 from sqlalchemy import select
 
 from app.api.common import AUTH_ERRORS, cursor_of, errors, page
@@ -25,8 +25,15 @@ class AuditOut(BaseModel):
     subject: str | None
     detail: dict[str, Any] | None
 
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "id": 1, "at": "2026-07-15T14:40:12Z", "actor": "operator",
+        "action": "participant.register", "subject": "participant/3",
+        "detail": {"name": "Lebanon High School", "bus": 6,
+                   "client_id": "participant-3-3fa2c9d1"}}]})
 
-@router.get("/audit", response_model=Page[AuditOut], summary="The audit log (operator)",
+
+@router.get("/audit", response_model=Page[AuditOut], operation_id="list_audit_entries",
+            summary="The audit log (operator)",
             description="Participants registered, disabled, secrets rotated, runs requested: "
             "who did what, when.", responses=errors(*AUTH_ERRORS, 422))
 def audit_log(db: DbDep, who: OperatorDep, start: Annotated[Time | None, Query()] = None,

@@ -12,7 +12,7 @@ from fastapi.responses import JSONResponse
 from app.api.common import errors
 from app.api.deps import MarketDep
 from app.api.problems import problem, unauthorized
-from app.api.schemas import TokenOut
+from app.api.schemas import TokenOut, TokenRequest
 from app.auth import AuthError, issue_token
 from app.db import transaction
 
@@ -20,20 +20,20 @@ router = APIRouter(tags=["auth"])
 
 
 @router.post(
-    "/auth/token", response_model=TokenOut, summary="Exchange client credentials for a token",
+    "/auth/token", response_model=TokenOut, operation_id="issue_token",
+    summary="Exchange client credentials for a token",
     description="`grant_type=client_credentials` with `client_id` and `client_secret` as "
     "form fields (or HTTP Basic). The token is sent as `Authorization: Bearer ...` and "
     "expires after `expires_in` seconds.",
-    responses=errors(400, 401, 422, 429),
+    responses=errors(400, 401, 413, 422, 429),
 )
 def token(
     request: Request,
     market: MarketDep,
-    grant_type: Annotated[str, Form(examples=["client_credentials"])],
-    client_id: Annotated[str | None, Form(examples=["participant-1-3fa2c9d1"])] = None,
-    client_secret: Annotated[str | None, Form()] = None,
+    form: Annotated[TokenRequest, Form()],
     authorization: Annotated[str | None, Header(include_in_schema=False)] = None,
 ) -> JSONResponse:
+    grant_type, client_id, client_secret = form.grant_type, form.client_id, form.client_secret
     if grant_type != "client_credentials":
         return problem(400, "Bad request", f"unsupported grant_type {grant_type!r}; use "
                        "client_credentials", "unsupported-grant-type",

@@ -7,7 +7,15 @@ from typing import Annotated
 from fastapi import APIRouter, Body, Header, Query
 from fastapi.responses import JSONResponse
 
-from app.api.common import AUTH_ERRORS, cursor_of, errors, idempotent, local, page
+from app.api.common import (
+    AUTH_ERRORS,
+    cursor_of,
+    errors,
+    idempotent,
+    local,
+    one_or_batch,
+    page,
+)
 from app.api.deps import DbDep, MarketDep, PrincipalDep
 from app.api.schemas import (
     BidBatchIn,
@@ -44,14 +52,16 @@ def _to_market(b: BidIn, where: str) -> svc.BidIn:
 
 
 @router.post(
-    "/bids", status_code=201, response_model=BidsOut, summary="Post a bid or a batch",
+    "/bids", status_code=201, response_model=BidsOut, operation_id="post_bids",
+    summary="Post a bid or a batch",
     description="One bid, or `{\"bids\": [...]}` accepted all together or not at all. A bid "
     "for an interval replaces the participant's earlier one for it; a standing bid replaces "
     "the earlier standing bid. Refused with 409 once the interval's gate has closed. With "
     "`Idempotency-Key`, a retry returns the first answer and stores nothing again.",
     responses=errors(*AUTH_ERRORS, 409, 413, 422),
 )
-def post(body: Annotated[BidBody, Body()], db: DbDep, market: MarketDep,
+def post(body: Annotated[BidBody, Body(openapi_examples=one_or_batch(BidIn, BidBatchIn))],
+         db: DbDep, market: MarketDep,
          who: PrincipalDep,
          idempotency_key: Annotated[str | None, Header(max_length=255)] = None
          ) -> JSONResponse:
@@ -71,7 +81,8 @@ def post(body: Annotated[BidBody, Body()], db: DbDep, market: MarketDep,
                       produce)
 
 
-@router.get("/bids", response_model=Page[BidOut], summary="List bids (one's own)",
+@router.get("/bids", response_model=Page[BidOut], operation_id="list_bids",
+            summary="List bids (one's own)",
             description="A participant sees its own bids; the operator every bid. `start` "
             "and `end` filter by interval (standing bids always match).",
             responses=errors(*AUTH_ERRORS, 422))
@@ -87,13 +98,14 @@ def listing(db: DbDep, market: MarketDep, who: PrincipalDep,
     return Page[BidOut](**page(rows, limit, lambda b: out(b, market.feeder.tz)))
 
 
-@router.get("/bids/{bid_id}", response_model=BidOut, summary="One bid",
+@router.get("/bids/{bid_id}", response_model=BidOut, operation_id="get_bid", summary="One bid",
             responses=errors(*AUTH_ERRORS, 404))
 def one(bid_id: Id, db: DbDep, market: MarketDep, who: PrincipalDep) -> BidOut:
     return out(svc.get(db, who, bid_id), market.feeder.tz)
 
 
-@router.delete("/bids/{bid_id}", response_model=BidOut, summary="Withdraw a bid",
+@router.delete("/bids/{bid_id}", response_model=BidOut, operation_id="withdraw_bid",
+               summary="Withdraw a bid",
                description="Only before the interval's gate closes (else 409).",
                responses=errors(*AUTH_ERRORS, 404, 409))
 def withdraw(bid_id: Id, db: DbDep, market: MarketDep, who: PrincipalDep) -> BidOut:

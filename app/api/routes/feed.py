@@ -8,11 +8,20 @@ from typing import Annotated
 from fastapi import APIRouter, Body, Header, Query
 from fastapi.responses import JSONResponse
 
-from app.api.common import AUTH_ERRORS, cursor_of, errors, idempotent, local, page
+from app.api.common import (
+    AUTH_ERRORS,
+    cursor_of,
+    errors,
+    idempotent,
+    local,
+    one_or_batch,
+    page,
+)
 from app.api.deps import DbDep, MarketDep, OperatorDep, PrincipalDep
 from app.api.schemas import (
     ForecastBatchIn,
     ForecastBody,
+    ForecastIn,
     ForecastOut,
     ForecastsOut,
     Id,
@@ -22,6 +31,7 @@ from app.api.schemas import (
     Time,
     WholesalePriceBatchIn,
     WholesalePriceBody,
+    WholesalePriceIn,
     WholesalePriceOut,
     WholesalePricesOut,
 )
@@ -40,14 +50,16 @@ def _fout(f: Forecast, tz: object) -> ForecastOut:
 
 
 @router.post(
-    "/forecasts", status_code=201, response_model=ForecastsOut,
+    "/forecasts", status_code=201, response_model=ForecastsOut, operation_id="post_forecasts",
     summary="Post load and PV forecasts per bus",
     description="The operator forecasts any bus; a participant only its own bus (used where "
     "the operator posted none for that bus and interval). One forecast or "
     "`{\"forecasts\": [...]}`, all-or-nothing.",
     responses=errors(*AUTH_ERRORS, 409, 413, 422),
 )
-def post_forecasts(body: Annotated[ForecastBody, Body()], db: DbDep,
+def post_forecasts(body: Annotated[ForecastBody, Body(
+                       openapi_examples=one_or_batch(ForecastIn, ForecastBatchIn))],
+                   db: DbDep,
                    market: MarketDep, who: PrincipalDep,
                    idempotency_key: Annotated[str | None, Header(max_length=255)] = None
                    ) -> JSONResponse:
@@ -65,7 +77,8 @@ def post_forecasts(body: Annotated[ForecastBody, Body()], db: DbDep,
                       produce)
 
 
-@router.get("/forecasts", response_model=Page[ForecastOut], summary="List posted forecasts",
+@router.get("/forecasts", response_model=Page[ForecastOut], operation_id="list_forecasts",
+            summary="List posted forecasts",
             responses=errors(*AUTH_ERRORS, 422))
 def list_forecasts(db: DbDep, market: MarketDep, who: PrincipalDep,
                    start: Annotated[Time | None, Query()] = None,
@@ -90,6 +103,7 @@ def _mout(m: Measurement, tz: object) -> MeasurementOut:
 
 
 @router.get("/prices/wholesale", response_model=Page[WholesalePriceOut],
+            operation_id="list_wholesale_prices",
             summary="List posted wholesale prices", responses=errors(*AUTH_ERRORS, 422))
 def list_prices(db: DbDep, market: MarketDep, who: PrincipalDep,
                 start: Annotated[Time | None, Query()] = None,
@@ -101,6 +115,7 @@ def list_prices(db: DbDep, market: MarketDep, who: PrincipalDep,
 
 
 @router.get("/measurements", response_model=Page[MeasurementOut],
+            operation_id="list_measurements",
             summary="List posted measurements (operator)", responses=errors(*AUTH_ERRORS, 422))
 def list_measurements(db: DbDep, market: MarketDep, who: OperatorDep,
                       start: Annotated[Time | None, Query()] = None,
@@ -113,12 +128,15 @@ def list_measurements(db: DbDep, market: MarketDep, who: OperatorDep,
 
 @router.post(
     "/prices/wholesale", status_code=201, response_model=WholesalePricesOut,
+    operation_id="post_wholesale_prices",
     summary="Post the wholesale price at the substation (operator)",
     description="What the substation import costs per interval; the import's marginal cost "
     "in the runs that clear those intervals.",
     responses=errors(*AUTH_ERRORS, 409, 413, 422),
 )
-def post_prices(body: Annotated[WholesalePriceBody, Body()], db: DbDep,
+def post_prices(body: Annotated[WholesalePriceBody, Body(
+                    openapi_examples=one_or_batch(WholesalePriceIn, WholesalePriceBatchIn))],
+                db: DbDep,
                 market: MarketDep, who: OperatorDep,
                 idempotency_key: Annotated[str | None, Header(max_length=255)] = None
                 ) -> JSONResponse:
@@ -138,6 +156,7 @@ def post_prices(body: Annotated[WholesalePriceBody, Body()], db: DbDep,
 
 @router.post(
     "/measurements", status_code=201, response_model=MeasurementOut,
+    operation_id="post_measurement",
     summary="Post the measured state at the end of an interval (operator)",
     description="Every bus's energy state and every generator's P at the end of "
     "`interval_start` (SCADA). Runs start from the latest one, carried forward through "

@@ -25,14 +25,16 @@ def _check(market: MarketDep) -> HealthOut:
                      feeder=market.feeder.id, detail=detail)
 
 
-@router.get("/healthz", response_model=HealthOut, summary="Liveness: database and solver",
+@router.get("/healthz", response_model=HealthOut, operation_id="check_liveness",
+            summary="Liveness: database and solver",
             responses={503: {"model": HealthOut, "description": "Not healthy"}})
 def healthz(market: MarketDep) -> JSONResponse:
     h = _check(market)
     return JSONResponse(h.model_dump(), status_code=200 if h.status == "ok" else 503)
 
 
-@router.get("/readyz", response_model=HealthOut, summary="Readiness: able to take requests",
+@router.get("/readyz", response_model=HealthOut, operation_id="check_readiness",
+            summary="Readiness: able to take requests",
             responses={503: {"model": HealthOut, "description": "Not ready"}})
 def readyz(market: MarketDep) -> JSONResponse:
     return healthz(market)

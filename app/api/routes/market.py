@@ -6,7 +6,7 @@ from datetime import datetime
 from typing import Literal
 
 from fastapi import APIRouter
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from app.api.common import AUTH_ERRORS, errors, local
 from app.api.deps import DbDep, MarketDep, OperatorDep, PrincipalDep
@@ -22,6 +22,9 @@ class ReasonIn(Strict):
     reason: str = Field(min_length=1, max_length=500, pattern=r"^[^\x00]*$",
                         examples=["feeder maintenance at bus 6"])
 
+    model_config = ConfigDict(extra="forbid", json_schema_extra={
+        "examples": [{"reason": "feeder maintenance at bus 6"}]})
+
 
 class MarketOut(BaseModel):
     feeder_id: str
@@ -31,6 +34,12 @@ class MarketOut(BaseModel):
     changed_by: str | None
     next_open_interval: datetime
     next_open_interval_local: datetime
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "feeder_id": "lebanon13", "suspended": True, "reason": "feeder maintenance at bus 6",
+        "changed_at": "2026-07-15T14:50:00Z", "changed_by": "operator",
+        "next_open_interval": "2026-07-15T15:00:00Z",
+        "next_open_interval_local": "2026-07-15T11:00:00-04:00"}]})
 
 
 class ClockOut(BaseModel):
@@ -43,6 +52,11 @@ class ClockOut(BaseModel):
     gate_lead_seconds: float
     next_open_interval: datetime = Field(description="The next interval still taking bids")
 
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "now": "2026-07-15T14:58:30Z", "now_local": "2026-07-15T10:58:30-04:00",
+        "kind": "replay", "speed": 60.0, "gate_lead_seconds": 60.0,
+        "next_open_interval": "2026-07-15T15:00:00Z"}]})
+
 
 def _out(market: MarketDep, db: DbDep) -> MarketOut:
     s = svc.state(db, market.feeder.id)
@@ -53,29 +67,33 @@ def _out(market: MarketDep, db: DbDep) -> MarketOut:
                      next_open_interval_local=local(nxt, market.feeder.tz))
 
 
-@router.get("/market", response_model=MarketOut, summary="The market's state",
+@router.get("/market", response_model=MarketOut, operation_id="get_market",
+            summary="The market's state",
             responses=errors(*AUTH_ERRORS))
 def get_market(market: MarketDep, db: DbDep, who: PrincipalDep) -> MarketOut:
     return _out(market, db)
 
 
-@router.post("/market/suspend", response_model=MarketOut, summary="Suspend the market "
+@router.post("/market/suspend", response_model=MarketOut, operation_id="suspend_market",
+             summary="Suspend the market "
              "(operator)", description="Until resumed, intervals are recorded as suspended and "
              "no prices are published as binding. The reason goes to the audit log.",
-             responses=errors(*AUTH_ERRORS, 409))
+             responses=errors(*AUTH_ERRORS, 409, 413, 422))
 def suspend(body: ReasonIn, market: MarketDep, db: DbDep, who: OperatorDep) -> MarketOut:
     svc.set_suspended(db, market.feeder.id, who, True, body.reason, market.clock.now())
     return _out(market, db)
 
 
-@router.post("/market/resume", response_model=MarketOut, summary="Resume the market "
-             "(operator)", responses=errors(*AUTH_ERRORS, 409))
+@router.post("/market/resume", response_model=MarketOut, operation_id="resume_market",
+             summary="Resume the market (operator)",
+             responses=errors(*AUTH_ERRORS, 409, 413, 422))
 def resume(body: ReasonIn, market: MarketDep, db: DbDep, who: OperatorDep) -> MarketOut:
     svc.set_suspended(db, market.feeder.id, who, False, body.reason, market.clock.now())
     return _out(market, db)
 
 
-@router.get("/clock", response_model=ClockOut, summary="The market's clock",
+@router.get("/clock", response_model=ClockOut, operation_id="get_clock",
+            summary="The market's clock",
             description="What time it is for the market (a replay runs on simulated time); "
             "devices read it to know which intervals are open.")
 def clock(market: MarketDep) -> ClockOut:

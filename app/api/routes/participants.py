@@ -30,10 +30,11 @@ def out(p: Participant, c: Client) -> ParticipantOut:
 
 
 @router.post("/participants", status_code=201, response_model=ParticipantCredentials,
+             operation_id="register_participant",
              summary="Register a participant (operator)",
              description="Flexible demand at one bus that has load. The answer carries the "
              "participant's `client_id` and `client_secret`; the secret is shown only here.",
-             responses=errors(*AUTH_ERRORS, 422))
+             responses=errors(*AUTH_ERRORS, 413, 422))
 def register(body: ParticipantIn, db: DbDep, market: MarketDep, who: OperatorDep
              ) -> ParticipantCredentials:
     p, c, secret = svc.register(db, market.feeder, who, body.name, body.bus, body.kind,
@@ -42,6 +43,7 @@ def register(body: ParticipantIn, db: DbDep, market: MarketDep, who: OperatorDep
 
 
 @router.get("/participants", response_model=Page[ParticipantOut],
+            operation_id="list_participants",
             summary="List participants (a participant sees itself)",
             responses=errors(*AUTH_ERRORS, 422))
 def listing(db: DbDep, market: MarketDep, who: PrincipalDep,
@@ -53,6 +55,7 @@ def listing(db: DbDep, market: MarketDep, who: PrincipalDep,
 
 
 @router.get("/participants/{participant_id}", response_model=ParticipantOut,
+            operation_id="get_participant",
             summary="One participant", responses=errors(*AUTH_ERRORS, 404))
 def one(participant_id: Id, db: DbDep, market: MarketDep, who: PrincipalDep
         ) -> ParticipantOut:
@@ -61,9 +64,10 @@ def one(participant_id: Id, db: DbDep, market: MarketDep, who: PrincipalDep
 
 
 @router.post("/participants/{participant_id}/disable", response_model=ParticipantOut,
+             operation_id="disable_participant",
              summary="Disable a participant (operator)",
              description="It leaves the market from the next run; its tokens stop working.",
-             responses=errors(*AUTH_ERRORS, 404, 422))
+             responses=errors(*AUTH_ERRORS, 404, 413, 422))
 def disable(participant_id: Id, db: DbDep, market: MarketDep, who: OperatorDep,
             body: Annotated[DisableIn | None, Body()] = None) -> ParticipantOut:
     p = svc.disable(db, market.feeder, who, participant_id, market.clock.now(),
@@ -72,6 +76,7 @@ def disable(participant_id: Id, db: DbDep, market: MarketDep, who: OperatorDep,
 
 
 @router.post("/participants/{participant_id}/secret", response_model=ParticipantCredentials,
+             operation_id="rotate_participant_secret",
              summary="Rotate a participant's client secret (operator)",
              description="A new secret, shown once; the old one and its tokens stop working.",
              responses=errors(*AUTH_ERRORS, 404))

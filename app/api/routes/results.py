@@ -58,7 +58,8 @@ def _offset(cursor: str | None) -> int:
 
 
 @router.get(
-    "/prices", response_model=Page[PriceOut], summary="Locational marginal prices",
+    "/prices", response_model=Page[PriceOut], operation_id="list_prices",
+    summary="Locational marginal prices",
     description="Per bus and interval, from the latest good run that covers the interval: "
     "`binding` if that run cleared it, advisory otherwise; `stale` if a newer run for it "
     "failed. Default window: the current interval through the next two hours. With "
@@ -88,7 +89,8 @@ def prices(db: DbDep, market: MarketDep, who: PrincipalDep,
 
 
 @router.get(
-    "/dispatch", response_model=Page[DispatchOut], summary="Dispatch per interval",
+    "/dispatch", response_model=Page[DispatchOut], operation_id="list_dispatch",
+    summary="Dispatch per interval",
     description="The operator sees the whole feeder (|V|, angles, generators, losses, every "
     "participant's cleared virtual generation); a participant only its own cleared virtual "
     "generation.",

@@ -46,12 +46,13 @@ def out(r: Run, tz: object) -> RunOut:
 
 
 @router.post(
-    "/runs", status_code=202, response_model=RunOut, summary="Clear the next open interval",
+    "/runs", status_code=202, response_model=RunOut, operation_id="request_run",
+    summary="Clear the next open interval",
     description="Closes the gate of the next interval t whose gate is still open (or of "
     "`interval_start`) and solves t .. t+T-1 on the solver thread; answers at once with the "
     "queued run. Poll `GET /v1/runs/{id}` until it has succeeded or failed. 409 with the "
     "existing run if t already has one.",
-    responses=errors(*AUTH_ERRORS, 409, 422),
+    responses=errors(*AUTH_ERRORS, 409, 413, 422),
 )
 def post(market: MarketDep, who: OperatorDep,
          body: Annotated[RunIn | None, Body()] = None) -> JSONResponse:
@@ -80,7 +81,8 @@ def _conflict(market: MarketDep, run_id: int | None, exc: Conflict) -> JSONRespo
                    run=existing)
 
 
-@router.get("/runs", response_model=Page[RunOut], summary="List runs (newest first)",
+@router.get("/runs", response_model=Page[RunOut], operation_id="list_runs",
+            summary="List runs (newest first)",
             responses=errors(*AUTH_ERRORS, 422))
 def listing(db: DbDep, market: MarketDep, who: PrincipalDep,
             start: Annotated[Time | None, Query()] = None,
@@ -111,13 +113,13 @@ def _get(db: DbDep, market: MarketDep, run_id: int) -> Run:
     return r
 
 
-@router.get("/runs/{run_id}", response_model=RunOut, summary="One run",
+@router.get("/runs/{run_id}", response_model=RunOut, operation_id="get_run", summary="One run",
             responses=errors(*AUTH_ERRORS, 404))
 def one(run_id: Id, db: DbDep, market: MarketDep, who: PrincipalDep) -> RunOut:
     return out(_get(db, market, run_id), market.feeder.tz)
 
 
-@router.get("/runs/{run_id}/inputs", response_model=RunInputsOut,
+@router.get("/runs/{run_id}/inputs", response_model=RunInputsOut, operation_id="get_run_inputs",
             summary="Every input a run used, and where each came from (operator)",
             description="Bids (interval, standing or none, and the MW offered after the bus "
             "share), forecasts and wholesale prices (posted, participant, profile, persisted "
@@ -128,6 +130,7 @@ def inputs(run_id: Id, db: DbDep, market: MarketDep, who: OperatorDep) -> RunInp
 
 
 @router.get("/runs/{run_id}/history", response_model=RunHistoryOut,
+            operation_id="get_run_history",
             summary="The solver's iterations (ALADIN: objective, consensus, step per "
             "iteration)", responses=errors(*AUTH_ERRORS, 404))
 def history(run_id: Id, db: DbDep, market: MarketDep, who: PrincipalDep) -> RunHistoryOut:

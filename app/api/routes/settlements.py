@@ -18,7 +18,8 @@ router = APIRouter(tags=["settlements"])
 
 
 @router.get(
-    "/settlements", response_model=StatementOut, summary="A day's settlement statement",
+    "/settlements", response_model=StatementOut, operation_id="get_settlements",
+    summary="A day's settlement statement",
     description="Per participant and binding interval of `day` (the feeder's local day: 23 "
     "or 25 hours on the DST days): LMP, virtual generation, payment = LMP x VG x 5/60 h, "
     "the bid's cost and the surplus, unrounded; day totals rounded to the cent. A "

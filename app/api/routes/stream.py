@@ -1,0 +1,161 @@
+"""``GET /v1/stream``: server-sent events of the market's new runs.
+
+The operator receives ``run`` (interval, status, source) for every run that reaches its
+final state; a participant receives ``prices`` (its bus's LMPs, binding and advisory) and
+``dispatch`` (its cleared virtual generation) for every run that published. Event ids are
+the outbox's (``app.market.announcements``): a client reconnecting with ``Last-Event-ID``
+gets everything after it, so nothing is lost across a dropped connection (a participant's
+``prices`` carry no id of their own: the ``dispatch`` that follows carries the run's, so a
+connection lost between the two repeats the prices rather than dropping the dispatch)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import AsyncIterator
+from typing import Annotated, Any
+
+import anyio
+from fastapi import APIRouter, Header
+from fastapi.concurrency import run_in_threadpool
+from fastapi.sse import EventSourceResponse, ServerSentEvent
+from sqlalchemy import select
+
+from app.api.common import AUTH_ERRORS, errors, local
+from app.api.deps import MarketDep, PrincipalDep
+from app.auth import AuthError, Principal, authenticate
+from app.clock import iso
+from app.market import announcements
+from app.models import BusResult, ClearedVirtualGeneration, Participant, Run
+from app.service import Market
+
+router = APIRouter(tags=["stream"])
+POLL_S = 0.5  # how often the outbox is read (any process may have written it)
+GAP_WAIT_S = 3.0  # a missing id younger than this is waited for (a commit still to land)
+REAUTH_S = 30.0  # the token is checked again this often; the stream ends when it fails
+
+EXAMPLE = (
+    "id: 17\nevent: run\ndata: {\"run_id\": 42, \"interval_start\": \"2026-07-15T15:00:00Z\","
+    " \"status\": \"succeeded\", \"price_source\": \"aladin\", \"late\": false, ...}\n\n"
+    "event: prices\ndata: {\"run_id\": 42, \"bus\": 3, \"prices\": [{\"interval_start\": "
+    "\"2026-07-15T15:00:00Z\", \"binding\": true, \"lmp_usd_per_mwh\": 65.21}, ...]}\n\n"
+    "id: 17\nevent: dispatch\ndata: {\"run_id\": 42, \"participant_id\": 7, \"intervals\": "
+    "[{\"interval_start\": \"2026-07-15T15:00:00Z\", \"binding\": true, "
+    "\"virtual_generation_mw\": 0.031, ...}]}\n\n")
+
+
+class Cursor:
+    """The last id delivered, and the ids skipped over a gap only once it is old."""
+
+    def __init__(self, last: int) -> None:
+        self.last = last
+        self.gap_since: float | None = None
+
+    def take(self, ids: list[int]) -> list[int]:
+        out = []
+        for i in ids:
+            if i != self.last + 1:
+                now = time.monotonic()
+                self.gap_since = self.gap_since or now
+                if now - self.gap_since < GAP_WAIT_S:
+                    break
+            self.gap_since = None
+            out.append(i)
+            self.last = i
+        return out
+
+
+def _run(r: Run, tz: Any) -> dict[str, Any]:
+    return {"run_id": r.id, "interval_start": iso(r.interval_start),
+            "interval_start_local": local(r.interval_start, tz).isoformat(),
+            "status": r.status, "price_source": r.price_source, "late": r.late,
+            "fallback": r.price_source is not None and r.price_source != r.method,
+            "iterations": r.iterations, "consensus_violation": r.consensus_violation,
+            "finished_at": iso(r.finished_at) if r.finished_at else None,
+            "failure_reason": r.failure_reason}
+
+
+def _for_participant(market: Market, p: Participant, r: Run, eid: str
+                     ) -> list[ServerSentEvent]:
+    with market.factory() as db:
+        prices = list(db.scalars(select(BusResult).where(
+            BusResult.run_id == r.id, BusResult.bus == p.bus).order_by(BusResult.interval_start)))
+        vg = list(db.scalars(select(ClearedVirtualGeneration).where(
+            ClearedVirtualGeneration.run_id == r.id,
+            ClearedVirtualGeneration.participant_id == p.id,
+        ).order_by(ClearedVirtualGeneration.interval_start)))
+    head = {"run_id": r.id, "interval_start": iso(r.interval_start),
+            "price_source": r.price_source, "late": r.late}
+    return [
+        ServerSentEvent(event="prices", data=head | {"bus": p.bus, "prices": [
+            {"interval_start": iso(b.interval_start), "binding": b.binding,
+             "lmp_usd_per_mwh": b.lmp_usd_per_mwh} for b in prices]}),
+        ServerSentEvent(event="dispatch", id=eid, data=head | {
+            "participant_id": p.id, "bus": p.bus, "intervals": [
+                {"interval_start": iso(v.interval_start), "binding": v.binding,
+                 "virtual_generation_mw": v.p_mw, "offered_mw": v.offered_mw,
+                 "lmp_usd_per_mwh": v.lmp_usd_per_mwh} for v in vg]}),
+    ]
+
+
+def _next(market: Market, who: Principal, cursor: Cursor) -> list[ServerSentEvent]:
+    with market.factory() as db:
+        rows = announcements.after(db, market.feeder.id, cursor.last)
+        p = db.get(Participant, who.participant_id) if who.participant_id else None
+    by_id = {e.id: (e, r) for e, r in rows}
+    out: list[ServerSentEvent] = []
+    for i in cursor.take(sorted(by_id)):
+        _, r = by_id[i]
+        if who.is_operator:
+            out.append(ServerSentEvent(event="run", id=str(i), data=_run(r, market.feeder.tz)))
+        elif p is not None and r.status == "succeeded":
+            out.extend(_for_participant(market, p, r, str(i)))
+    return out
+
+
+def _start(market: Market, last_event_id: str | None) -> int:
+    if last_event_id is not None and last_event_id.strip().isdigit():
+        return int(last_event_id.strip())
+    with market.factory() as db:
+        return announcements.latest(db, market.feeder.id)
+
+
+def _still_valid(market: Market, token: str) -> bool:
+    try:
+        with market.factory() as db:
+            authenticate(db, token, market.clock.now())
+        return True
+    except AuthError:
+        return False
+
+
+@router.get(
+    "/stream", response_class=EventSourceResponse, summary="Server-sent events of new runs",
+    description="`text/event-stream`. The operator: `run` for each run that reaches its "
+    "final state (succeeded, failed, missed, suspended, abandoned). A participant: `prices` "
+    "(its bus's LMPs of the run's intervals, binding and advisory) and `dispatch` (its "
+    "cleared virtual generation) for each run that published. Reconnect with "
+    "`Last-Event-ID` to get every event after that id; without it the stream starts with "
+    "the next run. Comments keep the connection alive; the stream ends when the token "
+    "expires (reconnect with a new one).",
+    responses=errors(*AUTH_ERRORS) | {200: {"description": "The event stream", "content": {
+        "text/event-stream": {"schema": {"type": "string"}, "example": EXAMPLE}}}},
+)
+async def stream(
+    market: MarketDep, who: PrincipalDep,
+    authorization: Annotated[str, Header(include_in_schema=False)] = "",
+    last_event_id: Annotated[str | None, Header(
+        alias="Last-Event-ID", max_length=20, description="The id of the last event seen",
+        examples=["17"])] = None,
+) -> AsyncIterator[ServerSentEvent]:
+    cursor = Cursor(await run_in_threadpool(_start, market, last_event_id))
+    token = authorization.partition(" ")[2].strip()
+    checked = time.monotonic()
+    yield ServerSentEvent(comment="dempc-market stream", retry=2000)
+    while not market.closed:
+        for ev in await run_in_threadpool(_next, market, who, cursor):
+            yield ev
+        if time.monotonic() - checked > REAUTH_S:
+            if not await run_in_threadpool(_still_valid, market, token):
+                return
+            checked = time.monotonic()
+        await anyio.sleep(POLL_S)
