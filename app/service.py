@@ -163,5 +163,6 @@ def create_app(settings: Settings | None = None, clock: Clock | None = None) -> 
     routes.include(app)
     app.add_middleware(BodyLimits, max_bytes=settings.max_body_bytes,
                        max_depth=settings.max_json_depth)
-    app.add_middleware(Observe, metrics=market.metrics)
+    app.add_middleware(Observe, metrics=market.metrics,
+                       paths=lambda: list(app.openapi()["paths"]))
     return app

@@ -4,7 +4,9 @@ counting the bids ``POST /v1/bids`` accepted or refused (by the problem's type).
 from __future__ import annotations
 
 import json
+import re
 import time
+from collections.abc import Callable
 from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -16,8 +18,24 @@ STREAMS = ("/v1/stream",)  # open for as long as the client listens: not a laten
 
 
 class Observe:
-    def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
-        self.app, self.metrics = app, metrics
+    """``paths``: the application's path templates (its OpenAPI document's), read at the
+    first request; a path that matches none is counted as ``unmatched``, so random URLs
+    cannot grow the number of series."""
+
+    def __init__(self, app: ASGIApp, metrics: Metrics, paths: Callable[[], list[str]]
+                 ) -> None:
+        self.app, self.metrics, self._paths = app, metrics, paths
+        self._templates: list[tuple[re.Pattern[str], str]] | None = None
+
+    def route(self, path: str) -> str:
+        if self._templates is None:
+            self._templates = [(re.compile("^" + re.sub(r"\\\{[^}]+\\\}", "[^/]+",
+                                                        re.escape(t)) + "$"), t)
+                               for t in self._paths()]
+        for rx, t in self._templates:
+            if rx.match(path):
+                return t
+        return "unmatched"
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -39,8 +57,7 @@ class Observe:
         try:
             await self.app(scope, receive, send_)
         finally:
-            route = scope.get("route")
-            path = getattr(route, "path", None) or "unmatched"
+            path = self.route(scope["path"])
             if path not in STREAMS:
                 self.metrics.http.labels(scope["method"], path, str(status)).observe(
                     time.perf_counter() - t0)
