@@ -117,6 +117,7 @@ def open_market(settings: Settings, clock: Clock | None = None) -> Market:
 
 def create_app(settings: Settings | None = None, clock: Clock | None = None) -> FastAPI:
     from app.api import routes
+    from app.api.common import tidy_openapi
     from app.api.limits import BodyLimits
     from app.api.observe import Observe
     from app.api.problems import install
@@ -161,6 +162,7 @@ def create_app(settings: Settings | None = None, clock: Clock | None = None) -> 
     app.state.scheduler = scheduler
     install(app)
     routes.include(app)
+    tidy_openapi(app)
     app.add_middleware(BodyLimits, max_bytes=settings.max_body_bytes,
                        max_depth=settings.max_json_depth)
     app.add_middleware(Observe, metrics=market.metrics,

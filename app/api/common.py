@@ -38,7 +38,7 @@ _EXAMPLES = {
     401: ("Unauthorized", "the access token has expired"),
     403: ("Forbidden", "this needs the operator scope"),
     404: ("Not found", "no bid 17"),
-    409: ("Conflict", "the gate of interval 2026-07-15T15:00:00Z has closed"),
+    409: ("Gate closed", "the gate of interval 2026-07-15T15:00:00Z has closed"),
     413: ("Content too large", "the body exceeds 1000000 bytes"),
     422: ("Invalid request", "/bids/0/p_flex_mw: Input should be greater than or equal to 0"),
     429: ("Too many requests", "more than 600 requests a minute; retry in 12 s"),
@@ -56,6 +56,8 @@ def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
         if c == 422:
             example["errors"] = [{"pointer": "/bids/0/p_flex_mw",
                                   "detail": "Input should be greater than or equal to 0"}]
+        if c == 409:
+            example["errors"] = [{"pointer": "/interval_start", "detail": detail}]
         out[c] = {"description": title, "content": {PROBLEM: {"schema": _PROBLEM_SCHEMA,
                                                               "example": example}}}
     return out
@@ -69,6 +71,38 @@ def one_or_batch(one: type[BaseModel], batch: type[BaseModel]) -> dict[str, dict
     return {"one": {"summary": f"One ({one.__name__})", "value": first(one)},
             "batch": {"summary": f"A batch, all or nothing ({batch.__name__})",
                       "value": first(batch)}}
+
+
+def tidy_openapi(app: Any) -> None:
+    """Have ``app.openapi()`` document every problem response with one component schema,
+    ``Problem``, instead of a copy per response (FastAPI puts a model of an extra response
+    under the route's own media type, never under application/problem+json, so the routes
+    cannot reference a component themselves). A client generated from the document then has
+    one Problem model, not one per operation and status. Also drops ``itemSchema``, which
+    FastAPI adds to server-sent-event responses: an OpenAPI 3.2 keyword, not 3.1's."""
+    make = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        doc = make()
+        ref = {"$ref": "#/components/schemas/Problem"}
+        for item in doc.get("paths", {}).values():
+            for op in item.values():
+                if not isinstance(op, dict):
+                    continue
+                for r in op.get("responses", {}).values():
+                    for m in r.get("content", {}).values():
+                        m.pop("itemSchema", None)
+                    media = r.get("content", {}).get(PROBLEM)
+                    if media is not None and media.get("schema") == _PROBLEM_SCHEMA:
+                        media["schema"] = dict(ref)
+        doc.setdefault("components", {}).setdefault("schemas", {})["Problem"] = {
+            "title": "Problem", "description": "RFC 9457 problem details", **_PROBLEM_SCHEMA}
+        app.openapi_schema = doc
+        return doc
+
+    app.openapi = openapi
 
 
 # Every authenticated operation can answer these (422: any bad parameter, path or body).

@@ -106,6 +106,9 @@ def decode_cursor(cursor: str | None) -> int:
 # ------------------------------------------------------------------------ examples
 # What the OpenAPI document shows (and the generated clients' docs): one consistent story,
 # a participant at bus 6 bidding for 11:00 EDT on the shipped day, its run and settlement.
+# FastAPI leaves every null out of the document (examples included), so a field that an
+# example has as null must not be required, or the example would not fit its schema
+# (tests/test_openapi.py checks that every example fits).
 
 _T0, _T0_LOCAL = "2026-07-15T15:00:00Z", "2026-07-15T11:00:00-04:00"
 _NOW = "2026-07-15T14:52:03Z"
@@ -281,7 +284,7 @@ class ForecastOut(BaseModel):
 
     model_config = _examples({
         "id": 41, "interval_start": _T0, "interval_start_local": _T0_LOCAL, "bus": 2,
-        "quantity": "load_p_mw", "value": 0.41, "participant_id": None, "created_at": _NOW})
+        "quantity": "load_p_mw", "value": 0.41, "participant_id": 3, "created_at": _NOW})
 
 
 class ForecastsOut(BaseModel):
@@ -380,10 +383,9 @@ _RUN = {
     "late": False, "created_at": "2026-07-15T14:59:00Z", "started_at": "2026-07-15T14:59:00Z",
     "finished_at": "2026-07-15T14:59:01Z", "iterations": 13, "consensus_violation": 3.1e-10,
     "objective_usd_per_h": 1756.59, "solve_seconds": 0.37, "build_seconds": 0.0,
-    "failure_reason": None, "fallback": False,
-    "attempts": [{"step": "aladin", "status": "optimal", "iterations": 13, "seconds": 0.6,
-                  "reason": None}],
-    "centralized_check": None, "solver_version": "dempc-market 0.1.0; casadi 3.8.2",
+    "fallback": False,
+    "attempts": [{"step": "aladin", "status": "optimal", "iterations": 13, "seconds": 0.6}],
+    "solver_version": "dempc-market 0.1.0; casadi 3.8.2",
     "settings": {"method": "aladin", "horizon": 5, "gate_lead_seconds": 60.0,
                  "warm_start_from_run_id": 11}}
 
@@ -409,13 +411,13 @@ class RunOut(BaseModel):
     objective_usd_per_h: float | None
     solve_seconds: float | None
     build_seconds: float | None
-    failure_reason: str | None
+    failure_reason: str | None = Field(None, description="Why it failed; null unless failed")
     fallback: bool = Field(description="true: the prices are not the market method's own "
                            "(a centralized solve or the previous plan; see attempts)")
     attempts: list[dict[str, Any]] = Field(
         description="Each step of the fallback chain: step, status, reason, seconds")
     centralized_check: dict[str, Any] | None = Field(
-        description="The centralized solve of the same inputs, when the service checks: its "
+        None, description="The centralized solve of the same inputs, when the service checks: its "
         "objective, relative_deviation and max_lmp_deviation_usd_per_mwh")
     solver_version: str
     settings: dict[str, Any]
@@ -435,12 +437,11 @@ class RunInputsOut(BaseModel):
                   "source": "interval", "a_usd_per_mw2h": 40.7, "b_usd_per_mwh": 39.2,
                   "c_usd_per_h": 0.0, "p_flex_mw": 0.065, "offered_mw": 0.065}],
         "forecasts": [{"interval_start": _T0, "bus": 2, "quantity": "load_p_mw",
-                       "value": 0.6736, "source": "profile", "forecast_id": None}],
+                       "value": 0.6736, "source": "profile"}],
         "wholesale_prices": [{"interval_start": _T0, "price_usd_per_mwh": 52.3,
                               "source": "posted", "price_id": 8}],
-        "state": {"source": "previous_plan", "measurement_id": None,
-                  "carried_through_run_ids": [], "energy_state_pu_h": {"0": 0.0},
-                  "generator_p_mw": {"SUB": 5.7}}}})
+        "state": {"source": "previous_plan", "carried_through_run_ids": [],
+                  "energy_state_pu_h": {"0": 0.0}, "generator_p_mw": {"SUB": 5.7}}}})
 
 
 class RunHistoryOut(BaseModel):
@@ -588,6 +589,25 @@ class HealthOut(BaseModel):
 
     model_config = _examples({"status": "ok", "database": True, "solver": True,
                               "feeder": "lebanon13", "detail": None})
+
+
+# ------------------------------------------------------------------------ optional bodies
+
+
+class _NullAsOmitted:
+    """``Annotated[Model | None, _NullAsOmitted()]``: an optional body that also takes JSON
+    null (as no body), documented as the model alone. OpenAPI says optional with the request
+    body's ``required: false``; a ``null`` alternative in the schema besides makes clients
+    (openapi-python-client) send their "unset" marker as the body when it is left out."""
+
+    def __get_pydantic_json_schema__(self, schema: Any, handler: Any) -> Any:
+        out = handler(schema)
+        alternatives = [s for s in out.get("anyOf", []) if s.get("type") != "null"]
+        return alternatives[0] if len(alternatives) == 1 else out
+
+
+RunBody = Annotated[RunIn | None, _NullAsOmitted()]
+DisableBody = Annotated[DisableIn | None, _NullAsOmitted()]
 
 
 # ------------------------------------------------------------------------ one or a batch

@@ -270,7 +270,12 @@ def ven(db: Session, feeder: Feeder, who: Principal, vid: str) -> Ven:
 
 def resources(db: Session, feeder: Feeder, who: Principal, vid: str | None,
               targets: list[str] | None, skip: int, limit: int) -> list[Resource]:
-    pid = None if vid is None else _number(r"ven-(\d{1,9})", vid, "VEN")
+    pid = None
+    if vid is not None:  # a filter: an unknown VEN has no resources
+        m = re.fullmatch(r"ven-(\d{1,9})", vid)
+        if m is None:
+            return []
+        pid = int(m.group(1))
     ps = _participants(db, feeder, who, skip, limit, pid=pid, bus=_target_buses(targets))
     cs = _clients(db, [p.id for p in ps])
     return [_resource(p, cs.get(p.id)) for p in ps]

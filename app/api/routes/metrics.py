@@ -19,7 +19,8 @@ EXAMPLE = ("# HELP dempc_runs_total Runs that reached their final state\n"
            'dempc_aladin_iterations_bucket{le="5.0"} 11.0\n')
 
 
-@router.get("/metrics", summary="Prometheus metrics", response_class=Response,
+@router.get("/metrics", operation_id="get_metrics", summary="Prometheus metrics",
+            response_class=Response,
             description="Runs (duration, ALADIN iterations, consensus violation, fallbacks, "
             "late), missed intervals, bids accepted and refused by reason, HTTP latency by "
             "route, webhook notifications; counted per process.",

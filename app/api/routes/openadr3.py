@@ -111,7 +111,7 @@ router.add_api_route(
     "/auth/token", auth.token, methods=["POST"], name="openadr3_token",
     response_model=auth.TokenOut, summary="Exchange client credentials for a token (OpenADR 3)",
     description="The same endpoint as `POST /v1/auth/token`, where OpenADR 3 clients look.",
-    responses=errors(400, 401, 422, 429), tags=["openadr3"])
+    responses=errors(400, 401, 413, 422, 429), tags=["openadr3"])
 
 
 @router.get("/auth/server", response_model=AuthServerInfo, summary="Where to get a token",
@@ -204,7 +204,7 @@ def resource(resourceID: ObjectID, db: DbDep, market: MarketDep, who: PrincipalD
     description="`USAGE` in kWh (or WH, MWH by the payload descriptor's `units`) of the "
     "VEN's resource per past 5-minute interval, against one of its events. Each value is "
     "stored as the participant's measured usage of that interval.",
-    responses=errors(*AUTH_ERRORS) | ok(REPORT_EXAMPLE, 201), **OUT)
+    responses=errors(*AUTH_ERRORS, 413) | ok(REPORT_EXAMPLE, 201), **OUT)
 def create_report(body: Annotated[ReportIn, Body(openapi_examples={
         "usage": {"summary": "Metered usage of one interval", "value": REPORT_IN}})],
         db: DbDep, market: MarketDep, who: PrincipalDep) -> Report:
@@ -238,7 +238,7 @@ _SUB_BODY = Body(openapi_examples={"webhook": {"summary": "Be told of new events
     description="When a run publishes, the VTN POSTs a notification (`objectType` EVENT, "
     "`operation` CREATE, the event) to `callbackUrl` for each new event the subscriber may "
     "read, with `Authorization: Bearer <bearerToken>` when one is given.",
-    responses=errors(*AUTH_ERRORS) | ok(SUB_EXAMPLE, 201), **OUT)
+    responses=errors(*AUTH_ERRORS, 413) | ok(SUB_EXAMPLE, 201), **OUT)
 def create_subscription(body: Annotated[SubscriptionIn, _SUB_BODY], db: DbDep,
                         market: MarketDep, who: PrincipalDep) -> Subscription:
     return vtn.create_subscription(db, market.feeder, who, body, market.clock.now())
@@ -263,7 +263,7 @@ def subscription(subscriptionID: ObjectID, db: DbDep, market: MarketDep, who: Pr
 
 @router.put("/subscriptions/{subscriptionID}", response_model=Subscription,
             summary="Replace a subscription",
-            responses=errors(*AUTH_ERRORS, 404) | ok(SUB_EXAMPLE), **OUT)
+            responses=errors(*AUTH_ERRORS, 404, 413) | ok(SUB_EXAMPLE), **OUT)
 def update_subscription(subscriptionID: ObjectID, body: Annotated[SubscriptionIn, _SUB_BODY],
                         db: DbDep, market: MarketDep, who: PrincipalDep) -> Subscription:
     return vtn.update_subscription(db, market.feeder, who, subscriptionID, body,
@@ -276,3 +276,26 @@ def update_subscription(subscriptionID: ObjectID, body: Annotated[SubscriptionIn
 def delete_subscription(subscriptionID: ObjectID, db: DbDep, market: MarketDep,
                         who: PrincipalDep) -> Subscription:
     return vtn.delete_subscription(db, market.feeder, who, subscriptionID)
+
+
+# The OpenADR 3 specification's names for its operations (a generated client's functions).
+OPERATION_IDS = {
+    ("POST", "/auth/token"): "fetchToken", ("GET", "/auth/server"): "getAuthServerInfo",
+    ("GET", "/programs"): "searchAllPrograms",
+    ("GET", "/programs/{programID}"): "searchProgramByProgramId",
+    ("GET", "/events"): "searchAllEvents", ("GET", "/events/{eventID}"): "searchEventsById",
+    ("GET", "/vens"): "searchVens", ("GET", "/vens/{venID}"): "searchVenByID",
+    ("GET", "/resources"): "searchAllResources",
+    ("GET", "/resources/{resourceID}"): "searchResourceByID",
+    ("POST", "/reports"): "createReport", ("GET", "/reports"): "searchAllReports",
+    ("GET", "/reports/{reportID}"): "searchReportsByReportID",
+    ("POST", "/subscriptions"): "createSubscription",
+    ("GET", "/subscriptions"): "searchSubscriptions",
+    ("GET", "/subscriptions/{subscriptionID}"): "searchSubscriptionByID",
+    ("PUT", "/subscriptions/{subscriptionID}"): "updateSubscription",
+    ("DELETE", "/subscriptions/{subscriptionID}"): "deleteSubscription",
+}
+for _route in router.routes:
+    for _method in _route.methods:  # type: ignore[attr-defined]
+        _route.operation_id = OPERATION_IDS[  # type: ignore[attr-defined]
+            (_method, _route.path.removeprefix(router.prefix))]  # type: ignore[attr-defined]

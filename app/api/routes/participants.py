@@ -10,7 +10,7 @@ from fastapi import APIRouter, Body, Query
 from app.api.common import AUTH_ERRORS, cursor_of, errors, page
 from app.api.deps import DbDep, MarketDep, OperatorDep, PrincipalDep
 from app.api.schemas import (
-    DisableIn,
+    DisableBody,
     Id,
     Page,
     ParticipantCredentials,
@@ -69,7 +69,7 @@ def one(participant_id: Id, db: DbDep, market: MarketDep, who: PrincipalDep
              description="It leaves the market from the next run; its tokens stop working.",
              responses=errors(*AUTH_ERRORS, 404, 413, 422))
 def disable(participant_id: Id, db: DbDep, market: MarketDep, who: OperatorDep,
-            body: Annotated[DisableIn | None, Body()] = None) -> ParticipantOut:
+            body: Annotated[DisableBody, Body()] = None) -> ParticipantOut:
     p = svc.disable(db, market.feeder, who, participant_id, market.clock.now(),
                     body.reason if body else None)
     return out(p, svc.client_of(db, p.id))

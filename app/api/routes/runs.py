@@ -15,8 +15,8 @@ from app.api.problems import problem
 from app.api.schemas import (
     Id,
     Page,
+    RunBody,
     RunHistoryOut,
-    RunIn,
     RunInputsOut,
     RunOut,
     Time,
@@ -55,7 +55,7 @@ def out(r: Run, tz: object) -> RunOut:
     responses=errors(*AUTH_ERRORS, 409, 413, 422),
 )
 def post(market: MarketDep, who: OperatorDep,
-         body: Annotated[RunIn | None, Body()] = None) -> JSONResponse:
+         body: Annotated[RunBody, Body()] = None) -> JSONResponse:
     try:
         with transaction(market.factory) as db:
             run = request_run(db, market.feeder, who, market.clock.now(),

@@ -129,7 +129,8 @@ def _still_valid(market: Market, token: str) -> bool:
 
 
 @router.get(
-    "/stream", response_class=EventSourceResponse, summary="Server-sent events of new runs",
+    "/stream", response_class=EventSourceResponse, operation_id="stream_events",
+    summary="Server-sent events of new runs",
     description="`text/event-stream`. The operator: `run` for each run that reaches its "
     "final state (succeeded, failed, missed, suspended, abandoned). A participant: `prices` "
     "(its bus's LMPs of the run's intervals, binding and advisory) and `dispatch` (its "
