@@ -959,7 +959,9 @@ def api_schema(fuzz: Fuzz) -> Any:
 
 def _operations() -> list[tuple[str, str]]:
     """Every operation of the OpenAPI document (the routers on a bare app: no database),
-    the ones that take the fuzzer's participant or the market away last."""
+    the ones that take the fuzzer's participant or the market away last. Not the event
+    stream: its answer never ends while the market runs (tests/test_stream_metrics.py
+    drives it over a real connection, bad tokens and headers included)."""
     from fastapi import FastAPI
 
     from app.api import routes
@@ -967,7 +969,8 @@ def _operations() -> list[tuple[str, str]]:
     bare = FastAPI()
     routes.include(bare)
     ops = [(method.upper(), path) for path, item in bare.openapi()["paths"].items()
-           for method in item]
+           for method, op in item.items() if "text/event-stream" not in
+           op["responses"].get("200", {}).get("content", {})]
     last = ("/disable", "/secret", "/suspend")
     return sorted(ops, key=lambda op: op[1].endswith(last))
 

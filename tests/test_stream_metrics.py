@@ -81,6 +81,9 @@ def test_the_stream_announces_runs_and_resumes_after_a_dropped_connection(tmp_pa
         bad = httpx.get(base + "/v1/stream", headers={"Authorization": "Bearer nope"})
         assert bad.status_code == 401
         assert bad.headers["content-type"].startswith("application/problem+json")
+        long_id = httpx.get(base + "/v1/stream", headers=ha | {"Last-Event-ID": "1" * 21})
+        assert long_id.status_code == 422
+        assert long_id.json()["errors"][0]["header"].lower() == "last-event-id"
 
         operator, participant = Listener(base, op), Listener(base, ha)
         assert operator.status == participant.status == 200
