@@ -41,6 +41,7 @@ class Principal:
     client_id: str
     scope: str
     participant_id: int | None
+    expires_at: datetime | None = None  # the token's
 
     @property
     def is_operator(self) -> bool:
@@ -108,16 +109,21 @@ def _participant_enabled(db: Session, c: Client) -> bool:
 
 
 def authenticate(db: Session, token: str, now: datetime) -> Principal:
-    """The principal of a bearer token, or AuthError(invalid_token)."""
-    row = db.get(Token, digest(token))
+    """The principal of a bearer token, or AuthError(invalid_token). One query: the token,
+    its client and the client's participant (every request makes it)."""
+    row = db.execute(
+        select(Token.revoked, Token.expires_at, Client.id, Client.client_id, Client.scope,
+               Client.participant_id, Client.enabled, Participant.enabled.label("p_enabled"))
+        .join(Client, Client.id == Token.client_pk)
+        .outerjoin(Participant, Participant.id == Client.participant_id)
+        .where(Token.token_hash == digest(token))).first()
     if row is None or row.revoked:
         raise AuthError("invalid_token", "the access token is not valid")
     if row.expires_at <= now:
         raise AuthError("invalid_token", "the access token has expired")
-    c = db.get(Client, row.client_pk)
-    if c is None or not c.enabled or not _participant_enabled(db, c):
+    if not row.enabled or (row.participant_id is not None and not row.p_enabled):
         raise AuthError("invalid_token", "the client of this token is disabled")
-    return Principal(c.id, c.client_id, c.scope, c.participant_id)
+    return Principal(row.id, row.client_id, row.scope, row.participant_id, row.expires_at)
 
 
 def revoke_tokens(db: Session, client_pk: int) -> None:
@@ -130,6 +136,41 @@ def rotate_secret(db: Session, client: Client, now: datetime) -> str:
     client.secret_hash, client.secret_rotated_at = digest(secret), now
     revoke_tokens(db, client.id)
     return secret
+
+
+class PrincipalCache:
+    """Tokens recently authenticated in this process, for ``ttl_s`` seconds (never past the
+    token's own expiry), so that a burst of requests does not look each one up. The
+    routes that revoke tokens clear it; another process sees a revocation within
+    ``ttl_s``."""
+
+    def __init__(self, ttl_s: float = 5.0, size: int = 20000) -> None:
+        self.ttl_s, self.size = ttl_s, size
+        self._items: dict[str, tuple[float, Principal]] = {}
+        self._lock = threading.Lock()
+
+    def get(self, token: str, now: datetime) -> Principal | None:
+        key = digest(token)
+        with self._lock:
+            hit = self._items.get(key)
+        if hit is None:
+            return None
+        until, who = hit
+        if time.monotonic() > until or (who.expires_at is not None and who.expires_at <= now):
+            with self._lock:
+                self._items.pop(key, None)
+            return None
+        return who
+
+    def put(self, token: str, who: Principal) -> None:
+        with self._lock:
+            if len(self._items) >= self.size:
+                self._items.clear()
+            self._items[digest(token)] = (time.monotonic() + self.ttl_s, who)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
 
 
 class RateLimiter:

@@ -14,7 +14,8 @@ from fastapi import FastAPI
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.auth import RateLimiter, ensure_operator
+from app.api.common import ResponseCache
+from app.auth import PrincipalCache, RateLimiter, ensure_operator
 from app.clock import Clock, WallClock
 from app.db import make_engine, session_factory, transaction, upgrade
 from app.feeder import Feeder, load_feeder
@@ -39,10 +40,20 @@ class Market:
     limiter: RateLimiter
     metrics: Metrics
     notifier: Notifier
+    responses: ResponseCache = field(default_factory=ResponseCache)
+    principals: PrincipalCache = field(default_factory=PrincipalCache)
     # Runs start on time even while an earlier one still solves (they share one solver,
     # and a run still waiting for it when its interval starts falls back).
     executor: ThreadPoolExecutor = field(
         default_factory=lambda: ThreadPoolExecutor(4, thread_name_prefix="dempc-run"))
+
+    def results_version(self) -> int:
+        """The newest announcement of the outbox: results change only with it (one indexed
+        query on a bare connection: this is on every cached read's path)."""
+        from app.market.announcements import latest_query
+
+        with self.factory.kw["bind"].connect() as c:
+            return int(c.execute(latest_query(self.feeder.id)).scalar() or 0)
 
     def prepare(self) -> None:
         """Compile the solvers for the current participants, so the next run does not."""
@@ -87,7 +98,10 @@ def open_market(settings: Settings, clock: Clock | None = None) -> Market:
     """Migrate the database, load the feeder, create the first operator."""
     feeder = load_feeder(settings.feeder, settings.timezone)
     upgrade(settings.database_url)
-    factory = session_factory(make_engine(settings.database_url))
+    # A connection for each request handled at once (app.api.limits.Admission), and for the
+    # runs, webhooks and event streams.
+    factory = session_factory(make_engine(settings.database_url,
+                                          settings.max_concurrent_requests + 12))
     clock = clock or WallClock()
     if settings.operator_client_id and settings.operator_client_secret:
         if len(settings.operator_client_secret) < 16:
@@ -118,7 +132,7 @@ def open_market(settings: Settings, clock: Clock | None = None) -> Market:
 def create_app(settings: Settings | None = None, clock: Clock | None = None) -> FastAPI:
     from app.api import routes
     from app.api.common import tidy_openapi
-    from app.api.limits import BodyLimits
+    from app.api.limits import Admission, BodyLimits
     from app.api.observe import Observe
     from app.api.problems import install
 
@@ -165,6 +179,7 @@ def create_app(settings: Settings | None = None, clock: Clock | None = None) -> 
     tidy_openapi(app)
     app.add_middleware(BodyLimits, max_bytes=settings.max_body_bytes,
                        max_depth=settings.max_json_depth)
+    app.add_middleware(Admission, limit=settings.max_concurrent_requests)
     app.add_middleware(Observe, metrics=market.metrics,
                        paths=lambda: list(app.openapi()["paths"]))
     return app

@@ -6,6 +6,7 @@ from collections.abc import Iterator
 from typing import Annotated
 
 from fastapi import Depends, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.openapi.models import OAuthFlowClientCredentials, OAuthFlows
 from fastapi.security import OAuth2
 from sqlalchemy.orm import Session
@@ -27,7 +28,7 @@ class TooManyRequests(MarketError):
     status, title = 429, "Too many requests"
 
 
-def get_market(request: Request) -> Market:
+async def get_market(request: Request) -> Market:  # async: no worker thread for it
     return request.app.state.market
 
 
@@ -44,15 +45,24 @@ def get_db(market: MarketDep) -> Iterator[Session]:
 DbDep = Annotated[Session, Depends(get_db, scope="function")]
 
 
-def get_principal(market: MarketDep, authorization: Annotated[str | None, Depends(oauth2)]
-                  ) -> Principal:
+def _lookup(market: Market, token: str) -> Principal:
+    with market.factory() as db:
+        return authenticate(db, token, market.clock.now())
+
+
+async def get_principal(market: MarketDep,
+                        authorization: Annotated[str | None, Depends(oauth2)]) -> Principal:
+    """The caller (async: a token seen in the last seconds costs no thread and no query)."""
     if not authorization:
         raise AuthError("invalid_request", "send Authorization: Bearer <access_token>")
     scheme, _, token = authorization.partition(" ")
-    if scheme.lower() != "bearer" or not token.strip():
+    token = token.strip()
+    if scheme.lower() != "bearer" or not token:
         raise AuthError("invalid_request", "the Authorization header must be Bearer <token>")
-    with market.factory() as db:
-        who = authenticate(db, token.strip(), market.clock.now())
+    who = market.principals.get(token, market.clock.now())
+    if who is None:
+        who = await run_in_threadpool(_lookup, market, token)
+        market.principals.put(token, who)
     wait = market.limiter.check(who.client_id)
     if wait is not None:
         raise TooManyRequests(f"more than {market.settings.rate_limit_per_minute} requests a "

@@ -1,9 +1,11 @@
-"""An ASGI middleware that guards the JSON parser: bodies above the size limit get 413
-before they are read in full, and JSON nested deeper than the depth limit gets 422 (Python's
-parser would recurse until it fails)."""
+"""ASGI middlewares that guard the service: ``BodyLimits`` keeps bodies above the size
+limit (413, before they are read in full) and JSON nested deeper than the depth limit (422:
+Python's parser would recurse until it fails) from the JSON parser; ``Admission`` lets a
+bounded number of requests in at once."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 from typing import Any
 
@@ -91,3 +93,29 @@ class BodyLimits:
                     "headers": [(b"content-type", PROBLEM.encode()),
                                 (b"content-length", str(len(body)).encode())]})
         await send({"type": "http.response.body", "body": body})
+
+
+class Admission:
+    """At most ``limit`` requests handled at once; the others wait here, holding nothing.
+
+    A request holds its database session from its dependencies until its answer is
+    serialized (on a worker thread, after the endpoint returns), so with more requests in
+    flight than connections in the pool, requests holding connections could wait for
+    threads while the threads wait for connections (seen at 100 clients: 30 s stalls, then
+    500s). The pool has a connection for each admitted request. Event streams hold no
+    session between reads and are not counted, nor are the health and metrics probes."""
+
+    EXEMPT = ("/v1/stream", "/healthz", "/metrics")
+
+    def __init__(self, app: ASGIApp, limit: int) -> None:
+        self.app, self.limit = app, limit
+        self._sem: asyncio.Semaphore | None = None
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["path"].rstrip("/") in self.EXEMPT:
+            await self.app(scope, receive, send)
+            return
+        if self._sem is None:
+            self._sem = asyncio.Semaphore(self.limit)
+        async with self._sem:
+            await self.app(scope, receive, send)

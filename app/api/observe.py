@@ -26,16 +26,20 @@ class Observe:
                  ) -> None:
         self.app, self.metrics, self._paths = app, metrics, paths
         self._templates: list[tuple[re.Pattern[str], str]] | None = None
+        self._seen: dict[str, str] = {}
 
     def route(self, path: str) -> str:
+        hit = self._seen.get(path)
+        if hit is not None:
+            return hit
         if self._templates is None:
             self._templates = [(re.compile("^" + re.sub(r"\\\{[^}]+\\\}", "[^/]+",
                                                         re.escape(t)) + "$"), t)
                                for t in self._paths()]
-        for rx, t in self._templates:
-            if rx.match(path):
-                return t
-        return "unmatched"
+        found = next((t for rx, t in self._templates if rx.match(path)), "unmatched")
+        if len(self._seen) < 10000:  # paths with ids: bounded
+            self._seen[path] = found
+        return found
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":

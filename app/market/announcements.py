@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from datetime import datetime
 
-from sqlalchemy import func, select
+from sqlalchemy import Select, func, select
 from sqlalchemy.orm import Session
 
 from app.models import MarketEvent, Run
@@ -23,10 +23,14 @@ def announce(db: Session, run: Run, now: datetime) -> None:
     db.add(MarketEvent(feeder_id=run.feeder_id, kind="run", run_id=run.id, at=now))
 
 
+def latest_query(feeder_id: str) -> Select[tuple[int]]:
+    return select(func.coalesce(func.max(MarketEvent.id), 0)).where(
+        MarketEvent.feeder_id == feeder_id)
+
+
 def latest(db: Session, feeder_id: str) -> int:
     """The id of the newest announcement (0 when there is none)."""
-    return db.scalar(select(func.coalesce(func.max(MarketEvent.id), 0)).where(
-        MarketEvent.feeder_id == feeder_id)) or 0
+    return db.scalar(latest_query(feeder_id)) or 0
 
 
 def after(db: Session, feeder_id: str, last_id: int, limit: int = 100

@@ -15,7 +15,7 @@ from app.auth import Principal
 from app.clock import iso
 from app.feeder import Feeder
 from app.market.errors import Conflict, Forbidden, GateClosed, Invalid, NotFound
-from app.market.gate import gate_open
+from app.market.gate import closed, gate_open
 from app.models import Bid, Participant
 
 
@@ -34,13 +34,6 @@ def status(b: Bid) -> str:
     return "replaced" if b.replaced_by is not None else "active"
 
 
-def _active(db: Session, participant_id: int, t: datetime | None) -> Bid | None:
-    q = select(Bid).where(Bid.participant_id == participant_id, Bid.withdrawn_at.is_(None),
-                          Bid.replaced_by.is_(None))
-    q = q.where(Bid.interval_start.is_(None) if t is None else Bid.interval_start == t)
-    return db.scalar(q.order_by(Bid.id.desc()).limit(1))
-
-
 def submit(db: Session, feeder: Feeder, who: Principal, bids: list[BidIn], now: datetime,
            lead_s: float, pointer_prefix: list[str]) -> list[Bid]:
     """Accept every bid or none (raises before anything is written)."""
@@ -49,6 +42,8 @@ def submit(db: Session, feeder: Feeder, who: Principal, bids: list[BidIn], now: 
     p = db.get(Participant, who.participant_id)
     if p is None or not p.enabled:
         raise Forbidden("this participant is disabled")
+    ts = [b.interval_start for b in bids if b.interval_start is not None]
+    shut = closed(db, feeder.id, ts, now, lead_s)  # one query for the batch
     seen: dict[datetime | None, int] = {}
     for k, b in enumerate(bids):
         where = pointer_prefix[k]
@@ -57,21 +52,27 @@ def submit(db: Session, feeder: Feeder, who: Principal, bids: list[BidIn], now: 
             raise Invalid(f"{what} appears twice in this batch (bids {seen[b.interval_start]} "
                           f"and {k})", f"{where}/interval_start")
         seen[b.interval_start] = k
-        if b.interval_start is not None and not gate_open(db, feeder.id, b.interval_start,
-                                                          now, lead_s):
+        if b.interval_start in shut:
             raise GateClosed(f"the gate of interval {iso(b.interval_start)} has closed",
                              f"{where}/interval_start")
-    out = []
-    for b in bids:
-        old = _active(db, p.id, b.interval_start)
-        new = Bid(feeder_id=feeder.id, participant_id=p.id, interval_start=b.interval_start,
-                  a_usd_per_mw2h=b.a_usd_per_mw2h, b_usd_per_mwh=b.b_usd_per_mwh,
-                  c_usd_per_h=b.c_usd_per_h, p_flex_mw=b.p_flex_mw, created_at=now)
-        db.add(new)
-        db.flush()
-        if old is not None:
-            old.replaced_by = new.id
-        out.append(new)
+    # The bids these replace: one query for the batch (the latest active one per interval).
+    which = [Bid.interval_start.in_(ts)] if ts else []
+    if None in seen:
+        which.append(Bid.interval_start.is_(None))
+    old: dict[datetime | None, Bid] = {}
+    for b in db.scalars(select(Bid).where(
+            Bid.participant_id == p.id, Bid.withdrawn_at.is_(None), Bid.replaced_by.is_(None),
+            or_(*which)).order_by(Bid.id)):
+        old[b.interval_start] = b
+    out = [Bid(feeder_id=feeder.id, participant_id=p.id, interval_start=b.interval_start,
+               a_usd_per_mw2h=b.a_usd_per_mw2h, b_usd_per_mwh=b.b_usd_per_mwh,
+               c_usd_per_h=b.c_usd_per_h, p_flex_mw=b.p_flex_mw, created_at=now)
+           for b in bids]
+    db.add_all(out)
+    db.flush()
+    for new in out:
+        if new.interval_start in old:
+            old[new.interval_start].replaced_by = new.id
     return out
 
 

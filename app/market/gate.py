@@ -28,6 +28,17 @@ def gate_open(db: Session, feeder_id: str, t: datetime, now: datetime, lead_s: f
     return now < gate_time(t, lead_s) and run_for(db, feeder_id, t) is None
 
 
+def closed(db: Session, feeder_id: str, ts: list[datetime], now: datetime, lead_s: float
+           ) -> set[datetime]:
+    """Which of the intervals ``ts`` have a closed gate (one query for the lot)."""
+    out = {t for t in ts if now >= gate_time(t, lead_s)}
+    rest = [t for t in ts if t not in out]
+    if rest:
+        out |= set(db.scalars(select(Run.interval_start).where(
+            Run.feeder_id == feeder_id, Run.interval_start.in_(rest))))
+    return out
+
+
 def next_open_interval(now: datetime, lead_s: float) -> datetime:
     """The first interval whose gate time is still ahead of ``now``."""
     t = floor_grid(now + timedelta(seconds=lead_s))

@@ -6,9 +6,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from datetime import datetime, timedelta
+from typing import Any
 
 from sqlalchemy import select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, load_only
 
 from app.clock import INTERVAL
 from app.models import (
@@ -39,7 +40,9 @@ def sources(db: Session, feeder_id: str, start: datetime, end: datetime,
             return {}
         ts = [r.interval_start + k * INTERVAL for k in range(r.horizon)]
         return {t: Source(r, k == 0, False) for k, t in enumerate(ts) if start <= t < end}
-    runs = list(db.scalars(select(Run).where(
+    # Only the columns needed: a run's inputs (every bid and forecast it used) are large.
+    runs = list(db.scalars(select(Run).options(load_only(
+        Run.id, Run.interval_start, Run.horizon, Run.status)).where(
         Run.feeder_id == feeder_id, Run.interval_start < end,
         Run.interval_start > start - MAX_HORIZON * INTERVAL,
         Run.status.in_(("succeeded", "failed")),
@@ -66,15 +69,21 @@ def _in(srcs: dict[datetime, Source], binding: bool | None) -> dict[datetime, So
 
 
 def prices(db: Session, feeder_id: str, start: datetime, end: datetime, bus: int | None,
-           binding: bool | None, run_id: int | None = None) -> list[tuple[BusResult, Source]]:
+           binding: bool | None, run_id: int | None = None) -> list[tuple[Any, Source]]:
+    """(row, source) per interval and bus, ordered so; a row has ``interval_start``,
+    ``bus``, ``lmp_usd_per_mwh`` and ``lmp_q_usd_per_mvarh`` (one query for the window)."""
     srcs = _in(sources(db, feeder_id, start, end, run_id), binding)
-    out = []
-    for t, s in srcs.items():
-        q = select(BusResult).where(BusResult.run_id == s.run.id, BusResult.interval_start == t)
-        if bus is not None:
-            q = q.where(BusResult.bus == bus)
-        out.extend((row, s) for row in db.scalars(q.order_by(BusResult.bus)))
-    return out
+    if not srcs:
+        return []
+    q = select(BusResult.run_id, BusResult.interval_start, BusResult.bus,
+               BusResult.lmp_usd_per_mwh, BusResult.lmp_q_usd_per_mvarh).where(
+        BusResult.run_id.in_(sorted({s.run.id for s in srcs.values()})),
+        BusResult.interval_start.in_(list(srcs)))
+    if bus is not None:
+        q = q.where(BusResult.bus == bus)
+    rows = [r for r in db.execute(q) if srcs[r.interval_start].run.id == r.run_id]
+    rows.sort(key=lambda r: (r.interval_start, r.bus))
+    return [(r, srcs[r.interval_start]) for r in rows]
 
 
 @dataclass(frozen=True)

@@ -72,6 +72,7 @@ def disable(participant_id: Id, db: DbDep, market: MarketDep, who: OperatorDep,
             body: Annotated[DisableBody, Body()] = None) -> ParticipantOut:
     p = svc.disable(db, market.feeder, who, participant_id, market.clock.now(),
                     body.reason if body else None)
+    market.principals.clear()  # its tokens: refused from now on in this process
     return out(p, svc.client_of(db, p.id))
 
 
@@ -83,4 +84,5 @@ def disable(participant_id: Id, db: DbDep, market: MarketDep, who: OperatorDep,
 def rotate(participant_id: Id, db: DbDep, market: MarketDep, who: OperatorDep
            ) -> ParticipantCredentials:
     p, c, secret = svc.rotate(db, market.feeder, who, participant_id, market.clock.now())
+    market.principals.clear()  # the old tokens: refused from now on in this process
     return ParticipantCredentials(**out(p, c).model_dump(), client_secret=secret)

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import json
 from datetime import datetime
 from typing import Annotated
 
 from fastapi import APIRouter, Query
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import Response
 
 from app.api.common import AUTH_ERRORS, errors, local
 from app.api.deps import DbDep, MarketDep, PrincipalDep
@@ -19,10 +22,11 @@ from app.api.schemas import (
     Time,
     VirtualGenerationOut,
 )
-from app.clock import INTERVAL
+from app.clock import INTERVAL, floor_grid, iso
 from app.market import results as svc
 from app.market.errors import Invalid
 from app.models import Run
+from app.service import Market
 
 router = APIRouter(tags=["prices and dispatch"])
 MAX_WINDOW_H = 7 * 24
@@ -67,25 +71,43 @@ def _offset(cursor: str | None) -> int:
     "unless `start` / `end` say otherwise).",
     responses=errors(*AUTH_ERRORS, 422),
 )
-def prices(db: DbDep, market: MarketDep, who: PrincipalDep,
-           start: Annotated[Time | None, Query()] = None,
-           end: Annotated[Time | None, Query()] = None,
-           bus: Id | None = None, binding: bool | None = None,
-           run_id: Annotated[Id | None, Query(description="One run's own prices")] = None,
-           limit: Annotated[int, Query(ge=1, le=10000)] = 1000,
-           cursor: str | None = None) -> Page[PriceOut]:
-    start, end = _window(market, start, end, db, run_id)
-    rows = svc.prices(db, market.feeder.id, start, end, bus, binding, run_id)
+async def prices(market: MarketDep, who: PrincipalDep,
+                 start: Annotated[Time | None, Query()] = None,
+                 end: Annotated[Time | None, Query()] = None,
+                 bus: Id | None = None, binding: bool | None = None,
+                 run_id: Annotated[Id | None, Query(description="One run's own prices")] = None,
+                 limit: Annotated[int, Query(ge=1, le=10000)] = 1000,
+                 cursor: str | None = None) -> Response:
     off = _offset(cursor)
-    page = rows[off:off + limit]
+    # Everyone reads the same prices, and they change only when a run ends: the answer is
+    # cached under its query and the newest announcement of the outbox. That one indexed
+    # read (a fraction of a millisecond; readers never wait for writers, in WAL SQLite and
+    # in PostgreSQL) runs on the event loop: a worker thread for it cost more than the
+    # query (0.27x the bare endpoint's throughput that way, 0.41x this way).
+    now = floor_grid(market.clock.now()) if start is None or end is None else None
+    args = (start, end, bus, binding, run_id, limit, off)
+    key = ("prices", now, *args, market.results_version())
+    body = market.responses.get(key)
+    if body is None:
+        body = await run_in_threadpool(_prices_body, market, *args)
+        market.responses.put(key, body)
+    return Response(body, media_type="application/json")
+
+
+def _prices_body(market: Market, start: datetime | None, end: datetime | None,
+                 bus: int | None, binding: bool | None, run_id: int | None, limit: int,
+                 off: int) -> bytes:
+    with market.factory() as db:
+        start, end = _window(market, start, end, db, run_id)
+        rows = svc.prices(db, market.feeder.id, start, end, bus, binding, run_id)
     tz = market.feeder.tz
-    items = [PriceOut(interval_start=r.interval_start,
-                      interval_start_local=local(r.interval_start, tz), bus=r.bus,
-                      lmp_usd_per_mwh=r.lmp_usd_per_mwh,
-                      lmp_q_usd_per_mvarh=r.lmp_q_usd_per_mvarh, binding=s.binding,
-                      run_id=s.run.id, stale=s.stale) for r, s in page]
+    items = [{"interval_start": iso(r.interval_start),
+              "interval_start_local": local(r.interval_start, tz).isoformat(),
+              "bus": r.bus, "lmp_usd_per_mwh": r.lmp_usd_per_mwh,
+              "lmp_q_usd_per_mvarh": r.lmp_q_usd_per_mvarh, "binding": s.binding,
+              "run_id": s.run.id, "stale": s.stale} for r, s in rows[off:off + limit]]
     nxt = str(off + limit) if off + limit < len(rows) else None
-    return Page[PriceOut](items=items, next_cursor=nxt)
+    return json.dumps({"items": items, "next_cursor": nxt}, allow_nan=False).encode()
 
 
 @router.get(
