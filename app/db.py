@@ -163,3 +163,31 @@ def pg_dump_command(url: str, path: str | Path) -> str:
                    database=u.database, query=u.query)
     libpq = u.render_as_string(hide_password=False).replace("'", "'\\''")
     return f"pg_dump --format=custom --file {shlex.quote(str(path))} '{libpq}'"
+
+
+@contextmanager
+def scratch_schema(base_url: str, prefix: str) -> Iterator[str]:
+    """The URL of a new, empty schema in ``base_url``'s PostgreSQL database (its own
+    ``search_path``; ``application_name`` tags its connections), dropped afterwards with
+    every connection still open to it: for tests and benchmarks."""
+    import os
+    import uuid
+
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.pool import NullPool
+
+    name = f"{prefix}_{os.getpid()}_{uuid.uuid4().hex[:8]}"
+    admin = create_engine(make_url(base_url), isolation_level="AUTOCOMMIT", poolclass=NullPool)
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE SCHEMA "{name}"'))
+    url = make_url(base_url).update_query_dict({"options": f"-csearch_path={name}",
+                                                "application_name": name})
+    try:
+        yield url.render_as_string(hide_password=False)
+    finally:
+        with admin.connect() as conn:
+            conn.execute(text("SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                              "WHERE application_name = :n AND pid <> pg_backend_pid()"),
+                         {"n": name})
+            conn.execute(text(f'DROP SCHEMA "{name}" CASCADE'))
+        admin.dispose()

@@ -618,25 +618,10 @@ def sqlite_url(workdir: Path) -> Any:
 def postgres_url(base: str) -> Any:
     """A fresh schema of ``base``'s database (its own search_path), dropped afterwards with
     every connection still open to it."""
-    from sqlalchemy import create_engine, text
-    from sqlalchemy.engine import make_url
-    from sqlalchemy.pool import NullPool
+    from app.db import scratch_schema
 
-    name = f"dempc_bench_{os.getpid()}_{uuid.uuid4().hex[:6]}"
-    admin = create_engine(make_url(base), isolation_level="AUTOCOMMIT", poolclass=NullPool)
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE SCHEMA "{name}"'))
-    url = make_url(base).update_query_dict({"options": f"-csearch_path={name}",
-                                            "application_name": name})
-    try:
-        yield url.render_as_string(hide_password=False)
-    finally:
-        with admin.connect() as conn:
-            conn.execute(text("SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
-                              "WHERE application_name = :n AND pid <> pg_backend_pid()"),
-                         {"n": name})
-            conn.execute(text(f'DROP SCHEMA "{name}" CASCADE'))
-        admin.dispose()
+    with scratch_schema(base, "dempc_bench") as url:
+        yield url
 
 
 def postgres_answers(base: str) -> str | None:

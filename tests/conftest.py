@@ -22,13 +22,11 @@ import json
 import os
 import subprocess
 import sys
-import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from hypothesis.configuration import set_hypothesis_home_dir
-from sqlalchemy.pool import NullPool
 
 from solver.cases import load_case
 from solver.network import Network
@@ -158,7 +156,6 @@ POSTGRES_ENV = "DEMPC_TEST_POSTGRES_URL"
 POSTGRES_SKIP = (f"set {POSTGRES_ENV}=postgresql+psycopg://user@host:5432/db to run on "
                  "PostgreSQL")
 DATABASES = ["sqlite", "postgresql"]
-_schemas = iter(range(1, 10**9))
 
 
 @contextlib.contextmanager
@@ -172,25 +169,10 @@ def fresh_database(kind: str, directory: Path) -> Iterator[str]:
     base = os.environ.get(POSTGRES_ENV)
     if not base:
         pytest.skip(POSTGRES_SKIP)
-    from sqlalchemy import create_engine, text
-    from sqlalchemy.engine import make_url
+    from app.db import scratch_schema
 
-    name = f"dempc_test_{os.getpid()}_{next(_schemas)}_{uuid.uuid4().hex[:6]}"
-    admin = create_engine(make_url(base), isolation_level="AUTOCOMMIT", poolclass=NullPool)
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE SCHEMA "{name}"'))
-    # application_name tags the test's connections, so that teardown can end them.
-    url = make_url(base).update_query_dict({"options": f"-csearch_path={name}",
-                                            "application_name": name})
-    try:
-        yield url.render_as_string(hide_password=False)
-    finally:
-        with admin.connect() as conn:
-            conn.execute(text("SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
-                              "WHERE application_name = :n AND pid <> pg_backend_pid()"),
-                         {"n": name})
-            conn.execute(text(f'DROP SCHEMA "{name}" CASCADE'))
-        admin.dispose()
+    with scratch_schema(base, "dempc_test") as url:
+        yield url
 
 
 @pytest.fixture(params=DATABASES)
