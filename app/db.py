@@ -34,7 +34,10 @@ def make_engine(url: str, pool_size: int = 5) -> Engine:
             cur.close()
 
         return engine
-    return create_engine(url, pool_pre_ping=True, **pool)
+    # No pre-ping (a round trip on every checkout: every request's): a connection found
+    # broken in use (the server restarted) fails that one transaction and SQLAlchemy
+    # drops every older connection of the pool, so the next requests reconnect.
+    return create_engine(url, pool_recycle=3600, **pool)
 
 
 def session_factory(engine: Engine) -> sessionmaker[Session]:
