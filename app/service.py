@@ -124,7 +124,7 @@ def open_market(settings: Settings, clock: Clock | None = None) -> Market:
                             check=settings.centralized_check)
     metrics = Metrics()
     notifier = Notifier(factory, feeder, on_delivery=lambda ok: metrics.webhooks.labels(
-        "delivered" if ok else "failed").inc())
+        "delivered" if ok else "failed").inc(), private_ok=settings.webhook_private_networks)
     return Market(settings, feeder, clock, factory, engine,
                   RateLimiter(settings.rate_limit_per_minute), metrics, notifier)
 

@@ -45,6 +45,10 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(1_000_000, ge=1024, description="Larger request bodies: 413")
     max_json_depth: int = Field(32, ge=4, description="Deeper JSON nesting: 422")
     max_batch: int = Field(2000, ge=1, description="Most bids in one batch")
+    webhook_private_networks: bool = Field(
+        False, description="Let OpenADR subscriptions call back to loopback, private and "
+        "link-local addresses (off: a participant cannot make the VTN call into the CCA's "
+        "own network)")
     max_concurrent_requests: int = Field(
         32, ge=1, le=1000, description="Requests handled at once; more wait for a turn "
         "(each holds a database connection until its answer is sent)")

@@ -87,7 +87,9 @@ def prices_of(m, bus: int, run_id: int) -> dict[str, float]:
 
 @pytest.fixture
 def market(tmp_path):
-    with live_market(tmp_path, method="centralized") as (base, m):
+    # The test's webhook receiver is on 127.0.0.1: a private address, refused by default.
+    with live_market(tmp_path, method="centralized", webhook_private_networks=True) as (
+            base, m):
         yield base, m
 
 
@@ -251,3 +253,26 @@ def test_the_operator_sees_every_bus_and_cannot_post_reports(market):
     assert r.headers["content-type"].startswith("application/problem+json")
     assert bl.get_events(limit=51).status_code == 422
     assert httpx.get(base + "/openadr3/events").status_code == 401
+
+
+def test_callbacks_into_private_networks_are_refused_by_default(tmp_path):
+    with live_market(tmp_path, method="centralized") as (base, m):
+        a = m.register(bus=3)
+        ven = ven_client(base, a)
+        for url in ("http://127.0.0.1:9/notify", "http://10.1.2.3/notify",
+                    "http://[::1]/notify", "http://169.254.169.254/latest",
+                    "http://localhost/notify", "https://no-such-host.invalid/notify"):
+            r = ven.create_subscription({"clientName": "v", "objectOperations": [
+                {"objects": ["EVENT"], "operations": ["CREATE"], "callbackUrl": url}]})
+            assert r.status_code == 422, (url, r.text)
+            assert r.json()["errors"][0]["pointer"] == "/objectOperations/0/callbackUrl"
+        assert ven.subscriptions() == []
+
+
+def test_a_callback_host_is_checked_again_at_delivery():
+    from app.openadr3.notify import refusal
+
+    assert refusal("http://93.184.216.34/notify", private_ok=False) is None  # a public IP
+    assert "private network" in refusal("http://192.168.0.10/x", private_ok=False)
+    assert refusal("http://192.168.0.10/x", private_ok=True) is None
+    assert "does not resolve" in refusal("http://no-such-host.invalid/", private_ok=True)

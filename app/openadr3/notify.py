@@ -8,10 +8,13 @@ database)."""
 
 from __future__ import annotations
 
+import ipaddress
 import logging
+import socket
 import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
+from urllib.parse import urlsplit
 
 import httpx
 from sqlalchemy.orm import Session, sessionmaker
@@ -23,10 +26,32 @@ from app.openadr3.vtn import deliveries
 log = logging.getLogger("dempc.openadr3")
 
 
+def refusal(url: str, private_ok: bool) -> str | None:
+    """Why the VTN must not call ``url`` (None: it may): a host that does not resolve, or,
+    unless ``private_ok``, one with a loopback, private, link-local or reserved address
+    (checked again at each delivery, so a name that later points inside is refused too)."""
+    host = urlsplit(url).hostname
+    if not host:
+        return "the callback URL has no host"
+    try:
+        infos = socket.getaddrinfo(host, None, proto=socket.IPPROTO_TCP)
+    except (socket.gaierror, UnicodeError):
+        return f"the callback host {host!r} does not resolve"
+    if private_ok:
+        return None
+    for info in infos:
+        ip = ipaddress.ip_address(info[4][0].split("%")[0])
+        if not ip.is_global or ip.is_multicast:
+            return (f"the callback host {host!r} is at {ip}, an address inside a private "
+                    "network (DEMPC_WEBHOOK_PRIVATE_NETWORKS allows these)")
+    return None
+
+
 class Notifier:
     def __init__(self, factory: sessionmaker[Session], feeder: Feeder, timeout_s: float = 5.0,
-                 tries: int = 3, on_delivery: Any = None) -> None:
+                 tries: int = 3, on_delivery: Any = None, private_ok: bool = False) -> None:
         self.factory, self.feeder, self.tries = factory, feeder, tries
+        self.private_ok = private_ok
         self.http = httpx.Client(timeout=timeout_s, follow_redirects=False)
         self.pool = ThreadPoolExecutor(4, thread_name_prefix="dempc-webhook")
         self.on_delivery = on_delivery  # called with True/False per notification
@@ -51,7 +76,13 @@ class Notifier:
         headers = {"Content-Type": "application/json"}
         if op.get("bearerToken"):
             headers["Authorization"] = "Bearer " + op["bearerToken"]
-        url, why = op["callbackUrl"], ""
+        url = op["callbackUrl"]
+        why = refusal(url, self.private_ok)
+        if why is not None:
+            log.warning("run %d: not calling %s: %s", run_id, url, why,
+                        extra={"run_id": run_id, "callback": url, "event": ev.id})
+            self._count(False)
+            return False
         for k in range(self.tries):
             try:
                 r = self.http.post(url, content=note.model_dump_json(exclude_none=True),

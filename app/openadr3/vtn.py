@@ -417,19 +417,25 @@ def _sub_out(s: OadrSubscription, client_id: str) -> Subscription:
         programID=s.program_id, objectOperations=s.object_operations, targets=s.targets)
 
 
-def _sub_fields(feeder: Feeder, body: SubscriptionIn) -> dict[str, Any]:
+def _sub_fields(feeder: Feeder, body: SubscriptionIn, private_ok: bool) -> dict[str, Any]:
+    from app.openadr3.notify import refusal
+
     if body.programID is not None and body.programID != program_id(feeder):
         raise Invalid(f"no program {body.programID!r}", "/programID")
+    for i, op in enumerate(body.objectOperations):
+        why = refusal(op.callbackUrl, private_ok)
+        if why is not None:
+            raise Invalid(why, f"/objectOperations/{i}/callbackUrl")
     return {"client_name": body.clientName, "program_id": body.programID,
             "object_operations": [o.model_dump(mode="json") for o in body.objectOperations],
             "targets": body.targets}
 
 
 def create_subscription(db: Session, feeder: Feeder, who: Principal, body: SubscriptionIn,
-                        now: datetime) -> Subscription:
+                        now: datetime, private_ok: bool = False) -> Subscription:
     s = OadrSubscription(feeder_id=feeder.id, client_pk=who.client_pk,
                          participant_id=who.participant_id, created_at=now, modified_at=now,
-                         **_sub_fields(feeder, body))
+                         **_sub_fields(feeder, body, private_ok))
     db.add(s)
     db.flush()
     return _sub_out(s, who.client_id)
@@ -469,9 +475,10 @@ def subscription(db: Session, feeder: Feeder, who: Principal, sid: str) -> Subsc
 
 
 def update_subscription(db: Session, feeder: Feeder, who: Principal, sid: str,
-                        body: SubscriptionIn, now: datetime) -> Subscription:
+                        body: SubscriptionIn, now: datetime, private_ok: bool = False
+                        ) -> Subscription:
     s = _own_sub(db, feeder, who, sid)
-    for k, v in _sub_fields(feeder, body).items():
+    for k, v in _sub_fields(feeder, body, private_ok).items():
         setattr(s, k, v)
     s.modified_at = now
     return _sub_out(s, _client_ids(db, [s])[s.client_pk])

@@ -237,11 +237,14 @@ _SUB_BODY = Body(openapi_examples={"webhook": {"summary": "Be told of new events
     summary="Subscribe a webhook to new events",
     description="When a run publishes, the VTN POSTs a notification (`objectType` EVENT, "
     "`operation` CREATE, the event) to `callbackUrl` for each new event the subscriber may "
-    "read, with `Authorization: Bearer <bearerToken>` when one is given.",
+    "read, with `Authorization: Bearer <bearerToken>` when one is given. A callback host "
+    "that does not resolve, or is inside a private network (unless the service allows "
+    "that), is 422.",
     responses=errors(*AUTH_ERRORS, 413) | ok(SUB_EXAMPLE, 201), **OUT)
 def create_subscription(body: Annotated[SubscriptionIn, _SUB_BODY], db: DbDep,
                         market: MarketDep, who: PrincipalDep) -> Subscription:
-    return vtn.create_subscription(db, market.feeder, who, body, market.clock.now())
+    return vtn.create_subscription(db, market.feeder, who, body, market.clock.now(),
+                                   market.settings.webhook_private_networks)
 
 
 @router.get("/subscriptions", response_model=list[Subscription],
@@ -267,7 +270,7 @@ def subscription(subscriptionID: ObjectID, db: DbDep, market: MarketDep, who: Pr
 def update_subscription(subscriptionID: ObjectID, body: Annotated[SubscriptionIn, _SUB_BODY],
                         db: DbDep, market: MarketDep, who: PrincipalDep) -> Subscription:
     return vtn.update_subscription(db, market.feeder, who, subscriptionID, body,
-                                   market.clock.now())
+                                   market.clock.now(), market.settings.webhook_private_networks)
 
 
 @router.delete("/subscriptions/{subscriptionID}", response_model=Subscription,
