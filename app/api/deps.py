@@ -45,7 +45,8 @@ def get_db(market: MarketDep) -> Iterator[Session]:
 DbDep = Annotated[Session, Depends(get_db, scope="function")]
 
 
-def _lookup(market: Market, token: str) -> Principal:
+def lookup_principal(market: Market, token: str) -> Principal:
+    """The principal of a token, from the database (AuthError if it is not valid)."""
     with market.factory() as db:
         return authenticate(db, token, market.clock.now())
 
@@ -61,7 +62,7 @@ async def get_principal(market: MarketDep,
         raise AuthError("invalid_request", "the Authorization header must be Bearer <token>")
     who = market.principals.get(token, market.clock.now())
     if who is None:
-        who = await run_in_threadpool(_lookup, market, token)
+        who = await run_in_threadpool(lookup_principal, market, token)
         market.principals.put(token, who)
     wait = market.limiter.check(who.client_id)
     if wait is not None:

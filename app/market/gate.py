@@ -25,7 +25,7 @@ def run_for(db: Session, feeder_id: str, t: datetime) -> Run | None:
 
 
 def gate_open(db: Session, feeder_id: str, t: datetime, now: datetime, lead_s: float) -> bool:
-    return now < gate_time(t, lead_s) and run_for(db, feeder_id, t) is None
+    return t not in closed(db, feeder_id, [t], now, lead_s)
 
 
 def closed(db: Session, feeder_id: str, ts: list[datetime], now: datetime, lead_s: float

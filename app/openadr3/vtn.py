@@ -153,8 +153,10 @@ def _events_of(db: Session, feeder: Feeder, pairs: list[tuple[int, int]]) -> lis
         return []
     run_ids = sorted({r for r, _ in pairs})
     runs = {r.id: r for r in db.scalars(select(Run).where(Run.id.in_(run_ids)))}
+    buses = sorted({b for _, b in pairs})
     rows: dict[tuple[int, int], list[BusResult]] = {}
-    for b in db.scalars(select(BusResult).where(BusResult.run_id.in_(run_ids))):
+    for b in db.scalars(select(BusResult).where(BusResult.run_id.in_(run_ids),
+                                                BusResult.bus.in_(buses))):
         rows.setdefault((b.run_id, b.bus), []).append(b)
     return [_event(feeder, runs[r], bus, rows[(r, bus)]) for r, bus in pairs
             if (r, bus) in rows]
@@ -165,9 +167,8 @@ def events(db: Session, feeder: Feeder, who: Principal, program: str | None,
     """The events ``who`` may read, newest run first (then by bus)."""
     if program is not None and program != program_id(feeder):
         return []
-    buses = visible_buses(db, who)
-    if targets:
-        wanted = {b for b in map(_bus_of_target, targets) if b is not None}
+    buses, wanted = visible_buses(db, who), _target_buses(targets)
+    if wanted is not None:
         buses = wanted if buses is None else buses & wanted
     q = (select(BusResult.run_id, BusResult.bus).join(Run, Run.id == BusResult.run_id)
          .where(Run.feeder_id == feeder.id, Run.status == "succeeded").distinct())
@@ -184,9 +185,9 @@ def event(db: Session, feeder: Feeder, who: Principal, eid: str) -> Event:
     run_id, bus = int(m.group(1)), int(m.group(2))
     buses = visible_buses(db, who)
     run = db.get(Run, run_id)
-    found = [] if (buses is not None and bus not in buses) or run is None or \
-        run.feeder_id != feeder.id or run.status != "succeeded" else \
-        _events_of(db, feeder, [(run_id, bus)])
+    visible = (buses is None or bus in buses) and run is not None and \
+        run.feeder_id == feeder.id and run.status == "succeeded"
+    found = _events_of(db, feeder, [(run_id, bus)]) if visible else []
     if not found:
         raise NotFound(f"no event {eid!r}")
     return found[0]
@@ -394,8 +395,12 @@ def reports(db: Session, feeder: Feeder, who: Principal, event: str | None,
     q = _reports_q(feeder, who, db)
     if event is not None:
         q = q.where(OadrReport.event_id == event)
-    rows = [r for r in db.scalars(q.order_by(OadrReport.id)) if client_name is None
-            or r.body.get("clientName") == client_name][skip:skip + limit]
+    q = q.order_by(OadrReport.id)
+    if client_name is None:  # else the name is inside each stored body: filtered here
+        rows = list(db.scalars(q.offset(skip).limit(limit)))
+    else:
+        rows = [r for r in db.scalars(q)
+                if r.body.get("clientName") == client_name][skip:skip + limit]
     return [_report_out(r) for r in rows]
 
 

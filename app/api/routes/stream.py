@@ -21,8 +21,8 @@ from fastapi.sse import EventSourceResponse, ServerSentEvent
 from sqlalchemy import select
 
 from app.api.common import AUTH_ERRORS, errors, local
-from app.api.deps import MarketDep, PrincipalDep
-from app.auth import AuthError, Principal, authenticate
+from app.api.deps import MarketDep, PrincipalDep, lookup_principal
+from app.auth import AuthError, Principal
 from app.clock import iso
 from app.market import announcements
 from app.models import BusResult, ClearedVirtualGeneration, Participant, Run
@@ -121,8 +121,7 @@ def _start(market: Market, last_event_id: str | None) -> int:
 
 def _still_valid(market: Market, token: str) -> bool:
     try:
-        with market.factory() as db:
-            authenticate(db, token, market.clock.now())
+        lookup_principal(market, token)
         return True
     except AuthError:
         return False
