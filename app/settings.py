@@ -39,6 +39,8 @@ class Settings(BaseSettings):
         None, description="The first operator's client_secret (at least 16 characters)"
     )
     token_ttl_seconds: int = Field(3600, ge=60, description="Access-token lifetime")
+    session_ttl_seconds: int = Field(
+        8 * 3600, ge=60, description="How long a sign-in to the dashboard or portal lasts")
     rate_limit_per_minute: int = Field(
         600, ge=0, description="Requests per client per minute (0: no limit)"
     )

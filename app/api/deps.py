@@ -14,6 +14,7 @@ from sqlalchemy.orm import Session
 from app.auth import AuthError, Principal, authenticate
 from app.market.errors import Forbidden, MarketError
 from app.service import Market
+from app.web.sessions import CSRF_HEADER, SAFE_METHODS, SESSION_COOKIE, csrf_ok
 
 oauth2 = OAuth2(
     flows=OAuthFlows(clientCredentials=OAuthFlowClientCredentials(
@@ -51,15 +52,31 @@ def lookup_principal(market: Market, token: str) -> Principal:
         return authenticate(db, token, market.clock.now())
 
 
-async def get_principal(market: MarketDep,
-                        authorization: Annotated[str | None, Depends(oauth2)]) -> Principal:
-    """The caller (async: a token seen in the last seconds costs no thread and no query)."""
+def caller_token(request: Request, authorization: str | None) -> str:
+    """The caller's access token: the bearer token, else the pages' session cookie (then a
+    state-changing request must carry the session's CSRF token, ``app.web.sessions``)."""
     if not authorization:
-        raise AuthError("invalid_request", "send Authorization: Bearer <access_token>")
+        session = request.cookies.get(SESSION_COOKIE)
+        if not session:
+            raise AuthError("invalid_request", "send Authorization: Bearer <access_token>")
+        if request.method not in SAFE_METHODS and not csrf_ok(
+                session, request.headers.get(CSRF_HEADER)):
+            raise Forbidden(f"a request signed in by the session cookie needs the session's "
+                            f"{CSRF_HEADER} header", None,
+                            errors=[{"header": CSRF_HEADER, "detail": "missing or wrong"}])
+        return session
     scheme, _, token = authorization.partition(" ")
     token = token.strip()
     if scheme.lower() != "bearer" or not token:
         raise AuthError("invalid_request", "the Authorization header must be Bearer <token>")
+    return token
+
+
+async def get_principal(request: Request, market: MarketDep,
+                        authorization: Annotated[str | None, Depends(oauth2)]) -> Principal:
+    """The caller (async: a token seen in the last seconds costs no thread and no query)."""
+    token = caller_token(request, authorization)
+    request.state.token = token  # the event stream checks it again while it lasts
     who = market.principals.get(token, market.clock.now())
     if who is None:
         who = await run_in_threadpool(lookup_principal, market, token)

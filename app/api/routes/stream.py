@@ -15,7 +15,7 @@ from collections.abc import AsyncIterator
 from typing import Annotated, Any
 
 import anyio
-from fastapi import APIRouter, Header
+from fastapi import APIRouter, Header, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 from sqlalchemy import select
@@ -141,14 +141,13 @@ def _still_valid(market: Market, token: str) -> bool:
         "text/event-stream": {"schema": {"type": "string"}, "example": EXAMPLE}}}},
 )
 async def stream(
-    market: MarketDep, who: PrincipalDep,
-    authorization: Annotated[str, Header(include_in_schema=False)] = "",
+    request: Request, market: MarketDep, who: PrincipalDep,
     last_event_id: Annotated[str | None, Header(
         alias="Last-Event-ID", max_length=20, description="The id of the last event seen",
         examples=["17"])] = None,
 ) -> AsyncIterator[ServerSentEvent]:
     cursor = Cursor(await run_in_threadpool(_start, market, last_event_id))
-    token = authorization.partition(" ")[2].strip()
+    token = request.state.token  # the bearer token or the pages' session
     checked = time.monotonic()
     yield ServerSentEvent(comment="dempc-market stream", retry=2000)
     while not market.closed:
