@@ -263,7 +263,8 @@ def execute_run(factory: sessionmaker[Session], engine: ClearingEngine, run_id: 
                         run_id, iso(t), run.status, extra=ctx)
             return run
         run.build_seconds = build
-        run.settings = run.settings | {"warm_start_from_run_id": warm_from}
+        run.settings = run.settings | {"warm_start_from_run_id": warm_from,
+                                       "centralized_check": engine.check}
         if result is not None:
             run.iterations = int(result.iterations)
             run.consensus_violation = _finite(result.consensus_violation)

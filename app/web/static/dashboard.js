@@ -205,7 +205,7 @@
     })));
   }
 
-  async function openConvergence(runId) {
+  async function openConvergence(runId, focus = true) {
     state.selectedRun = runId;
     const [r, h] = await Promise.all([M.api(`/v1/runs/${runId}`), M.api(`/v1/runs/${runId}/history`)]);
     const panel = document.getElementById("convergence");
@@ -237,7 +237,7 @@
         { label: "consensus violation", stroke: "#d62728", width: 2, points: { show: true } },
         { label: "objective gap", stroke: "#1f77b4", width: 2, points: { show: true } }],
     }, [x, its.map((i) => Math.max(i.consensus_violation, 1e-16)), gaps], node);
-    document.getElementById("convergence-title").focus();
+    if (focus) document.getElementById("convergence-title").focus();
   }
 
   async function showParticipants() {
@@ -263,6 +263,26 @@
       M.el("td", { text: M.usd(st.payment_usd) }), M.el("td", { text: M.usd(st.cost_usd) }), M.el("td", { text: M.usd(st.surplus_usd) })));
   }
 
+  /* The centralized check of an ALADIN run is solved after the run is published: ask for
+     it again until it is there (a few seconds), then show the gap. */
+  let checking = null;
+  function awaitCheck() {
+    const r = state.runs.find((x) => x.status === "succeeded");
+    if (!r || r.centralized_check || !r.settings.centralized_check || r.price_source === "centralized" || checking === r.id) return;
+    checking = r.id;
+    let tries = 0;
+    const poll = async () => {
+      const now = await M.api(`/v1/runs/${r.id}`);
+      if (now.centralized_check) {
+        Object.assign(r, now);
+        showLastRun();
+        showRuns();
+        if (state.selectedRun === r.id) openConvergence(r.id, false);
+      } else if (++tries < 60 && checking === r.id) setTimeout(poll, 1000);
+    };
+    setTimeout(poll, 500);
+  }
+
   let refreshing = null;
   async function refresh() {
     const c = await M.showClock();
@@ -274,6 +294,7 @@
     drawCharts();
     showLastRun();
     showRuns();
+    awaitCheck();
     await showParticipants();
     document.body.dataset.refreshedAt = new Date().toISOString();
     document.body.dataset.lastRun = state.runs.length ? String(state.runs[0].id) : "";

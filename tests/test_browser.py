@@ -1,0 +1,446 @@
+"""The dashboard and the portal in a real browser: Debian's Chromium (/usr/bin/chromium)
+driven by Playwright for Python, against the service over real HTTP on the stepped replay
+clock (``--replay --speed 0``: the scheduler moves the clock gate to gate once the devices
+have bid).
+
+The market of this module: three participants; the operator clears 11:00 EDT, the service
+is then "down" for two intervals (the scheduler records them missed), and the scheduler
+clears the following intervals as the participants bid, one of them on an infeasible load
+forecast (it falls back to the previous plan). ALADIN runs are checked against the
+centralized solve.
+
+Screenshots go to ``build/screenshots/`` (or ``$DEMPC_SCREENSHOT_DIR``): look at them.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from market_api import (
+    OPERATOR_ID,
+    OPERATOR_SECRET,
+    REPO,
+    STEP,
+    T0,
+    MarketClient,
+    bid,
+    live_market,
+)
+
+from app.clock import iso
+from app.scheduler import Scheduler
+
+CHROMIUM = "/usr/bin/chromium"
+playwright_api = pytest.importorskip("playwright.sync_api")
+if not Path(CHROMIUM).exists():
+    pytest.skip("Debian's chromium is not installed (.ci/run installs it: apt-get install "
+                "chromium chromium-driver)", allow_module_level=True)
+
+# As root and on a machine with no network: no sandbox, no GPU, no calls home.
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+SHOTS = Path(os.environ.get("DEMPC_SCREENSHOT_DIR", REPO / "build" / "screenshots"))
+DESKTOP, PHONE = {"width": 1280, "height": 900}, {"width": 390, "height": 844}
+PEOPLE = ((2, "Dartmouth dorm"), (6, "Lebanon High School"), (10, "Co-op market"))
+
+
+def _t(s: str) -> datetime:
+    return datetime.fromisoformat(s.replace("Z", "+00:00"))
+
+
+@dataclass
+class Live:
+    url: str
+    m: MarketClient
+    participants: list[dict[str, Any]]
+    headers: list[dict[str, str]]
+    scheduler: Scheduler
+
+    def api(self, path: str, headers: dict[str, str] | None = None, **params: Any) -> Any:
+        r = self.m.client.get(path, params=params, headers=headers or self.m.operator())
+        assert r.status_code == 200, r.text
+        return r.json()
+
+    def step(self, infeasible: bool = False) -> dict[str, Any]:
+        """The devices bid for the next open interval; the scheduler clears it. Returns the
+        run once published (and, for ALADIN, checked against the centralized solve)."""
+        t = self.api("/v1/clock")["next_open_interval"]
+        if infeasible:  # 50 MW at bus 6: more than the substation can import
+            r = self.m.client.post("/v1/forecasts", headers=self.m.operator(), json={
+                "interval_start": t, "bus": 6, "load_p_mw": 50.0, "load_q_mvar": 20.0})
+            assert r.status_code == 201, r.text
+        for h in self.headers:
+            r = self.m.client.post("/v1/bids", json=bid(_t(t), p_flex_mw=0.15), headers=h)
+            assert r.status_code == 201, r.text
+        return self.wait_for(t)
+
+    def wait_for(self, t: str, timeout_s: float = 300) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            runs = self.api("/v1/runs", start=t, end=iso(_t(t) + STEP))["items"]
+            if runs and runs[0]["status"] in ("succeeded", "failed") and (
+                    runs[0]["price_source"] != "aladin" or runs[0]["centralized_check"]):
+                return runs[0]
+            time.sleep(0.1)
+        raise AssertionError(f"no run published for {t}")
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
+    tmp = tmp_path_factory.mktemp("browser")
+    with live_market(tmp, centralized_check=True) as (url, m):
+        ps = [m.register(bus=b, name=n) for b, n in PEOPLE]
+        hs = [m.login(p) for p in ps]
+        for h in hs:
+            assert m.client.post("/v1/bids", json=bid(T0), headers=h).status_code == 201
+        first = m.clear()  # the operator clears 11:00 by hand
+        assert first["status"] == "succeeded"
+        # The service is down for two intervals; the scheduler then records them missed.
+        m.clock.advance(3 * STEP)
+        sched = Scheduler(m.app.state.market, wait_for=("bids",), ready_timeout_s=900)
+        sched.start()
+        live = Live(url, m, ps, hs, sched)
+        try:
+            live.step()
+            fallback = live.step(infeasible=True)
+            assert fallback["price_source"] == "previous_plan", fallback
+            live.step()
+            yield live
+        finally:
+            sched.stop()
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    with playwright_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        yield b
+        b.close()
+
+
+class Page:
+    """A browser tab of its own (own cookies) that records every script error and every
+    request, so a test can check that none failed and nothing left the machine."""
+
+    def __init__(self, browser: Any, live: Live, viewport: dict[str, int]) -> None:
+        self.live = live
+        self.context = browser.new_context(viewport=viewport)
+        self.page = self.context.new_page()
+        self.page.set_default_timeout(30_000)
+        self.errors: list[str] = []
+        self.requests: list[str] = []
+        self.page.on("pageerror", lambda e: self.errors.append(str(e)))
+        # (An answer of 4xx is logged as "Failed to load resource": the tests check those.)
+        self.page.on("console", lambda m: self.errors.append(m.text) if m.type == "error"
+                     and not m.text.startswith("Failed to load resource") else None)
+        self.page.on("request", lambda r: self.requests.append(r.url))
+
+    def sign_in(self, client_id: str, secret: str) -> None:
+        self.page.goto(self.live.url + "/login")
+        self.page.fill("#client_id", client_id)
+        self.page.fill("#client_secret", secret)
+        self.page.click("#sign-in")
+
+    def shot(self, name: str, full: bool = True) -> Path:
+        path = SHOTS / name
+        self.page.screenshot(path=str(path), full_page=full)
+        return path
+
+    def close(self) -> None:
+        assert not self.errors, self.errors
+        off = [u for u in self.requests if not u.startswith(self.live.url)
+               and not u.startswith("data:")]
+        assert not off, f"requests off the machine: {off}"
+        self.context.close()
+
+
+@pytest.fixture
+def tab(browser: Any, live: Live) -> Iterator[Page]:
+    t = Page(browser, live, DESKTOP)
+    yield t
+    t.close()
+
+
+def _dashboard(tab: Page) -> Any:
+    tab.sign_in(OPERATOR_ID, OPERATOR_SECRET)
+    tab.page.wait_for_url("**/dashboard")
+    tab.page.wait_for_selector("#participants-table tbody tr")
+    return tab.page
+
+
+def test_wrong_credentials_show_an_error_not_a_blank_page(tab: Page) -> None:
+    tab.sign_in(OPERATOR_ID, "not-the-operator-secret")
+    err = tab.page.locator("#login-error")
+    assert err.is_visible()
+    assert "Wrong client ID or client secret" in err.inner_text()
+    assert tab.page.url.endswith("/login")
+    assert tab.page.get_attribute("#client_id", "aria-invalid") == "true"
+    assert tab.page.input_value("#client_id") == OPERATOR_ID  # kept, the secret is not
+    assert tab.page.input_value("#client_secret") == ""
+    assert not any(c["name"] == "dempc_session" for c in tab.context.cookies())
+    tab.shot("login-wrong-credentials.png")
+
+
+def test_the_session_cookie_is_http_only_and_same_site_strict(tab: Page, live: Live) -> None:
+    _dashboard(tab)
+    (c,) = [c for c in tab.context.cookies() if c["name"] == "dempc_session"]
+    assert c["httpOnly"] and c["sameSite"] == "Strict" and c["path"] == "/"
+    assert not c["secure"]  # served over plain HTTP here; over TLS it is Secure
+    assert tab.page.evaluate("document.cookie").find("dempc_session") < 0  # no script sees it
+    # The pages' own API calls use it; a state-changing one without the CSRF header is 403.
+    r = tab.page.request.post(live.url + "/v1/market/suspend", data={"reason": "csrf test"})
+    assert r.status == 403 and r.json()["errors"][0]["header"] == "X-CSRF-Token"
+    assert live.api("/v1/market")["suspended"] is False
+
+
+def test_the_dashboard_shows_the_feeder_coloured_by_lmp_with_voltage_on_hover(
+        tab: Page, live: Live) -> None:
+    page = _dashboard(tab)
+    feeder = live.api("/v1/feeder")
+    assert page.locator("#oneline .bus").count() == len(feeder["buses"]) == 13
+    assert page.locator("#oneline .branch").count() == len(feeder["branches"])
+    assert page.locator("#oneline .branch.tie").count() == 1
+    assert page.locator("#oneline [data-area]").count() == 2
+    assert page.locator("#oneline .participant").count() == 3
+    # The colours are the binding interval's LMPs (the newest run's), and differ by bus.
+    newest = live.api("/v1/runs", status="succeeded", limit=1)["items"][0]
+    prices = {p["bus"]: p["lmp_usd_per_mwh"] for p in live.api(
+        "/v1/prices", run_id=newest["id"], binding="true")["items"]}
+    page.wait_for_function("id => document.querySelector('#diagram-interval')"
+                           ".textContent.includes('run ' + id)", arg=newest["id"])
+    fills = set()
+    for b in (0, 6, 12):
+        g = page.locator(f'#oneline .bus[data-bus="{b}"]')
+        assert float(g.get_attribute("data-lmp")) == pytest.approx(prices[b], abs=1e-9)
+        fills.add(g.locator("circle").get_attribute("fill"))
+    assert len(fills) == 3 and "#ccc" not in fills
+    # |V| on hover, as the run's dispatch has it.
+    disp = live.api("/v1/dispatch", run_id=newest["id"], binding="true")["items"][0]
+    vm6 = next(b["vm_pu"] for b in disp["buses"] if b["bus"] == 6)
+    page.hover('#oneline .bus[data-bus="6"] circle')
+    tip = page.locator("#bus-tip")
+    assert tip.is_visible()
+    text = tip.inner_text()
+    assert f"|V| {vm6:.4f} pu" in text and f"LMP {prices[6]:.2f} $/MWh" in text
+    assert "Lebanon High School" in text
+    tab.shot("dashboard-bus-hover.png", full=False)
+    # The day's charts: uPlot drew them (a canvas each, a legend with every series).
+    for chart, series in (("chart-lmp", 14), ("chart-power", 4), ("chart-vg", 3)):
+        assert page.locator(f"#{chart} canvas").count() == 1
+        assert page.locator(f"#{chart} .u-legend .u-series").count() == series + 1
+    # The last run, as the API has it.
+    last = live.api("/v1/runs", limit=1)["items"][0]
+    assert page.inner_text("#last-run-id") == f"#{last['id']}"
+    assert page.inner_text("#last-run-source") == last["price_source"]
+    tab.shot("dashboard-1280.png")
+
+
+def test_the_runs_list_marks_missed_and_fallback_runs(tab: Page, live: Live) -> None:
+    page = _dashboard(tab)
+    runs = live.api("/v1/runs")["items"]
+    missed = [r for r in runs if r["status"] == "missed"]
+    fallback = [r for r in runs if r["fallback"]]
+    assert len(missed) == 2 and len(fallback) == 1
+    rows = page.locator("#runs-table tbody tr")
+    assert rows.count() == len(runs)
+    for r in missed:
+        row = page.locator(f'#runs-table tr[data-key="{r["id"]}"]')
+        assert "missed" in row.get_attribute("class")
+        assert row.locator(".badge.missed").count() == 1
+    row = page.locator(f'#runs-table tr[data-key="{fallback[0]["id"]}"]')
+    assert "fallback" in row.get_attribute("class")
+    assert row.locator(".badge.fallback").count() == 1
+    assert "previous_plan" in row.inner_text()
+
+
+def test_the_page_changes_after_the_next_run_without_a_reload(tab: Page, live: Live) -> None:
+    page = _dashboard(tab)
+    before = int(page.inner_text("#last-run-id").lstrip("#"))
+    page.evaluate("window.__same_page = true")  # gone if the page were reloaded
+    run = live.step()
+    assert run["id"] > before
+    page.wait_for_function("id => document.querySelector('#last-run-id').textContent === "
+                           "'#' + id", arg=run["id"], timeout=60_000)
+    assert page.evaluate("window.__same_page") is True
+    assert page.locator(f'#runs-table tr[data-key="{run["id"]}"]').count() == 1
+    assert f"run {run['id']}" in page.inner_text("#diagram-interval")
+    assert "Run " in page.inner_text("#live")  # announced to screen readers
+    page.wait_for_function("() => !document.querySelector('#last-run').textContent"
+                           ".includes('not checked')")
+    tab.shot("dashboard-after-next-run.png")
+
+
+def test_a_runs_convergence_opens_with_its_iterations(tab: Page, live: Live) -> None:
+    page = _dashboard(tab)
+    run = next(r for r in live.api("/v1/runs")["items"] if r["price_source"] == "aladin"
+               and r["centralized_check"])
+    history = live.api(f"/v1/runs/{run['id']}/history")["iterations"]
+    page.click(f'.convergence-button[data-run="{run["id"]}"]')
+    panel = page.locator("#convergence")
+    panel.wait_for(state="visible")
+    page.wait_for_function("n => document.querySelectorAll('#convergence-table tbody tr')"
+                           ".length === n", arg=len(history))
+    assert page.inner_text("#convergence-run") == f"#{run['id']}"
+    assert page.locator("#chart-convergence canvas").count() == 1
+    ref = run["centralized_check"]["objective_usd_per_h"]
+    last = page.locator("#convergence-table tbody tr").last.locator("td")
+    assert float(last.nth(1).inner_text()) == pytest.approx(history[-1]["objective"], abs=1e-6)
+    gap = abs(history[-1]["objective"] - ref) / abs(ref)
+    assert float(last.nth(2).inner_text()) == pytest.approx(gap, rel=0.06)
+    assert float(last.nth(3).inner_text()) == pytest.approx(
+        history[-1]["consensus_violation"], rel=0.06)
+    assert page.evaluate("document.activeElement.id") == "convergence-title"
+    panel.screenshot(path=str(SHOTS / "run-convergence.png"))
+
+
+def _portal(tab: Page, who: dict[str, Any]) -> Any:
+    tab.sign_in(who["client_id"], who["client_secret"])
+    tab.page.wait_for_url("**/portal")
+    tab.page.wait_for_selector("#prices-table tbody tr")
+    return tab.page
+
+
+def test_a_participant_posts_a_bid_through_the_form_and_sees_it(tab: Page, live: Live) -> None:
+    me = live.participants[1]
+    page = _portal(tab, me)
+    assert me["name"] in page.inner_text("#portal-title")
+    # Bad input: the API's problem names the field, and the form marks it.
+    page.fill("#bid-p", "-1")
+    page.click("#bid-submit")
+    page.wait_for_selector("#bid-result.bad")
+    assert "Most you give up" in page.inner_text("#bid-result")
+    assert page.get_attribute("#bid-p", "aria-invalid") == "true"
+    tab.shot("portal-bid-refused.png", full=False)
+    # A good one, for the second open interval.
+    interval = page.locator("#bid-interval option").nth(2).get_attribute("value")
+    page.select_option("#bid-interval", interval)
+    page.fill("#bid-a", "12.5")
+    page.fill("#bid-b", "41")
+    page.fill("#bid-p", "0.27")
+    page.click("#bid-submit")
+    page.wait_for_selector("#bid-result.ok")
+    stored = max(live.api("/v1/bids", headers=live.headers[1], limit=1000)["items"],
+                 key=lambda b: b["id"])
+    assert (stored["interval_start"], stored["a_usd_per_mw2h"], stored["b_usd_per_mwh"],
+            stored["p_flex_mw"]) == (interval, 12.5, 41.0, 0.27)
+    assert f"Bid #{stored['id']} accepted" in page.inner_text("#bid-result")
+    row = page.locator(f'#bids-table tr[data-key="{stored["id"]}"]')
+    assert row.count() == 1 and "0.270" in row.inner_text() and "12.50" in row.inner_text()
+    assert page.get_attribute("#bid-p", "aria-invalid") is None
+    # Its prices, cleared virtual generation and settlement are the API's.
+    st = live.api("/v1/settlements", headers=live.headers[1], day="2026-07-15")
+    assert page.inner_text("#settle-payment") == f"${float(st['payment_usd']):.2f}"
+    prices = live.api("/v1/prices", headers=live.headers[1], bus=6)["items"]
+    assert page.locator("#prices-table tbody tr").count() == len(prices)
+    assert page.locator("#prices-table .badge.binding").count() == sum(
+        p["binding"] for p in prices)
+    assert page.locator("#vg-table tbody tr").count() >= 1
+    tab.shot("portal-1280.png")
+
+
+def test_a_participant_cannot_reach_another_participants_data(tab: Page, live: Live) -> None:
+    me, other = live.participants[1], live.participants[0]
+    page = _portal(tab, me)
+    text = page.inner_text("body")
+    assert other["name"] not in text and PEOPLE[2][1] not in text
+    page.goto(live.url + "/dashboard")  # the operator's page: back to the portal
+    assert page.url.endswith("/portal")
+    req = page.request  # the session's cookie, as the page's scripts would send it
+    assert req.get(live.url + "/v1/overview").status == 403
+    assert req.get(live.url + f"/v1/participants/{other['id']}").status in (403, 404)
+    assert [p["participant_id"] for p in req.get(live.url + "/v1/feeder").json()[
+        "participants"]] == [me["id"]]
+    theirs = req.get(live.url + "/v1/bids", params={"participant_id": other["id"]})
+    assert theirs.status in (200, 403)
+    if theirs.status == 200:
+        assert all(b["participant_id"] == me["id"] for b in theirs.json()["items"])
+    st = req.get(live.url + "/v1/settlements", params={
+        "day": "2026-07-15", "participant_id": other["id"]}).json()
+    assert [p["participant_id"] for p in st["participants"]] in ([me["id"]], [])
+    vg = req.get(live.url + "/v1/dispatch").json()["items"]
+    assert all(v["participant_id"] == me["id"] for i in vg for v in i["virtual_generation"])
+
+
+def test_keyboard_alone_signs_in_and_reaches_buses_and_a_runs_convergence(
+        tab: Page, live: Live) -> None:
+    page = tab.page
+    page.goto(live.url + "/login")
+    assert page.evaluate("document.activeElement.id") == "client_id"  # autofocus
+    page.keyboard.type(OPERATOR_ID)
+    page.keyboard.press("Tab")
+    page.keyboard.type(OPERATOR_SECRET)
+    page.keyboard.press("Enter")
+    page.wait_for_url("**/dashboard")
+    page.wait_for_selector("#runs-table .convergence-button")
+    page.keyboard.press("Tab")
+    assert page.evaluate("document.activeElement.className") == "skip"
+    seen: list[str] = []
+    for _ in range(40):  # Tab on until a bus of the diagram has the focus
+        page.keyboard.press("Tab")
+        seen.append(page.evaluate("document.activeElement.id || document.activeElement"
+                                  ".getAttribute('class') || document.activeElement.tagName"))
+        if page.evaluate("document.activeElement.classList.contains('bus')"):
+            break
+    else:
+        raise AssertionError(f"no bus reached by Tab: {seen}")
+    assert "sign-out" in seen  # the header's button came first
+    assert page.locator("#bus-tip").is_visible()
+    assert "|V|" in page.inner_text("#bus-tip")
+    bus = page.evaluate("document.activeElement.dataset.bus")
+    assert f"Bus {bus} " in page.inner_text("#bus-tip")
+    tab.shot("dashboard-keyboard-focus.png", full=False)
+    for _ in range(80):  # on to the first run's Convergence button, and Enter
+        page.keyboard.press("Tab")
+        if page.evaluate("document.activeElement.classList.contains('convergence-button')"):
+            break
+    else:
+        raise AssertionError("no Convergence button reached by Tab")
+    run = page.evaluate("document.activeElement.dataset.run")
+    page.keyboard.press("Enter")
+    page.locator("#convergence").wait_for(state="visible")
+    page.wait_for_function("() => document.activeElement.id === 'convergence-title'")
+    assert page.inner_text("#convergence-run") == f"#{run}"
+
+
+def test_a_phone_width_fits_both_pages(browser: Any, live: Live) -> None:
+    for who, name in ((None, "dashboard-390.png"),
+                      (live.participants[1], "portal-390.png")):
+        t = Page(browser, live, PHONE)
+        try:
+            if who is None:
+                _dashboard(t)
+            else:
+                _portal(t, who)
+            t.page.wait_for_timeout(300)  # the charts follow the width
+            page = t.page
+            assert page.evaluate("document.documentElement.scrollWidth") <= PHONE["width"]
+            for chart in page.locator(".chart canvas").all():
+                box = chart.bounding_box()
+                assert box is not None and box["x"] >= 0
+                assert box["x"] + box["width"] <= PHONE["width"] + 1
+            t.shot(name)
+        finally:
+            t.close()
+
+
+def test_signing_out_ends_the_session(tab: Page, live: Live) -> None:
+    page = _dashboard(tab)
+    (cookie,) = [c for c in tab.context.cookies() if c["name"] == "dempc_session"]
+    page.click("#sign-out")
+    page.wait_for_url("**/login?signed_out=1")
+    assert "signed out" in page.inner_text("#login-notice")
+    page.goto(live.url + "/dashboard")
+    assert "/login" in page.url
+    # The old cookie no longer opens anything, and bearer tokens still work.
+    r = httpx.get(live.url + "/v1/runs", cookies={"dempc_session": cookie["value"]})
+    assert r.status_code == 401
+    assert live.api("/v1/runs", limit=1)["items"]
