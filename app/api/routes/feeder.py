@@ -27,7 +27,7 @@ class BusOut(BaseModel):
     area: int = Field(description="The control area (an ALADIN agent) the bus belongs to")
     x: float = Field(description="One-line diagram column, from the topology (tidy tree)")
     y: int = Field(description="One-line diagram row: branches from the substation")
-    parent: int | None = Field(description="The bus it hangs from in the diagram's tree")
+    parent: int | None = Field(None, description="The bus it hangs from in the diagram's tree")
     substation: bool
     load_mw: float = Field(description="The case's nominal load at the bus")
     pv_mw: float = Field(description="The PV capacity at the bus")

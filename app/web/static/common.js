@@ -97,7 +97,7 @@ const Market = (() => {
       width, height, series: [{}, ...series],
       tzDate: (ts) => uPlot.tzDate(new Date(ts * 1e3), tz),
       scales: { x: { time: true }, ...(extra.scales || {}) },
-      axes: extra.axes || [{}, { size: 55 }],
+      axes: extra.axes || [{ space: 80 }, { size: 55 }],
       legend: { live: true },
       cursor: { drag: { x: true, y: false } },
     };
