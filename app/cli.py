@@ -537,17 +537,19 @@ def demo(
     speed: Annotated[float, typer.Option(help="Simulated seconds per wall second (0: as "
                                          "fast as the solves allow)")] = 60.0,
     date: Annotated[str, typer.Option(help="The replayed day")] = "2026-07-15",
+    hold: Annotated[bool, typer.Option("--hold", help="Then keep the market going (its "
+                                       "dashboard open) until Ctrl-C")] = False,
 ) -> None:
     """The market running by itself on the shipped day: the service on a replay clock and
     simulated devices (7 participants, an operator feed, a field simulator) that speak HTTP
-    only. Prints one line per cleared interval and a summary."""
+    only. Prints one line per cleared interval, the dashboard's address and a summary."""
     from app.demo import run_demo
 
     if intervals < 1:
         _fail("--intervals: at least 1", 2)
     _replay_clock(date, start, speed, "America/New_York", 60.0)  # checks the options
     try:
-        summary = run_demo(intervals, start, speed, date, out=typer.echo)
+        summary = run_demo(intervals, start, speed, date, out=typer.echo, hold=hold)
     except RuntimeError as exc:
         _fail(str(exc), 1)
     if summary["succeeded"] < summary["intervals"]:

@@ -285,9 +285,11 @@ class Cleared:
 
 
 def run_demo(intervals: int, start: str, speed: float, day: str = "2026-07-15",
-             out: Callable[[str], None] = print, feeder_name: str = "lebanon13") -> dict:
+             out: Callable[[str], None] = print, feeder_name: str = "lebanon13",
+             hold: bool = False) -> dict:
     """Run the demo for ``intervals`` cleared intervals; returns the summary and the
-    cleared intervals (``cleared``: run, LMPs, VG)."""
+    cleared intervals (``cleared``: run, LMPs, VG). With ``hold``, the market then goes on
+    (devices and all) until Ctrl-C, for a look at its dashboard."""
     folder = Path(tempfile.mkdtemp(prefix="dempc-demo-"))
     op_id, op_secret = "demo-operator", secrets.token_urlsafe(24)
     env = os.environ | {
@@ -302,6 +304,8 @@ def run_demo(intervals: int, start: str, speed: float, day: str = "2026-07-15",
     try:
         out(f"dempc demo: {feeder_name}, replay of {day} from {start} at speed {speed:g}")
         out(f"  API docs: {svc.url}/docs    (database {folder / 'demo.db'})")
+        out(f"  dashboard: {svc.url}/dashboard    (sign in as {op_id}, client secret "
+            f"{op_secret})")
         op = Api(svc.url, op_id, op_secret)
         poll = 0.02 if speed == 0 else min(0.25, max(0.02, 30.0 / max(speed, 1e-9)))
         for j, (bus, _) in enumerate(_case_demand(feeder)):
@@ -320,6 +324,13 @@ def run_demo(intervals: int, start: str, speed: float, day: str = "2026-07-15",
                        for c in cleared})
         payments = sum((Decimal(op.call("GET", "/v1/settlements", params={
             "day": d.isoformat()}).json()["payment_usd"]) for d in days), Decimal(0))
+        if hold:  # (Ctrl-C in a terminal stops the service too: the summary is made)
+            out(f"  the market goes on: {svc.url}/dashboard (Ctrl-C stops it)")
+            try:
+                while svc.proc.poll() is None:
+                    time.sleep(0.5)
+            except KeyboardInterrupt:
+                pass
     finally:
         stop.set()
         for d in devices:

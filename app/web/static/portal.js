@@ -123,7 +123,7 @@
         const label = input ? form.querySelector(`label[for="${input.id}"]`).textContent : name;
         named.push(`${label}: ${er.detail}`);
       }
-      out.textContent = `Not accepted (${e.status}): ${e.message}` + (named.length ? ". " + named.join("; ") : "");
+      out.textContent = `Not accepted (${e.status}): ` + (named.length ? named.join("; ") : e.message);
       const bad = form.querySelector("[aria-invalid]");
       if (bad) bad.focus();
     }
