@@ -27,9 +27,10 @@ def test_the_demo_at_speed_0_clears_what_simulate_does(lebanon13, lebanon13_prof
         vg = np.array([c.vg[i] for i in ids])
         np.testing.assert_allclose(lmp, st.plan.lmp_usd_per_mwh[0], rtol=0, atol=1e-6)
         np.testing.assert_allclose(vg, st.plan.pvg_mw[0], rtol=0, atol=1e-6)
-    # The operator's view of it: one line per interval, then the summary.
-    assert lines[2].startswith("11:00 EDT  aladin") and "on time" in lines[2]
-    assert len(lines) == 2 + N + 1 and lines[-1].strip().startswith(f"{N} intervals cleared")
+    # The operator's view of it: where the dashboard is, one line per interval, the summary.
+    assert "/dashboard" in lines[2] and "sign in as demo-operator" in lines[2]
+    assert lines[3].startswith("11:00 EDT  aladin") and "on time" in lines[3]
+    assert len(lines) == 3 + N + 1 and lines[-1].strip().startswith(f"{N} intervals cleared")
 
 
 def test_dempc_demo_checks_its_options():
