@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 from typing import Any
+from zoneinfo import ZoneInfo
 
 import httpx
 import pytest
@@ -49,7 +50,8 @@ FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-
          "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 SHOTS = Path(os.environ.get("DEMPC_SCREENSHOT_DIR", REPO / "build" / "screenshots"))
 DESKTOP, PHONE = {"width": 1280, "height": 900}, {"width": 390, "height": 844}
-PEOPLE = ((2, "Dartmouth dorm"), (6, "Lebanon High School"), (10, "Co-op market"))
+# (A name with markup in it is shown as text, never as markup.)
+PEOPLE = ((2, "Dartmouth dorm"), (6, "Lebanon High School"), (10, "Co-op <b>market</b> & deli"))
 
 
 def _t(s: str) -> datetime:
@@ -211,6 +213,9 @@ def test_the_dashboard_shows_the_feeder_coloured_by_lmp_with_voltage_on_hover(
     assert page.locator("#oneline .branch.tie").count() == 1
     assert page.locator("#oneline [data-area]").count() == 2
     assert page.locator("#oneline .participant").count() == 3
+    assert page.locator("#participants-table b, #oneline b").count() == 0
+    assert PEOPLE[2][1] in page.inner_text("#participants-table")
+    assert page.locator("#oneline .participant", has_text=PEOPLE[2][1]).count() == 1
     # The colours are the binding interval's LMPs (the newest run's), and differ by bus.
     newest = live.api("/v1/runs", status="succeeded", limit=1)["items"][0]
     prices = {p["bus"]: p["lmp_usd_per_mwh"] for p in live.api(
@@ -345,6 +350,27 @@ def test_a_participant_posts_a_bid_through_the_form_and_sees_it(tab: Page, live:
         p["binding"] for p in prices)
     assert page.locator("#vg-table tbody tr").count() >= 1
     tab.shot("portal-1280.png")
+
+
+def test_the_portal_follows_the_next_run_without_a_reload(tab: Page, live: Live) -> None:
+    page = _portal(tab, live.participants[1])
+    page.evaluate("window.__same_page = true")
+    run = live.step()
+    binding = f"{_local(run['interval_start'])}"
+    page.wait_for_function(  # the new binding interval heads the prices and VG tables
+        "t => [...document.querySelectorAll('#prices-table tr.current td, #vg-table tr.current"
+        " td')].filter(td => td.textContent.startsWith(t)).length === 2", arg=binding,
+        timeout=60_000)
+    assert page.evaluate("window.__same_page") is True
+    vg = live.api("/v1/dispatch", headers=live.headers[1], run_id=run["id"], binding="true")
+    mine = vg["items"][0]["virtual_generation"][0]["p_mw"]
+    row = page.locator("#vg-table tr.current td")
+    assert float(row.nth(1).inner_text()) == pytest.approx(mine, abs=5e-5)
+
+
+def _local(t: str) -> str:
+    """HH:MM of an interval's start in the feeder's time, as the pages show it."""
+    return _t(t).astimezone(ZoneInfo("America/New_York")).strftime("%H:%M")
 
 
 def test_a_participant_cannot_reach_another_participants_data(tab: Page, live: Live) -> None:
