@@ -8,9 +8,14 @@ day, what the market published (the latest good run covering it, binding or advi
   bids' offers after the bus share), ``net_load_mw`` = demand - PV - virtual generation;
 - ``import_mw``: the substation's (the price-following generators at the reference bus),
   ``other_generation_mw`` (every other generator), ``losses_mw``;
+- ``storage_mw``: what the buses' energy states take in over the interval (the P state
+  equation's (x[k+1] - x[k]) / dT, in MW; negative when they give it back). x[k] is the
+  run's own state at the end of the interval before, or its measured starting state;
 - ``wholesale_usd_per_mwh``: the substation's price the run used.
 
-So import + other generation = net load + losses, to the solver's tolerance.
+So import + other generation = net load + losses + storage, to the solver's tolerance
+(for an interval published from the previous run's plan, the fallback, the plan's own
+starting state may differ from the run's measured one).
 """
 
 from __future__ import annotations
@@ -54,7 +59,8 @@ def day_overview(db: Session, feeder: Feeder, day: date) -> dict[str, Any]:
     vm = {b: series() for b in buses}
     out: dict[str, list[Any]] = {k: series() for k in (
         "demand_mw", "pv_mw", "virtual_generation_mw", "offered_mw", "net_load_mw",
-        "import_mw", "other_generation_mw", "losses_mw", "wholesale_usd_per_mwh")}
+        "import_mw", "other_generation_mw", "losses_mw", "storage_mw",
+        "wholesale_usd_per_mwh")}
     run_id: list[int | None] = [None] * n
     binding: list[bool | None] = [None] * n
     stale: list[bool | None] = [None] * n
@@ -68,10 +74,16 @@ def day_overview(db: Session, feeder: Feeder, day: date) -> dict[str, Any]:
         def mine(r: Any) -> bool:  # the row of the run published for its interval
             return srcs[r.interval_start].run.id == r.run_id
 
+        # The energy state at the end of each interval of each run (and of the interval
+        # before each wanted one: the storage term's x[k]).
+        x_end: dict[tuple[int, datetime], dict[int, float]] = {}
+        before = sorted(set(wanted) | {t - INTERVAL for t in wanted})
         for r in db.execute(select(BusResult.run_id, BusResult.interval_start, BusResult.bus,
-                                   BusResult.lmp_usd_per_mwh, BusResult.vm_pu).where(
-                BusResult.run_id.in_(runs), BusResult.interval_start.in_(wanted))):
-            if mine(r):
+                                   BusResult.lmp_usd_per_mwh, BusResult.vm_pu,
+                                   BusResult.energy_state_pu_h).where(
+                BusResult.run_id.in_(runs), BusResult.interval_start.in_(before))):
+            x_end.setdefault((r.run_id, r.interval_start), {})[r.bus] = r.energy_state_pu_h
+            if r.interval_start in srcs and mine(r):
                 lmp[r.bus][pos[r.interval_start]] = r.lmp_usd_per_mwh
                 vm[r.bus][pos[r.interval_start]] = r.vm_pu
         for r in db.execute(select(IntervalResult).where(
@@ -104,6 +116,16 @@ def day_overview(db: Session, feeder: Feeder, day: date) -> dict[str, Any]:
         for run in db.scalars(select(Run).options(load_only(Run.id, Run.inputs))
                               .where(Run.id.in_(runs))):
             rec = run.inputs or {}
+            x0 = {int(b): float(v) for b, v in
+                  rec.get("state", {}).get("energy_state_pu_h", {}).items()}
+            for t, s in srcs.items():
+                if s.run.id != run.id or (run.id, t) not in x_end:
+                    continue
+                prev = x_end.get((run.id, t - INTERVAL), x0)
+                now = x_end[(run.id, t)]
+                if all(b in prev for b in now):
+                    out["storage_mw"][pos[t]] = feeder.net.base_mva * sum(
+                        now[b] - prev[b] for b in now) / (INTERVAL.total_seconds() / 3600)
             for f in rec.get("forecasts", []):
                 if f.get("quantity") != "pv_p_mw":
                     continue

@@ -119,6 +119,9 @@ class OverviewOut(BaseModel):
     import_mw: Series = Field(description="The substation's import")
     other_generation_mw: Series = Field(description="Every generator but the substation")
     losses_mw: Series
+    storage_mw: Series = Field(description="Taken in by the buses' energy states (the P state "
+                               "equation's (x[k+1] - x[k]) / dT); import + other generation = "
+                               "net load + losses + storage")
     wholesale_usd_per_mwh: Series = Field(description="The substation's price used")
 
     model_config = ConfigDict(json_schema_extra={"examples": [{
@@ -131,6 +134,7 @@ class OverviewOut(BaseModel):
         "pv_mw": [0.62, None], "virtual_generation_mw": [0.12, None],
         "offered_mw": [0.7, None], "net_load_mw": [3.17, None], "import_mw": [3.22, None],
         "other_generation_mw": [0.0, None], "losses_mw": [0.05, None],
+        "storage_mw": [0.0, None],
         "wholesale_usd_per_mwh": [41.2, None]}]})
 
 

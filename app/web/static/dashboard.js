@@ -156,7 +156,8 @@
       { label: "VG cleared", stroke: "#9467bd", width: 2, fill: "rgba(148,103,189,0.15)" },
       { label: "VG offered", stroke: "#8c564b", width: 1.5, dash: [4, 3] },
       { label: "losses", stroke: "#7f7f7f", width: 2 },
-    ], [x, o.virtual_generation_mw, o.offered_mw, o.losses_mw]);
+      { label: "bus storage", stroke: "#17becf", width: 1.5 },
+    ], [x, o.virtual_generation_mw, o.offered_mw, o.losses_mw, o.storage_mw]);
   }
 
   function gap(r) {
