@@ -186,36 +186,38 @@ async def logout(request: Request) -> Response:
     return resp
 
 
-def _signed_in(request: Request, path: str) -> tuple[str, Principal] | Response:
+def _signed_in(request: Request, path: str, operator: bool
+               ) -> tuple[str, Principal] | Response:
+    """The session of this page's kind of client, or where to go instead: the sign-in page
+    (no session), or the other kind's own page."""
     s = _session(request)
     if s is None:
         return _redirect("/login?next=" + quote(path))
+    if s[1].is_operator != operator:
+        return _redirect(landing(s[1]))
     return s
 
 
 @router.get("/dashboard")
 def dashboard(request: Request) -> Response:
-    s = _signed_in(request, "/dashboard")
+    s = _signed_in(request, "/dashboard", operator=True)
     if isinstance(s, Response):
         return s
     token, who = s
-    if not who.is_operator:
-        return _redirect("/portal")
-    return _page(request, "dashboard.html", csrf=csrf_token(token), who=who)
+    return _page(request, "dashboard.html", csrf=csrf_token(token), who=who,
+                 script="dashboard.js")
 
 
 @router.get("/portal")
 def portal(request: Request) -> Response:
-    s = _signed_in(request, "/portal")
+    s = _signed_in(request, "/portal", operator=False)
     if isinstance(s, Response):
         return s
     token, who = s
-    if who.is_operator:
-        return _redirect("/dashboard")
     m = _market(request)
     with m.factory() as db:
         p = db.get(Participant, who.participant_id)
         assert p is not None
         participant = {"id": p.id, "name": p.name, "bus": p.bus}
     return _page(request, "portal.html", csrf=csrf_token(token), who=who,
-                 participant=participant)
+                 participant=participant, script="portal.js")
