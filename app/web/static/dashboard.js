@@ -38,7 +38,7 @@
 
   function drawDiagram() {
     const f = state.feeder, root = document.getElementById("oneline");
-    const w = PAD * 2 + COL * Math.max(...f.buses.map((b) => b.x));
+    const w = PAD * 2 + COL * Math.max(...f.buses.map((b) => b.x)) + 90;  // + the names
     const h = PAD * 2 + ROW * Math.max(...f.buses.map((b) => b.y)) + 16;
     root.setAttribute("viewBox", `0 0 ${w} ${h}`);
     root.replaceChildren();
