@@ -239,7 +239,7 @@ def test_the_dashboard_shows_the_feeder_coloured_by_lmp_with_voltage_on_hover(
     assert "Lebanon High School" in text
     tab.shot("dashboard-bus-hover.png", full=False)
     # The day's charts: uPlot drew them (a canvas each, a legend with every series).
-    for chart, series in (("chart-lmp", 14), ("chart-power", 4), ("chart-vg", 3)):
+    for chart, series in (("chart-lmp", 14), ("chart-power", 4), ("chart-vg", 4)):
         assert page.locator(f"#{chart} canvas").count() == 1
         assert page.locator(f"#{chart} .u-legend .u-series").count() == series + 1
     # The last run, as the API has it.
