@@ -159,7 +159,17 @@ def _load_checked(
 # Options that `solve` and `simulate` share.
 HorizonOpt = Annotated[int, typer.Option("--horizon", "-T", min=1, help="intervals T")]
 ProfilesOpt = Annotated[Path | None, typer.Option(help="profile CSV (default: the case's)")]
-ExecutorOpt = Annotated[str, typer.Option(help="area agents: serial, process or ray")]
+ExecutorOpt = Annotated[str | None, typer.Option(
+    help="area agents: serial, process or ray (default: ray with --ray-address or "
+    "DEMPC_RAY_ADDRESS set, else serial)")]
+
+
+def _executor(executor: str | None, ray_address: str | None) -> str:
+    """--executor as given, else ray when a cluster is named, else serial."""
+    if executor is not None:
+        return executor
+    return "ray" if (ray_address or os.environ.get("DEMPC_RAY_ADDRESS", "").strip()) \
+        else "serial"
 RayAddressOpt = Annotated[
     str | None, typer.Option(help="existing Ray cluster (default: DEMPC_RAY_ADDRESS or local)")
 ]
@@ -184,7 +194,7 @@ def solve(
         str | None, typer.Option(help="HH:MM of the first interval (default: now, New York)")
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
-    executor: ExecutorOpt = "serial",
+    executor: ExecutorOpt = None,
     ray_address: RayAddressOpt = None,
     areas: AreasOpt = None,
     max_iter: MaxIterOpt = None,
@@ -196,6 +206,7 @@ def solve(
 
     if method not in METHODS:
         _fail(f"--method: unknown method {method!r} ({', '.join(METHODS)})", 2)
+    executor = _executor(executor, ray_address)
     net, prof = _load_checked(case, profiles, horizon, step_minutes, (method,), executor, areas)
     k0 = _start_index(start, prof) if prof.timestamps[0] else 0
     inp = window(net, prof, k0, horizon)
@@ -237,7 +248,7 @@ def simulate(
         float, typer.Option(help="relative std of realized load and solar", min=0.0)
     ] = 0.0,
     seed: Annotated[int, typer.Option(help="seed of the forecast error")] = 0,
-    executor: ExecutorOpt = "serial",
+    executor: ExecutorOpt = None,
     ray_address: RayAddressOpt = None,
     areas: AreasOpt = None,
     max_iter: MaxIterOpt = None,
@@ -254,6 +265,7 @@ def simulate(
     methods = ("centralized", "aladin") if method == "both" else (method,)
     if any(m not in METHODS for m in methods):
         _fail(f"--method: unknown method {method!r} ({', '.join(METHODS)}, both)", 2)
+    executor = _executor(executor, ray_address)
     net, prof = _load_checked(case, profiles, horizon, None, methods, executor, areas)
     day = (prof.timestamps[0] or "")[:10]
     if date is not None and day and date != day:

@@ -121,7 +121,8 @@ def open_market(settings: Settings, clock: Clock | None = None) -> Market:
     with transaction(factory) as db:
         abandon_interrupted(db, feeder.id, clock.now())  # only runs past their interval
     engine = ClearingEngine(feeder, settings.method, settings.horizon,
-                            check=settings.centralized_check)
+                            check=settings.centralized_check, executor=settings.executor,
+                            ray_address=settings.ray_address)
     metrics = Metrics()
     notifier = Notifier(factory, feeder, on_delivery=lambda ok: metrics.webhooks.labels(
         "delivered" if ok else "failed").inc(), private_ok=settings.webhook_private_networks)

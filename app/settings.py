@@ -7,9 +7,10 @@ uses. Read once at start-up (``get_settings``); tests build their own ``Settings
 from __future__ import annotations
 
 from functools import lru_cache
-from typing import Literal
+from importlib.util import find_spec
+from typing import Any, Literal
 
-from pydantic import AliasChoices, Field
+from pydantic import AliasChoices, Field, ValidationInfo, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -62,6 +63,47 @@ class Settings(BaseSettings):
     replay_wait_for: str = Field(
         "bids", description="At replay speed 0, what the clock waits for before each gate: "
         "a comma list of bids, prices, forecasts, measurements")
+    executor: Literal["serial", "process", "ray"] = Field(
+        "serial", description="How ALADIN's area agents run: serial (in the solving process), "
+        "process (a worker process per area) or ray (a Ray actor per area: on the cluster of "
+        "DEMPC_RAY_ADDRESS, else on a Ray started in this process)")
+    ray_address: str | None = Field(
+        None, description="A Ray cluster's address, e.g. ray://head:10001 or head:6379; with "
+        "it the area agents run there (executor ray)")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _ray_address_implies_ray(cls, data: Any) -> Any:
+        # DEMPC_RAY_ADDRESS alone means executor ray; an empty value is no address.
+        if isinstance(data, dict) and str(data.get("ray_address") or "").strip() \
+                and data.get("executor") is None:
+            data = data | {"executor": "ray"}
+        return data
+
+    @field_validator("executor")
+    @classmethod
+    def _ray_installed(cls, executor: str) -> str:
+        if executor == "ray" and find_spec("ray") is None:
+            raise ValueError("DEMPC_EXECUTOR=ray (also implied by DEMPC_RAY_ADDRESS) needs Ray, "
+                             "which is not installed: pip install 'dempc-market[ray]' (from a "
+                             "source tree: pip install -e '.[ray]')")
+        return executor
+
+    @field_validator("ray_address", mode="before")
+    @classmethod
+    def _address_needs_ray(cls, address: Any, info: ValidationInfo) -> Any:
+        if isinstance(address, str) and not address.strip():
+            return None
+        executor = info.data.get("executor")
+        if address is not None and executor not in (None, "ray"):
+            raise ValueError(f"a Ray cluster's address with DEMPC_EXECUTOR={executor}: the area "
+                             "agents run on a cluster only with executor ray (set "
+                             "DEMPC_EXECUTOR=ray, or leave it unset)")
+        if isinstance(address, str) and address.startswith("ray://") and find_spec("grpc") is None:
+            raise ValueError(f"{address} is a Ray Client address, which needs ray[client]: "
+                             "pip install 'ray[client]' (or give the head's GCS address, "
+                             "head:6379, from a machine that is a node of the cluster)")
+        return address
 
 
 @lru_cache

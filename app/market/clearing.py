@@ -11,6 +11,7 @@ failure and its reason.
 from __future__ import annotations
 
 import logging
+import socket
 import threading
 import time
 from dataclasses import dataclass
@@ -72,15 +73,46 @@ class EngineBusy(Exception):
 class ClearingEngine:
     """The compiled solvers of the market's method and of the centralized fallback (each
     rebuilt only when the set of participants changes) and each one's previous solution,
-    kept between runs for the warm start. One solve at a time."""
+    kept between runs for the warm start. One solve at a time.
+
+    ``executor`` and ``ray_address`` say where the distributed solvers' (ALADIN's, ADMM's)
+    area agents run: serial, process or ray (the cluster at ``ray_address``, else a Ray
+    started in this process); the centralized solver ignores them."""
 
     def __init__(self, feeder: Feeder, method: str, horizon: int,
-                 max_iter: int | None = None, check: bool = False) -> None:
+                 max_iter: int | None = None, check: bool = False,
+                 executor: str = "serial", ray_address: str | None = None) -> None:
         self.feeder, self.method, self.horizon, self.max_iter = feeder, method, horizon, max_iter
         self.check = check  # also solve centrally, to report ALADIN's deviation
+        if executor not in ("serial", "process", "ray"):
+            raise ValueError(f"unknown executor {executor!r} (serial, process, ray)")
+        if ray_address and executor != "ray":
+            raise ValueError(f"a Ray cluster's address ({ray_address}) with executor "
+                             f"{executor}: the area agents run on a cluster only with ray")
+        self.executor, self.ray_address = executor, ray_address or None
+        if self.ray_address and method != "centralized":
+            self._check_reachable(self.ray_address)
         self._compiled: dict[str, _Compiled] = {}
         self._prev: dict[str, tuple[int, datetime, tuple[int, ...], EmpcResult]] = {}
         self.lock = threading.Lock()
+
+    @staticmethod
+    def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
+        """ValueError unless something listens at a Ray address (``host:port`` of the head's
+        GCS, or ``ray://host:port`` of its client server): ``ray.init`` to an address where
+        nothing answers waits for minutes, inside the first run and holding the solver, so a
+        mistyped DEMPC_RAY_ADDRESS is caught at start-up instead. ``auto`` and addresses
+        without a port are left to Ray."""
+        rest = address.removeprefix("ray://")
+        host, _, port = rest.rpartition(":")
+        if not host or not port.isdigit():
+            return
+        try:
+            socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+        except OSError as exc:
+            raise ValueError(f"DEMPC_RAY_ADDRESS={address}: no Ray cluster answers there "
+                             f"({exc}); start its head (ray start --head) or fix the address"
+                             ) from exc
 
     def _solver(self, method: str, key: tuple[int, ...], net: Network) -> tuple[Any, float]:
         c = self._compiled.get(method)
@@ -89,12 +121,15 @@ class ClearingEngine:
         if c is not None:
             c.solver.close()
         t0 = time.perf_counter()
-        solver = make_solver(method, net, self.horizon, run_inputs.DT_H,
+        where = ((self.executor, self.ray_address) if method != "centralized"
+                 else ("serial", None))
+        solver = make_solver(method, net, self.horizon, run_inputs.DT_H, *where,
                              max_iter=self.max_iter if method == self.method else None)
         self._compiled[method] = _Compiled(key, solver, time.perf_counter() - t0)
         self._prev.pop(method, None)
-        log.info("compiled the %s solver for %d participants in %.2f s", method, len(key),
-                 self._compiled[method].build_seconds)
+        log.info("compiled the %s solver for %d participants in %.2f s (area agents: %s)",
+                 method, len(key), self._compiled[method].build_seconds,
+                 " at ".join(w for w in where if w) if method != "centralized" else "none")
         return solver, self._compiled[method].build_seconds
 
     def solve(self, run_id: int, t: datetime, key: tuple[int, ...], net: Network,
