@@ -1,8 +1,9 @@
 """The one case loader: MATPOWER version-2 ``.m`` files and the project's JSON format.
 
-``load_case(spec)`` takes a path to a ``.m`` or ``.json`` file, or the name of a shipped case
-(``lebanon13``). Every problem raises :class:`CaseError` with the file and the line (MATPOWER)
-or the field (JSON); nothing else in the project reads case files.
+``load_case(spec)`` takes a path to a ``.m`` or ``.json`` file, the name of a shipped case
+(``lebanon13``) or a synthetic feeder spec ``synthetic:N:K[:seed]`` (:mod:`solver.synthetic`).
+Every problem raises :class:`CaseError` with the file and the line (MATPOWER) or the field
+(JSON); nothing else in the project reads case files.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from solver.inputs import Profiles, read_profiles
 from solver.mfile import IDX_FUNCTIONS, MCase, read_mfile
 from solver.network import (
     Branches,
@@ -28,6 +30,7 @@ from solver.network import (
     Solar,
     validate,
 )
+from solver.synthetic import is_synthetic_spec, load_synthetic, profiles_csv
 
 DATA_DIR = Path(__file__).parent / "data"
 SHIPPED = {"lebanon13": DATA_DIR / "lebanon13" / "lebanon13.json"}
@@ -38,7 +41,10 @@ def shipped_case_path(name: str) -> Path | None:
 
 
 def load_case(spec: str | Path) -> Network:
-    """Load a case by shipped name or path (``.m`` MATPOWER, ``.json`` project format)."""
+    """Load a case by shipped name, path (``.m`` MATPOWER, ``.json`` project format) or
+    synthetic feeder spec (``synthetic:N:K[:seed]``, e.g. ``synthetic:1000:10:7``)."""
+    if is_synthetic_spec(spec):
+        return load_synthetic(str(spec))[0]
     shipped = SHIPPED.get(str(spec))
     path = Path(shipped if shipped is not None else spec)
     if not path.is_file():
@@ -650,7 +656,11 @@ def _unique(ids: list[str], field: str, where: str) -> None:
 
 
 def case_profiles_path(spec: str | Path) -> Path | None:
-    """The default profile file a JSON case names, if any."""
+    """The default profile file a JSON case names, if any. For a synthetic spec, its day
+    written once as a CSV (``solver.synthetic.profiles_csv``: $DEMPC_CACHE_DIR or the temp
+    directory), so every reader of a case's profile file gets the synthetic day."""
+    if is_synthetic_spec(spec):
+        return profiles_csv(str(spec))
     shipped = SHIPPED.get(str(spec))
     path = Path(shipped if shipped is not None else spec)
     if path.suffix != ".json" or not path.is_file():
@@ -660,3 +670,14 @@ def case_profiles_path(spec: str | Path) -> Path | None:
     except (OSError, json.JSONDecodeError, AttributeError):
         return None
     return (path.parent / rel) if rel else None
+
+
+def case_profiles(spec: str | Path, net: Network | None = None) -> Profiles | None:
+    """The case's default day: a synthetic spec's generated profiles (no file), else the
+    profile file its JSON names read for ``net`` (default: the case), else None."""
+    if is_synthetic_spec(spec):
+        return load_synthetic(str(spec))[1]
+    path = case_profiles_path(spec)
+    if path is None or not Path(path).is_file():
+        return None
+    return read_profiles(path, net if net is not None else load_case(spec))
