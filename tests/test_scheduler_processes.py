@@ -27,6 +27,7 @@ from typing import Any
 from zoneinfo import ZoneInfo
 
 import httpx
+import pytest
 from market_api import LOAD_BUSES, OPERATOR_ID, OPERATOR_SECRET, REPO, STEP, T0, bid
 from sqlalchemy import create_engine, select
 from sqlalchemy.pool import NullPool
@@ -160,6 +161,9 @@ def _check_consecutive(runs: list[dict[str, Any]], first: datetime, note: str = 
 # ---------------------------------------------------------------------------- exactly once
 
 
+# Slow: two replay-clock services for 12 intervals of wall time, 64 s on each database
+# (the README's test command must stay under 20 minutes on 2 cores); `pytest -m slow`.
+@pytest.mark.slow
 def test_two_processes_start_every_interval_exactly_once(database_url, record_property):
     env = _env(database_url)
     # A market database that exists (migrated, with its operator), as when replicas start
