@@ -52,6 +52,16 @@ def lookup_principal(market: Market, token: str) -> Principal:
         return authenticate(db, token, market.clock.now())
 
 
+def cached_principal(market: Market, token: str) -> Principal:
+    """The principal of a token seen in the last seconds, else looked up and remembered
+    (AuthError if it is not valid)."""
+    who = market.principals.get(token, market.clock.now())
+    if who is None:
+        who = lookup_principal(market, token)
+        market.principals.put(token, who)
+    return who
+
+
 def caller_token(request: Request, authorization: str | None) -> str:
     """The caller's access token: the bearer token, else the pages' session cookie (then a
     state-changing request must carry the session's CSRF token, ``app.web.sessions``)."""
@@ -77,10 +87,9 @@ async def get_principal(request: Request, market: MarketDep,
     """The caller (async: a token seen in the last seconds costs no thread and no query)."""
     token = caller_token(request, authorization)
     request.state.token = token  # the event stream checks it again while it lasts
-    who = market.principals.get(token, market.clock.now())
+    who = market.principals.get(token, market.clock.now())  # a hit costs no thread
     if who is None:
-        who = await run_in_threadpool(lookup_principal, market, token)
-        market.principals.put(token, who)
+        who = await run_in_threadpool(cached_principal, market, token)
     wait = market.limiter.check(who.client_id)
     if wait is not None:
         raise TooManyRequests(f"more than {market.settings.rate_limit_per_minute} requests a "

@@ -18,7 +18,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import RedirectResponse, Response
 from fastapi.templating import Jinja2Templates
 
-from app.api.deps import lookup_principal
+from app.api.deps import cached_principal
 from app.auth import AuthError, Principal
 from app.db import transaction
 from app.models import Participant
@@ -73,15 +73,10 @@ def _session(request: Request) -> tuple[str, Principal] | None:
     token = request.cookies.get(SESSION_COOKIE)
     if not token:
         return None
-    m = _market(request)
-    who = m.principals.get(token, m.clock.now())
-    if who is None:
-        try:
-            who = lookup_principal(m, token)
-        except AuthError:
-            return None
-        m.principals.put(token, who)
-    return token, who
+    try:
+        return token, cached_principal(_market(request), token)
+    except AuthError:
+        return None
 
 
 def _redirect(to: str) -> RedirectResponse:
