@@ -12,13 +12,14 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
+from solver import condense
 from solver.centralized import IpoptSettings, ipopt_status
 from solver.formulation import EmpcModel, build_model
 from solver.inputs import EmpcInputs
@@ -101,6 +102,13 @@ class AreaAgent:
         self._objective = ca.Function("f", [m.y, ca.vertcat(m.p, w)], [m.f])
         self._p = np.zeros(m.n_p)
         self._bounds: tuple[np.ndarray, ...] = ()
+        # The consensus variables: each area row's column and sign (rows in order).
+        coo = self.consensus.tocoo()
+        order = np.argsort(coo.row, kind="stable")
+        self._cons_col, self._cons_sign = coo.col[order], coo.data[order]
+        self._work: tuple[np.ndarray, np.ndarray] | None = None  # the last working set
+        self._full: LocalStep | None = None
+        self._qp: condense.AreaBlock | None = None
         self._last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # -- per MPC step ---------------------------------------------------------------
@@ -120,10 +128,12 @@ class AreaAgent:
 
     # -- per iteration --------------------------------------------------------------
     def step(
-        self, lam: np.ndarray, z: np.ndarray, rho: float, sensitivities: bool = True
+        self, lam: np.ndarray, z: np.ndarray, rho: float, sensitivities: bool = True,
+        light: bool = False,
     ) -> LocalStep:
         """The local NLP at (lam, z, rho); ``sensitivities=False`` (ADMM) skips the Jacobian
-        and Hessian, leaving them empty."""
+        and Hessian, leaving them empty; ``light`` keeps them here (the condensed
+        coordinator's areas use them themselves) and returns the step without them."""
         lbx, ubx, lbg, ubg = self._bounds
         args: dict[str, Any] = dict(
             p=np.r_[self._p, lam, z, rho], lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg
@@ -152,7 +162,7 @@ class AreaAgent:
         f, grad, jac, hess, g_val = self._sens(y, self._p, lam_g) if sensitivities else (
             self._objective(y, self._p), np.zeros(0), ca.DM(0, 0), ca.DM(0, 0), np.zeros(0)
         )
-        return LocalStep(
+        full = LocalStep(
             area=self.spec.area,
             status=status,
             ipopt_message=str(stats.get("return_status", "")),
@@ -166,6 +176,38 @@ class AreaAgent:
             g=np.asarray(g_val).ravel(),
             lam_g=lam_g,
         )
+        self._full = full
+        if not light:
+            return full
+        empty = sp.csc_matrix((0, 0))
+        return replace(full, hess=empty, jac=sp.csr_matrix(empty))
+
+    def full_step(self) -> LocalStep:
+        """The last step with its Jacobian and Hessian (after a ``light`` one)."""
+        return self._full
+
+    # -- the coordination QP's block, condensed here (``solver.condense``) ------------
+    def qp_begin(self, flip: bool, floor: float, active_tol: float) -> None:
+        """The area's block of the coordination QP at the last step (Hessian flipped
+        positive definite if ``flip``), starting from the area's last working set."""
+        st = self._full
+        h = condense.flip(st.hess, floor) if flip else st.hess
+        self._qp = condense.AreaBlock(
+            h, st.jac, st.grad, st.g, st.y, self._bounds, self._cons_col, self._cons_sign,
+            self._work, active_tol,
+        )
+
+    def qp_condense(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        t0 = time.perf_counter()
+        s, ay, au = self._qp.condense()
+        return s, ay, au, time.perf_counter() - t0
+
+    def qp_expand(self, eff: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, float]:
+        t0 = time.perf_counter()
+        dy, kappa, settled = self._qp.expand(eff)
+        if settled:
+            self._work = self._qp.work
+        return dy, kappa, settled, time.perf_counter() - t0
 
 
 # ----------------------------------------------------------------------------- executors
@@ -174,8 +216,10 @@ class AreaAgent:
 class SerialExecutor:
     """Agents in this process, solved one after another."""
 
-    def __init__(self, builders: list[tuple[AgentSpec, sp.csr_matrix, np.ndarray]]) -> None:
-        self.agents = [AreaAgent(*b) for b in builders]
+    def __init__(
+        self, builders: list[tuple[AgentSpec, sp.csr_matrix, np.ndarray]], agent: type = AreaAgent
+    ) -> None:
+        self.agents = [agent(*b) for b in builders]
 
     def call(self, method: str, args: list[tuple]) -> list[Any]:
         return [getattr(a, method)(*x) for a, x in zip(self.agents, args, strict=True)]
@@ -184,9 +228,10 @@ class SerialExecutor:
         self.agents = []
 
 
-def _worker(conn: Any, builder: tuple) -> None:
+def _worker(conn: Any, builder: tuple, agent_cls: type) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    agent = AreaAgent(*builder)
+    os.environ.setdefault("MKL_NUM_THREADS", "1")
+    agent = agent_cls(*builder)
     conn.send("ready")
     while True:
         msg = conn.recv()
@@ -203,12 +248,14 @@ def _worker(conn: Any, builder: tuple) -> None:
 class ProcessExecutor:
     """One worker process per area (spawned), talking over pipes."""
 
-    def __init__(self, builders: list[tuple[AgentSpec, sp.csr_matrix, np.ndarray]]) -> None:
+    def __init__(
+        self, builders: list[tuple[AgentSpec, sp.csr_matrix, np.ndarray]], agent: type = AreaAgent
+    ) -> None:
         ctx = mp.get_context("spawn")
         self.conns, self.procs = [], []
         for b in builders:
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(child, b), daemon=True)
+            proc = ctx.Process(target=_worker, args=(child, b, agent), daemon=True)
             proc.start()
             self.conns.append(parent)
             self.procs.append(proc)
@@ -243,7 +290,8 @@ class RayExecutor:
     """One Ray actor per area; a local Ray instance unless an address is given."""
 
     def __init__(
-        self, builders: list[tuple[AgentSpec, sp.csr_matrix, np.ndarray]], address: str | None
+        self, builders: list[tuple[AgentSpec, sp.csr_matrix, np.ndarray]], address: str | None,
+        agent: type = AreaAgent,
     ) -> None:
         import ray
 
@@ -254,7 +302,7 @@ class RayExecutor:
             else:
                 ray.init(num_cpus=max(2, os.cpu_count() or 2), include_dashboard=False,
                          log_to_driver=False)
-        actor = ray.remote(num_cpus=0)(AreaAgent)
+        actor = ray.remote(num_cpus=0)(agent)
         self.actors = [actor.remote(*b) for b in builders]
 
     def call(self, method: str, args: list[tuple]) -> list[Any]:
@@ -271,11 +319,13 @@ def make_executor(
     kind: str,
     builders: list[tuple[AgentSpec, sp.csr_matrix, np.ndarray]],
     ray_address: str | None = None,
+    agent: type = AreaAgent,
 ) -> SerialExecutor | ProcessExecutor | RayExecutor:
+    """Executors of ``agent`` objects (an :class:`AreaAgent` or a subclass), one per area."""
     if kind == "serial":
-        return SerialExecutor(builders)
+        return SerialExecutor(builders, agent)
     if kind == "process":
-        return ProcessExecutor(builders)
+        return ProcessExecutor(builders, agent)
     if kind == "ray":
-        return RayExecutor(builders, ray_address or os.environ.get("DEMPC_RAY_ADDRESS"))
+        return RayExecutor(builders, ray_address or os.environ.get("DEMPC_RAY_ADDRESS"), agent)
     raise ValueError(f"unknown executor {kind!r} (serial, process, ray)")

@@ -23,7 +23,8 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from solver.agents import AgentSpec, LocalStep, make_executor
+from solver import condense
+from solver.agents import AgentSpec, AreaAgent, LocalStep, make_executor
 from solver.centralized import IpoptSettings
 from solver.formulation import EmpcModel, build_model
 from solver.inputs import EmpcInputs
@@ -69,6 +70,12 @@ class AladinSettings:
     active_tol: float = 1e-6
     qp_max_rounds: int = 500  # active-set changes in one coordination QP
     qp_guess_rounds: int = 4  # primal-dual active-set rounds tried first
+    # "full": the coordination QP assembled and solved whole here; "condensed": each area
+    # condenses its block onto its consensus rows (``solver.condense``, in parallel), the
+    # coordinator solves the coupled system of the consensus rows only, and the working
+    # set is found by primal-dual rounds of that; the full QP only if they do not settle.
+    coordinator: str = "full"
+    condensed_rounds: int = 30
     # Across MPC steps (warm starts): "keep" the last rho and mu (measured on the lebanon13
     # day: 6.4 iterations per step instead of 10.7, and 10x smaller cost deviations) or
     # "reset" them to rho0, mu0.
@@ -177,6 +184,7 @@ class AladinWarm:
     rho: float
     mu: float
     cost_scale: float
+    tau: float = 0.0  # the barrier weight reached (the condensed coordinator's)
 
 
 def _flip(h: sp.csc_matrix, floor: float) -> sp.csc_matrix:
@@ -234,6 +242,7 @@ class DistributedSolver:
         ray_address: str | None = None,
         cost_scale: float | None = None,
         sigma_uncoupled: float = 1.0,
+        agent: type = AreaAgent,
     ) -> None:
         """``sigma_uncoupled``: weight of the proximal term on the variables no consensus row
         touches (ALADIN keeps 1; ADMM drops it, as consensus ADMM has none)."""
@@ -258,7 +267,7 @@ class DistributedSolver:
             for i, (area, buses) in enumerate(zip(p.areas, p.buses, strict=True))
         ]
         self.executor_kind = executor
-        self.pool = make_executor(executor, builders, ray_address)
+        self.pool = make_executor(executor, builders, ray_address, agent)
 
     def close(self) -> None:
         self.pool.close()
@@ -300,6 +309,7 @@ class DistributedSolver:
         self, inp: EmpcInputs, steps: list[LocalStep], kappa: list[np.ndarray],
         z: list[np.ndarray], lam: np.ndarray, rho: float, mu: float, status: str, message: str,
         iterations: int, seconds: float, cons_viol: float, history: tuple[dict[str, float], ...],
+        tau: float = 0.0,
     ) -> EmpcResult:
         net, T, p = self.net, self.T, self.part
         n, ng, nd = net.n_bus, net.gens.n, net.demand.n
@@ -327,7 +337,8 @@ class DistributedSolver:
             vm_pu=vm, va_rad=va, pg_pu=pg, qg_pu=qg, pvg_pu=pvg, x_pu_h=x,
             lam_p=lam_p, lam_q=lam_q, cost_scale=self.cost_scale, history=history,
             message=message,
-            warm=AladinWarm(z=tuple(z), lam=lam, rho=rho, mu=mu, cost_scale=self.cost_scale),
+            warm=AladinWarm(z=tuple(z), lam=lam, rho=rho, mu=mu, cost_scale=self.cost_scale,
+                            tau=tau),
         )
 
     def shifted(self, result: EmpcResult) -> AladinWarm:
@@ -340,7 +351,7 @@ class DistributedSolver:
             table = np.empty((self.T, p.cons_pair.max() + 1), dtype=int)
             table[p.cons_k, p.cons_pair] = np.arange(p.n_cons)
             lam[table[:-1]] = w.lam[table[1:]]
-        return AladinWarm(z=z, lam=lam, rho=w.rho, mu=w.mu, cost_scale=w.cost_scale)
+        return AladinWarm(z=z, lam=lam, rho=w.rho, mu=w.mu, cost_scale=w.cost_scale, tau=w.tau)
 
 
 class AladinSolver(DistributedSolver):
@@ -363,6 +374,8 @@ class AladinSolver(DistributedSolver):
             raise ValueError(f"step_rule {s.step_rule!r}: 'full' or 'damped'")
         if s.warm_penalties not in ("keep", "reset"):
             raise ValueError(f"warm_penalties {s.warm_penalties!r}: 'keep' or 'reset'")
+        if s.coordinator not in ("full", "condensed"):
+            raise ValueError(f"coordinator {s.coordinator!r}: 'full' or 'condensed'")
         super().__init__(net, T, dt_h, s.ipopt, executor, ray_address, cost_scale or s.cost_scale)
         # The coordination QP's last working set (lower, upper), the next QP's first guess.
         self._last_work: tuple[np.ndarray, np.ndarray] | None = None
@@ -391,7 +404,8 @@ class AladinSolver(DistributedSolver):
         it = 0
         for it in range(1, s.max_iter + 1):
             t0 = time.perf_counter()
-            args = [(lam[self.rows_of[i]], z[i], rho) for i in range(len(p.areas))]
+            light = s.coordinator == "condensed"
+            args = [(lam[self.rows_of[i]], z[i], rho, True, light) for i in range(len(p.areas))]
             steps = self.pool.call("step", args)
             t_local = time.perf_counter() - t0
             if any(st.status != "optimal" for st in steps):
@@ -403,16 +417,18 @@ class AladinSolver(DistributedSolver):
             cons_viol = float(np.max(np.abs(resid))) if resid.size else 0.0
             dual = rho * max(float(np.max(np.abs(y - zi))) for y, zi in zip(ys, z, strict=True))
             t1 = time.perf_counter()
+            self._area_seconds = 0.0
             dy, lam_qp, kappa = self._coordinate(steps, ys, lam, mu, cons_viol)
-            t_qp = time.perf_counter() - t1
+            t_qp = time.perf_counter() - t1 - self._area_wall
             obj = sum(st.f for st in steps)
             history.append(
                 dict(
                     iteration=it, objective=obj, consensus_violation=cons_viol,
                     dual_residual=dual, rho=rho, mu=mu,
                     step_norm=float(max(np.max(np.abs(d)) for d in dy)), step_size=damp,
-                    local_seconds=t_local, qp_seconds=t_qp,
-                    local_max_seconds=max(st.seconds for st in steps),
+                    local_seconds=t_local + self._area_wall, qp_seconds=t_qp,
+                    local_max_seconds=max(st.seconds for st in steps) + self._area_seconds,
+                    qp_rounds=self._rounds,
                     communication_seconds=self._communication_seconds(t_local, steps),
                 )
             )
@@ -467,6 +483,12 @@ class AladinSolver(DistributedSolver):
         """
         s = self.settings
         flip = cons_viol > s.flip_until
+        self._area_wall, self._area_seconds, self._rounds = 0.0, 0.0, 0
+        if s.coordinator == "condensed":
+            got = self._coordinate_condensed(lam, mu, flip)
+            if got is not None:
+                return got
+            steps = self.pool.call("full_step", [() for _ in steps])
         hs = [(_flip(st.hess, s.hess_floor) if flip else st.hess) for st in steps]
         h = sp.block_diag(hs, format="csc")
         a = self.consensus
@@ -511,6 +533,36 @@ class AladinSolver(DistributedSolver):
         dys = [dy[sizes[i] : sizes[i + 1]] for i in range(len(steps))]
         kappa = [kappa_g[gsz[i] : gsz[i + 1]] for i in range(len(steps))]
         return dys, lam_qp, kappa
+
+    def _coordinate_condensed(
+        self, lam: np.ndarray, mu: float, flip: bool
+    ) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray]] | None:
+        """The coordination QP in the coupling space (``solver.condense``): per round, each
+        area condenses its block for its working set, the coordinator solves the coupled
+        system of the consensus rows, each area takes its step and checks its own rows.
+        Settled when no area changes its working set; None if that takes more than
+        ``condensed_rounds`` (the full QP then decides). The areas' time goes to
+        ``_area_seconds`` (the slowest area per call, summed) and ``_area_wall``."""
+        s, n_areas = self.settings, len(self.part.areas)
+        t0 = time.perf_counter()
+        self.pool.call("qp_begin", [(flip, s.hess_floor, s.active_tol)] * n_areas)
+        self._area_wall += time.perf_counter() - t0
+        for rnd in range(1, s.condensed_rounds + 1):
+            t0 = time.perf_counter()
+            blocks = self.pool.call("qp_condense", [()] * n_areas)
+            t1 = time.perf_counter()
+            lam_qp, eff = condense.solve_coupled([b[:3] for b in blocks], self.rows_of, lam, mu)
+            t2 = time.perf_counter()
+            out = self.pool.call("qp_expand", [(e,) for e in eff])
+            t3 = time.perf_counter()
+            self._area_wall += (t1 - t0) + (t3 - t2)
+            self._area_seconds += max(b[3] for b in blocks) + max(o[3] for o in out)
+            self._rounds = rnd
+            if all(o[2] for o in out):
+                return [o[0] for o in out], lam_qp, [o[1] for o in out]
+        log.warning("condensed coordination QP: working set not settled in %d rounds",
+                    s.condensed_rounds)
+        return None
 
     def _qp_guess(self, qp: _Qp) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """A few primal-dual active-set rounds (add the violated rows, drop the wrong-sign

@@ -1,0 +1,200 @@
+"""The coordination QP in the coupling space: each area condenses its own block.
+
+The coordination QP (``AladinSolver._coordinate``) is separable but for its consensus rows:
+
+    min sum_i 1/2 dy_i' H_i dy_i + g_i' dy_i + lam' s + mu/2 |s|^2
+    s.t. C_i dy_i = r_i  (each area's equality rows and working set)
+         sum_i A_i (y_i + dy_i) = s
+
+An area alone may be singular (an area without the reference bus can turn all its angles),
+so it factors K^_i = [H_i + A_i' D A_i, C_i'; C_i, -eps I] instead of its own KKT block K_i
+and sends only S_i = B_i' K^_i^-1 B_i (B_i = [A_i'; 0]), A_i y_i and A_i u_i, with u_i the
+block's step at zero consensus multipliers: m_i x m_i numbers for its m_i consensus rows.
+With nu_i = D A_i dy_i, which takes D out again exactly, the QP's consensus multipliers
+solve one sparse symmetric system of size sum_i m_i + n_cons (:func:`solve_coupled`), and
+each area's step is dx_i = K^_i^-1 (r_i - B_i (E_i' lam_qp - nu_i)).
+
+The working set of each area's limits (inequality rows and bounds held at a limit) is
+found by primal-dual active-set rounds (add the violated rows, drop the wrong-sign ones),
+each area checking its own rows after every coupled solve (:class:`AreaBlock`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.sparse.csgraph import connected_components
+
+CONS_REG = 1.0  # D (scaled cost units: the order of the Hessians' entries)
+EPS_C = 1e-12  # -eps I on the rows: degenerate working sets stay solvable
+
+
+def flip(h: sp.spmatrix, floor: float) -> sp.csc_matrix:
+    """Eigenvalues of a symmetric matrix mirrored and floored: a positive definite copy.
+
+    Done per block of the matrix's sparsity graph (the intervals of the horizon and the
+    decoupled variables are separate blocks): exact, and cheaper than one decomposition."""
+    h = sp.csr_matrix((h + h.T) / 2)
+    n = h.shape[0]
+    n_blocks, label = connected_components(h != 0, directed=False)
+    size = np.bincount(label, minlength=n_blocks)
+    rows, cols, vals = [], [], []
+    single = np.flatnonzero(size[label] == 1)
+    diag = h.diagonal()
+    rows.append(single)
+    cols.append(single)
+    vals.append(np.maximum(np.abs(diag[single]), floor))
+    for b in np.flatnonzero(size > 1):
+        idx = np.flatnonzero(label == b)
+        w, v = sla.eigh(h[idx][:, idx].toarray())
+        block = (v * np.maximum(np.abs(w), floor)) @ v.T
+        rows.append(np.repeat(idx, idx.size))
+        cols.append(np.tile(idx, idx.size))
+        vals.append(block.ravel())
+    return sp.csc_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)
+    )
+
+
+class AreaBlock:
+    """One area's block of the coordination QP at its local solution, and its working set.
+
+    Limits: the rows of M = [J_ineq; I] between m_lo and m_hi (the linearized inequality
+    rows and the variable bounds, as offsets from the local solution)."""
+
+    def __init__(
+        self, h: sp.spmatrix, jac: sp.spmatrix, grad: np.ndarray, g: np.ndarray, y: np.ndarray,
+        bounds: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+        cons_col: np.ndarray, cons_sign: np.ndarray,
+        work: tuple[np.ndarray, np.ndarray] | None, active_tol: float,
+    ) -> None:
+        lbx, ubx, lbg, ubg = bounds
+        n = y.size
+        self.n = n
+        jac = sp.csr_matrix(jac)
+        self.eq = np.flatnonzero(lbg == ubg)
+        self.ineq = np.flatnonzero(lbg != ubg)
+        self.h = sp.csc_matrix(h)
+        self.grad = grad
+        self.y = y
+        self.j_eq = jac[self.eq]
+        self.r_eq = lbg[self.eq] - g[self.eq]
+        self.m_rows = sp.vstack([jac[self.ineq], sp.identity(n, format="csr")], format="csr")
+        self.m_lo = np.r_[lbg[self.ineq] - g[self.ineq], lbx - y]
+        self.m_hi = np.r_[ubg[self.ineq] - g[self.ineq], ubx - y]
+        self.fixed = self.m_lo == self.m_hi
+        self.n_g = g.size
+        self.cols, self.sign = cons_col, cons_sign
+        # D on the consensus variables (a variable in several rows gets each row's D).
+        self.d_diag = sp.diags(np.bincount(cons_col, np.full(cons_col.size, CONS_REG), n))
+        if work is None or work[0].size != self.m_lo.size:
+            lo = self.fixed | (self.m_lo >= -active_tol)
+            work = (lo, ~lo & (self.m_hi <= active_tol))
+        self.work_lo = work[0] | self.fixed
+        self.work_hi = work[1] & ~self.work_lo
+        self._lu: spla.SuperLU | None = None
+        self._act = np.zeros(0, dtype=int)
+        self._r = np.zeros(0)
+
+    def condense(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Factor K^ for the working set; returns (S, A y, A u) on the area's rows."""
+        act = np.flatnonzero(self.work_lo | self.work_hi)
+        c = sp.vstack([self.j_eq, self.m_rows[act]], format="csc")
+        r = np.r_[self.r_eq, np.where(self.work_lo[act], self.m_lo[act], self.m_hi[act])]
+        na = c.shape[0]
+        kkt = sp.bmat([[self.h + self.d_diag, c.T], [c, -EPS_C * sp.identity(na)]], format="csc")
+        self._lu = _factor(kkt)
+        self._act, self._r = act, r
+        n, cols = self.n, self.cols
+        rhs = np.zeros((n + na, cols.size + 1))
+        rhs[:n, 0] = -self.grad
+        rhs[n:, 0] = r
+        rhs[cols, 1 + np.arange(cols.size)] = self.sign
+        sol = self._lu.solve(rhs)
+        schur = self.sign[:, None] * sol[cols, 1:]
+        return (schur + schur.T) / 2, self.sign * self.y[cols], self.sign * sol[cols, 0]
+
+    def expand(self, eff: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+        """The step for eff = E' lam_qp - nu: (dy, kappa of g, settled). Not settled: the
+        working set is updated (violated rows added, wrong-sign rows dropped) for the next
+        round."""
+        n = self.n
+        rhs = np.r_[-self.grad, self._r]
+        np.add.at(rhs, self.cols, -self.sign * eff)
+        sol = self._lu.solve(rhs)
+        dy = sol[:n]
+        n_eq = self.eq.size
+        k_act = sol[n + n_eq :]
+        kappa = np.zeros(self.n_g)
+        kappa[self.eq] = sol[n : n + n_eq]
+        in_g = self._act < self.ineq.size
+        kappa[self.ineq[self._act[in_g]]] = k_act[in_g]
+        # The KKT conditions of the area's rows: feasible, multipliers of the right sign
+        # (with the Lagrangian f + kappa' c: kappa <= 0 at a lower limit, >= 0 at an upper).
+        v = self.m_rows @ dy
+        free = ~(self.work_lo | self.work_hi)
+        add_lo = free & (v < self.m_lo - 1e-10)
+        add_hi = free & (v > self.m_hi + 1e-10)
+        k_m = np.zeros(self.m_lo.size)
+        k_m[self._act] = k_act
+        wrong = np.where(self.work_lo & ~self.fixed, k_m, 0.0) - np.where(self.work_hi, k_m, 0.0)
+        drop = wrong > 1e-12
+        settled = not (add_lo.any() or add_hi.any() or drop.any())
+        if not settled:
+            self.work_lo = (self.work_lo & ~drop) | add_lo
+            self.work_hi = (self.work_hi & ~drop) | add_hi
+        return dy, kappa, settled
+
+    @property
+    def work(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.work_lo.copy(), self.work_hi.copy()
+
+
+def solve_coupled(
+    blocks: list[tuple[np.ndarray, np.ndarray, np.ndarray]], rows_of: list[np.ndarray],
+    lam: np.ndarray, mu: float,
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The consensus multipliers from the areas' condensed blocks (S_i, A_i y_i, A_i u_i):
+
+        [S_i - D^-1   -S_i E_i'          ] [nu    ]   [-A_i u_i                        ]
+        [-E_i S_i      sum E S E' + I/mu ] [lam_qp] = [sum E A (y + u) + lam / mu       ]
+
+    Returns lam_qp and, per area, eff_i = E_i' lam_qp - nu_i for its step."""
+    n = lam.size
+    off = np.cumsum([0] + [r.size for r in rows_of])
+    nn = int(off[-1])
+    rows, cols, vals = [], [], []
+    rhs = np.zeros(nn + n)
+    rhs[nn:] = lam / mu
+    for i, (r, (s, ay, au)) in enumerate(zip(rows_of, blocks, strict=True)):
+        m = r.size
+        loc = off[i] + np.arange(m)
+        glob = nn + r
+        rows += [np.repeat(loc, m), loc, np.repeat(loc, m), np.repeat(glob, m),
+                 np.repeat(glob, m)]
+        cols += [np.tile(loc, m), loc, np.tile(glob, m), np.tile(loc, m), np.tile(glob, m)]
+        vals += [s.ravel(), np.full(m, -1.0 / CONS_REG), -s.ravel(), -s.T.ravel(), s.ravel()]
+        rhs[loc] = -au
+        rhs[glob] += ay + au
+    rows.append(nn + np.arange(n))
+    cols.append(nn + np.arange(n))
+    vals.append(np.full(n, 1.0 / mu))
+    mat = sp.csc_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(nn + n, nn + n)
+    )
+    sol = _factor(mat).solve(rhs)
+    nu, lam_qp = sol[:nn], sol[nn:]
+    return lam_qp, [lam_qp[r] - nu[off[i] : off[i + 1]] for i, r in enumerate(rows_of)]
+
+
+def _factor(m: sp.csc_matrix) -> spla.SuperLU:
+    """Sparse LU; a singular matrix gets delta I on its first block tried (rarely needed)."""
+    try:
+        lu = spla.splu(m)
+        if np.all(np.isfinite(lu.U.diagonal())) and np.all(lu.U.diagonal() != 0):
+            return lu
+    except RuntimeError:
+        pass
+    return spla.splu(m + 1e-10 * sp.identity(m.shape[0], format="csc"))
