@@ -109,6 +109,7 @@ class AreaAgent:
         self._work: tuple[np.ndarray, np.ndarray] | None = None  # the last working set
         self._full: LocalStep | None = None
         self._qp: condense.AreaBlock | None = None
+        self._ipm: condense.AreaQp | None = None
         self._last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # -- per MPC step ---------------------------------------------------------------
@@ -196,6 +197,35 @@ class AreaAgent:
             h, st.jac, st.grad, st.g, st.y, self._bounds, self._cons_col, self._cons_sign,
             self._work, active_tol,
         )
+
+    def ipm_begin(self, flip: bool, floor: float) -> tuple[float, int]:
+        """The area's block of the coordination QP for the interior-point coordinator
+        (``condense.AreaQp``); returns its starting complementarity (sum, count)."""
+        st = self._full
+        h = condense.flip(st.hess, floor) if flip else st.hess
+        self._ipm = condense.AreaQp(h, st.jac, st.grad, st.g, st.y, self._bounds,
+                                    self._cons_col, self._cons_sign)
+        return self._ipm.complementarity()
+
+    def ipm_newton(
+        self, alpha: float | None, lam_qp: np.ndarray, target: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+        """Take the last direction with step ``alpha`` (if any), then factor and condense
+        the next Newton block: (S, A (y + dy), A u, residual, seconds)."""
+        t0 = time.perf_counter()
+        if alpha is not None:
+            self._ipm.take(alpha)
+        s, ay, au, resid = self._ipm.newton(lam_qp, target)
+        return s, ay, au, resid, time.perf_counter() - t0
+
+    def ipm_direction(self, eff: np.ndarray) -> tuple[float, float, float, float, float]:
+        """(alpha, c0, c1, c2, seconds): see ``condense.AreaQp.direction``."""
+        t0 = time.perf_counter()
+        out = self._ipm.direction(eff)
+        return (*out, time.perf_counter() - t0)
+
+    def ipm_result(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._ipm.result()
 
     def qp_condense(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         t0 = time.perf_counter()

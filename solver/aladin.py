@@ -76,6 +76,9 @@ class AladinSettings:
     # set is found by primal-dual rounds of that; the full QP only if they do not settle.
     coordinator: str = "full"
     condensed_rounds: int = 30
+    interior_iter: int = 60  # "interior": the coordinator's interior-point iterations
+    interior_sigma: float = 0.1  # ... centering
+    interior_tol: float = 1e-10  # ... residuals and complementarity to reach
     # Across MPC steps (warm starts): "keep" the last rho and mu (measured on the lebanon13
     # day: 6.4 iterations per step instead of 10.7, and 10x smaller cost deviations) or
     # "reset" them to rho0, mu0.
@@ -374,8 +377,8 @@ class AladinSolver(DistributedSolver):
             raise ValueError(f"step_rule {s.step_rule!r}: 'full' or 'damped'")
         if s.warm_penalties not in ("keep", "reset"):
             raise ValueError(f"warm_penalties {s.warm_penalties!r}: 'keep' or 'reset'")
-        if s.coordinator not in ("full", "condensed"):
-            raise ValueError(f"coordinator {s.coordinator!r}: 'full' or 'condensed'")
+        if s.coordinator not in ("full", "condensed", "interior"):
+            raise ValueError(f"coordinator {s.coordinator!r}: 'full', 'condensed' or 'interior'")
         super().__init__(net, T, dt_h, s.ipopt, executor, ray_address, cost_scale or s.cost_scale)
         # The coordination QP's last working set (lower, upper), the next QP's first guess.
         self._last_work: tuple[np.ndarray, np.ndarray] | None = None
@@ -404,7 +407,7 @@ class AladinSolver(DistributedSolver):
         it = 0
         for it in range(1, s.max_iter + 1):
             t0 = time.perf_counter()
-            light = s.coordinator == "condensed"
+            light = s.coordinator != "full"
             args = [(lam[self.rows_of[i]], z[i], rho, True, light) for i in range(len(p.areas))]
             steps = self.pool.call("step", args)
             t_local = time.perf_counter() - t0
@@ -484,8 +487,10 @@ class AladinSolver(DistributedSolver):
         s = self.settings
         flip = cons_viol > s.flip_until
         self._area_wall, self._area_seconds, self._rounds = 0.0, 0.0, 0
-        if s.coordinator == "condensed":
-            got = self._coordinate_condensed(lam, mu, flip)
+        if s.coordinator in ("condensed", "interior"):
+            run = (self._coordinate_condensed if s.coordinator == "condensed"
+                   else self._coordinate_interior)
+            got = run(lam, mu, flip)
             if got is not None:
                 return got
             steps = self.pool.call("full_step", [() for _ in steps])
@@ -562,6 +567,52 @@ class AladinSolver(DistributedSolver):
                 return [o[0] for o in out], lam_qp, [o[1] for o in out]
         log.warning("condensed coordination QP: working set not settled in %d rounds",
                     s.condensed_rounds)
+        return None
+
+    def _coordinate_interior(
+        self, lam: np.ndarray, mu: float, flip: bool
+    ) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray]] | None:
+        """The coordination QP by a primal-dual interior-point method in the coupling
+        space (``condense.AreaQp``): per iteration each area factors and condenses its
+        Newton block, the coordinator solves the coupled system of the consensus rows and
+        takes the largest step that keeps every area's slacks and multipliers positive.
+        None if it does not converge in ``interior_iter`` iterations."""
+        s, n_areas, rows_of = self.settings, len(self.part.areas), self.rows_of
+        t0 = time.perf_counter()
+        comp = self.pool.call("ipm_begin", [(flip, s.hess_floor)] * n_areas)
+        self._area_wall += time.perf_counter() - t0
+        count = max(sum(c[1] for c in comp), 1)
+        mu_c = sum(c[0] for c in comp) / count
+        lam_qp = lam.copy()
+        alpha: float | None = None
+        for it in range(1, s.interior_iter + 1):
+            target = s.interior_sigma * mu_c
+            t0 = time.perf_counter()
+            blocks = self.pool.call(
+                "ipm_newton", [(alpha, lam_qp[r], target) for r in rows_of])
+            t1 = time.perf_counter()
+            r_c = -(lam_qp - lam) / mu
+            for r, b in zip(rows_of, blocks, strict=True):
+                r_c[r] += b[1]
+            resid = max(max(b[3] for b in blocks), float(np.max(np.abs(r_c), initial=0)))
+            self._rounds = it
+            if resid <= s.interior_tol and mu_c <= s.interior_tol:
+                self._area_wall += t1 - t0
+                self._area_seconds += max(b[4] for b in blocks)
+                out = self.pool.call("ipm_result", [()] * n_areas)
+                return [o[0] for o in out], lam_qp, [o[1] for o in out]
+            d_lam, eff = condense.solve_coupled(
+                [b[:3] for b in blocks], rows_of, lam - lam_qp, mu)
+            t2 = time.perf_counter()
+            dirs = self.pool.call("ipm_direction", [(e,) for e in eff])
+            t3 = time.perf_counter()
+            self._area_wall += (t1 - t0) + (t3 - t2)
+            self._area_seconds += max(b[4] for b in blocks) + max(d[4] for d in dirs)
+            alpha = min(d[0] for d in dirs)
+            mu_c = sum(d[1] + d[2] * alpha + d[3] * alpha**2 for d in dirs) / count
+            lam_qp = lam_qp + alpha * d_lam
+        log.warning("interior-point coordinator: not converged in %d iterations (residual "
+                    "%.1e, complementarity %.1e)", s.interior_iter, resid, mu_c)
         return None
 
     def _qp_guess(self, qp: _Qp) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:

@@ -198,3 +198,156 @@ def _factor(m: sp.csc_matrix) -> spla.SuperLU:
     except RuntimeError:
         pass
     return spla.splu(m + 1e-10 * sp.identity(m.shape[0], format="csc"))
+
+
+class AreaQp:
+    """One area's block of the coordination QP, solved by a primal-dual interior-point
+    method together with the other areas (``AladinSolver._coordinate_condensed``).
+
+    Each limit row r of M (lower and upper sides where finite) gets a slack t > 0 and a
+    multiplier z > 0; every Newton step reduces to the area's block with
+    H + M' Sigma M (Sigma = z / t per side), condensed onto the consensus rows like any
+    other: no working set, a fixed path of factorizations. Rows with equal limits are
+    equality rows. Multipliers follow the Lagrangian f + kappa' c (a row's is z_u - z_l)."""
+
+    fraction = 0.995  # fraction to the boundary of t and z
+
+    def __init__(
+        self, h: sp.spmatrix, jac: sp.spmatrix, grad: np.ndarray, g: np.ndarray, y: np.ndarray,
+        bounds: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+        cons_col: np.ndarray, cons_sign: np.ndarray,
+    ) -> None:
+        lbx, ubx, lbg, ubg = bounds
+        n = y.size
+        jac = sp.csr_matrix(jac)
+        eq = np.flatnonzero(lbg == ubg)
+        ineq = np.flatnonzero(lbg != ubg)
+        m_rows = sp.vstack([jac[ineq], sp.identity(n, format="csr")], format="csr")
+        m_lo = np.r_[lbg[ineq] - g[ineq], lbx - y]
+        m_hi = np.r_[ubg[ineq] - g[ineq], ubx - y]
+        fixed = m_lo == m_hi
+        lim = np.flatnonzero(~fixed & (np.isfinite(m_lo) | np.isfinite(m_hi)))
+        self.n, self.n_g, self.eq, self.ineq = n, g.size, eq, ineq
+        self.h, self.grad, self.y = sp.csc_matrix(h), grad, y
+        # Equality rows: the area's own and the rows held at equal limits.
+        self.c = sp.vstack([jac[eq], m_rows[np.flatnonzero(fixed)]], format="csr")
+        self.r = np.r_[lbg[eq] - g[eq], m_lo[fixed]]
+        self.fixed_rows = np.flatnonzero(fixed)
+        self.m = m_rows[lim]
+        self.lim = lim
+        self.lo, self.hi = m_lo[lim], m_hi[lim]
+        self.has_lo, self.has_hi = np.isfinite(self.lo), np.isfinite(self.hi)
+        self.cols, self.sign = cons_col, cons_sign
+        self.d_diag = sp.diags(np.bincount(cons_col, np.full(cons_col.size, CONS_REG), n))
+        # Start: dy = 0, slacks at the local solution's distances (at least 1e-2), z = 1.
+        k = lim.size
+        self.dy = np.zeros(n)
+        self.kappa = np.zeros(self.c.shape[0])
+        self.t_lo = np.where(self.has_lo, np.maximum(-self.lo, 1e-2), 1.0)
+        self.t_hi = np.where(self.has_hi, np.maximum(self.hi, 1e-2), 1.0)
+        self.z_lo = np.where(self.has_lo, 1.0, 0.0)
+        self.z_hi = np.where(self.has_hi, 1.0, 0.0)
+        self._step: tuple[np.ndarray, ...] | None = None
+        self._lu: spla.SuperLU | None = None
+        self._k = k
+
+    # -- residuals ------------------------------------------------------------------
+    def _residuals(self, lam_qp: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(r_d without the consensus term, r_eq, r_lo, r_hi); lam_qp enters r_d by A'."""
+        md = self.m @ self.dy
+        r_d = self.h @ self.dy + self.grad + self.c.T @ self.kappa + self.m.T @ (
+            self.z_hi - self.z_lo)
+        np.add.at(r_d, self.cols, self.sign * lam_qp)
+        r_eq = self.c @ self.dy - self.r
+        r_lo = np.where(self.has_lo, md - self.lo - self.t_lo, 0.0)
+        r_hi = np.where(self.has_hi, self.hi - md - self.t_hi, 0.0)
+        return r_d, r_eq, r_lo, r_hi
+
+    def complementarity(self) -> tuple[float, int]:
+        """Sum of t z over the finite sides, and their number."""
+        s = float(self.t_lo[self.has_lo] @ self.z_lo[self.has_lo]
+                  + self.t_hi[self.has_hi] @ self.z_hi[self.has_hi])
+        return s, int(self.has_lo.sum() + self.has_hi.sum())
+
+    def newton(
+        self, lam_qp: np.ndarray, target: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """Factor the Newton block at the current iterate for complementarity ``target``
+        and condense it: (S, A (y + dy), A u, max residual of the area's rows)."""
+        r_d, r_eq, r_lo, r_hi = self._residuals(lam_qp)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s_lo = np.where(self.has_lo, self.z_lo / self.t_lo, 0.0)
+            s_hi = np.where(self.has_hi, self.z_hi / self.t_hi, 0.0)
+            q_lo = np.where(self.has_lo, (target - self.z_lo * r_lo) / self.t_lo - self.z_lo, 0)
+            q_hi = np.where(self.has_hi, (target - self.z_hi * r_hi) / self.t_hi - self.z_hi, 0)
+        sigma = s_lo + s_hi
+        rhs_d = -(r_d + self.m.T @ (q_hi - q_lo))
+        h_hat = self.h + self.m.T @ sp.diags(sigma) @ self.m
+        nc = self.c.shape[0]
+        kkt = sp.bmat([[h_hat + self.d_diag, self.c.T], [self.c, -EPS_C * sp.identity(nc)]],
+                      format="csc")
+        self._lu = _factor(kkt)
+        n, cols = self.n, self.cols
+        rhs = np.zeros((n + nc, cols.size + 1))
+        rhs[:n, 0] = rhs_d
+        rhs[n:, 0] = -r_eq
+        rhs[cols, 1 + np.arange(cols.size)] = self.sign
+        sol = self._lu.solve(rhs)
+        schur = self.sign[:, None] * sol[cols, 1:]
+        self._newton = (rhs[:, 0], r_lo, r_hi, target)
+        resid = max(float(np.max(np.abs(x), initial=0.0)) for x in (r_d, r_eq, r_lo, r_hi))
+        ay = self.sign * (self.y[cols] + self.dy[cols])
+        return (schur + schur.T) / 2, ay, self.sign * sol[cols, 0], resid
+
+    def direction(self, eff: np.ndarray) -> tuple[float, float, float, float]:
+        """The Newton step for eff = E' dlam - nu; returns the largest step length <= 1
+        keeping t and z positive (fraction to the boundary) and the coefficients
+        (c0, c1, c2) of the complementarity sum after a step alpha, c0 + c1 a + c2 a^2."""
+        rhs0, r_lo, r_hi, target = self._newton
+        rhs = rhs0.copy()
+        np.add.at(rhs, self.cols, -self.sign * eff)
+        sol = self._lu.solve(rhs)
+        d_dy, d_kappa = sol[: self.n], sol[self.n :]
+        md = self.m @ d_dy
+        with np.errstate(divide="ignore", invalid="ignore"):
+            d_t_lo = np.where(self.has_lo, r_lo + md, 0.0)
+            d_t_hi = np.where(self.has_hi, r_hi - md, 0.0)
+            d_z_lo = np.where(self.has_lo, (target - self.t_lo * self.z_lo
+                                            - self.z_lo * d_t_lo) / self.t_lo, 0.0)
+            d_z_hi = np.where(self.has_hi, (target - self.t_hi * self.z_hi
+                                            - self.z_hi * d_t_hi) / self.t_hi, 0.0)
+        self._step = (d_dy, d_kappa, d_t_lo, d_t_hi, d_z_lo, d_z_hi)
+        alpha = 1.0
+        for v, d in ((self.t_lo, d_t_lo), (self.t_hi, d_t_hi), (self.z_lo, d_z_lo),
+                     (self.z_hi, d_z_hi)):
+            neg = d < 0
+            if neg.any():
+                alpha = min(alpha, float(np.min(-self.fraction * v[neg] / d[neg])))
+        lo, hi = self.has_lo, self.has_hi
+        c0, _count = self.complementarity()
+        c1 = float(d_t_lo[lo] @ self.z_lo[lo] + self.t_lo[lo] @ d_z_lo[lo]
+                   + d_t_hi[hi] @ self.z_hi[hi] + self.t_hi[hi] @ d_z_hi[hi])
+        c2 = float(d_t_lo[lo] @ d_z_lo[lo] + d_t_hi[hi] @ d_z_hi[hi])
+        return alpha, c0, c1, c2
+
+    def take(self, alpha: float) -> None:
+        d_dy, d_kappa, d_t_lo, d_t_hi, d_z_lo, d_z_hi = self._step
+        self.dy = self.dy + alpha * d_dy
+        self.kappa = self.kappa + alpha * d_kappa
+        self.t_lo = np.where(self.has_lo, self.t_lo + alpha * d_t_lo, 1.0)
+        self.t_hi = np.where(self.has_hi, self.t_hi + alpha * d_t_hi, 1.0)
+        self.z_lo = np.where(self.has_lo, self.z_lo + alpha * d_z_lo, 0.0)
+        self.z_hi = np.where(self.has_hi, self.z_hi + alpha * d_z_hi, 0.0)
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        """(dy, kappa of g): the QP's step and its multipliers of the area's rows."""
+        kappa = np.zeros(self.n_g)
+        n_eq = self.eq.size
+        kappa[self.eq] = self.kappa[:n_eq]
+        z = np.zeros(self.lim.size + 0)
+        z[:] = self.z_hi - self.z_lo
+        in_g = self.lim < self.ineq.size
+        kappa[self.ineq[self.lim[in_g]]] = z[in_g]
+        fixed_g = self.fixed_rows < self.ineq.size
+        kappa[self.ineq[self.fixed_rows[fixed_g]]] = self.kappa[n_eq:][fixed_g]
+        return self.dy.copy(), kappa
