@@ -198,25 +198,31 @@ class AreaAgent:
             self._work, active_tol,
         )
 
-    def ipm_begin(self, flip: bool, floor: float) -> tuple[float, int]:
+    def ipm_begin(self, convexify: str | None, floor: float) -> tuple[float, int]:
         """The area's block of the coordination QP for the interior-point coordinator
-        (``condense.AreaQp``); returns its starting complementarity (sum, count)."""
+        (``condense.AreaQp``), its Hessian made positive definite by ``convexify``
+        ("flip", "shift" or None); returns its starting complementarity (sum, count)."""
         st = self._full
-        h = condense.flip(st.hess, floor) if flip else st.hess
+        h = getattr(condense, convexify)(st.hess, floor) if convexify else st.hess
         self._ipm = condense.AreaQp(h, st.jac, st.grad, st.g, st.y, self._bounds,
-                                    self._cons_col, self._cons_sign)
+                                    self._cons_col, self._cons_sign, st.lam_g, self._last[2])
         return self._ipm.complementarity()
 
-    def ipm_newton(
-        self, alpha: float | None, lam_qp: np.ndarray, target: float
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+    def ipm_factor(
+        self, alpha: float | None, lam_qp: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, float, float]:
         """Take the last direction with step ``alpha`` (if any), then factor and condense
-        the next Newton block: (S, A (y + dy), A u, residual, seconds)."""
+        the next Newton block: (S, A (y + dy), residual, seconds)."""
         t0 = time.perf_counter()
         if alpha is not None:
             self._ipm.take(alpha)
-        s, ay, au, resid = self._ipm.newton(lam_qp, target)
-        return s, ay, au, resid, time.perf_counter() - t0
+        s, ay, resid = self._ipm.factor(lam_qp)
+        return s, ay, resid, time.perf_counter() - t0
+
+    def ipm_rhs(self, target: float, corrector: bool) -> tuple[np.ndarray, float]:
+        t0 = time.perf_counter()
+        au = self._ipm.rhs(target, corrector)
+        return au, time.perf_counter() - t0
 
     def ipm_direction(self, eff: np.ndarray) -> tuple[float, float, float, float, float]:
         """(alpha, c0, c1, c2, seconds): see ``condense.AreaQp.direction``."""

@@ -16,7 +16,7 @@ import logging
 import time
 import warnings
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.linalg as sla
@@ -76,6 +76,10 @@ class AladinSettings:
     # set is found by primal-dual rounds of that; the full QP only if they do not settle.
     coordinator: str = "full"
     condensed_rounds: int = 30
+    # How the interior-point coordinator makes the areas' Hessians positive definite while
+    # consensus is above flip_until: "flip" (eigenvalues mirrored, dense blocks) or
+    # "shift" (each block shifted, sparse).
+    convexify: str = "shift"
     interior_iter: int = 60  # "interior": the coordinator's interior-point iterations
     interior_sigma: float = 0.1  # ... centering
     interior_tol: float = 1e-10  # ... residuals and complementarity to reach
@@ -579,38 +583,49 @@ class AladinSolver(DistributedSolver):
         None if it does not converge in ``interior_iter`` iterations."""
         s, n_areas, rows_of = self.settings, len(self.part.areas), self.rows_of
         t0 = time.perf_counter()
-        comp = self.pool.call("ipm_begin", [(flip, s.hess_floor)] * n_areas)
+        how = s.convexify if flip else None
+        comp = self.pool.call("ipm_begin", [(how, s.hess_floor)] * n_areas)
         self._area_wall += time.perf_counter() - t0
         count = max(sum(c[1] for c in comp), 1)
         mu_c = sum(c[0] for c in comp) / count
         lam_qp = lam.copy()
         alpha: float | None = None
-        for it in range(1, s.interior_iter + 1):
-            target = s.interior_sigma * mu_c
+        pool = self.pool
+
+        def timed(method: str, args: list[tuple]) -> list[Any]:
             t0 = time.perf_counter()
-            blocks = self.pool.call(
-                "ipm_newton", [(alpha, lam_qp[r], target) for r in rows_of])
-            t1 = time.perf_counter()
+            out = pool.call(method, args)
+            self._area_wall += time.perf_counter() - t0
+            self._area_seconds += max(o[-1] for o in out)
+            return out
+
+        for it in range(1, s.interior_iter + 1):
+            blocks = timed("ipm_factor", [(alpha, lam_qp[r]) for r in rows_of])
             r_c = -(lam_qp - lam) / mu
             for r, b in zip(rows_of, blocks, strict=True):
                 r_c[r] += b[1]
-            resid = max(max(b[3] for b in blocks), float(np.max(np.abs(r_c), initial=0)))
+            resid = max(max(b[2] for b in blocks), float(np.max(np.abs(r_c), initial=0)))
             self._rounds = it
             if resid <= s.interior_tol and mu_c <= s.interior_tol:
-                self._area_wall += t1 - t0
-                self._area_seconds += max(b[4] for b in blocks)
-                out = self.pool.call("ipm_result", [()] * n_areas)
+                out = pool.call("ipm_result", [()] * n_areas)
                 return [o[0] for o in out], lam_qp, [o[1] for o in out]
-            d_lam, eff = condense.solve_coupled(
-                [b[:3] for b in blocks], rows_of, lam - lam_qp, mu)
-            t2 = time.perf_counter()
-            dirs = self.pool.call("ipm_direction", [(e,) for e in eff])
-            t3 = time.perf_counter()
-            self._area_wall += (t1 - t0) + (t3 - t2)
-            self._area_seconds += max(b[4] for b in blocks) + max(d[4] for d in dirs)
-            alpha = min(d[0] for d in dirs)
+            # Mehrotra: a predictor to complementarity 0, then a corrector centred at
+            # sigma mu_c with sigma = (predicted / current)^3, on the same factorizations.
+            alpha = 1.0
+            for corrector in (False, True):
+                target = 0.0
+                if corrector:
+                    mu_aff = sum(d[1] + d[2] * alpha + d[3] * alpha**2 for d in dirs) / count
+                    target = min(max(mu_aff / mu_c, 0.0), 1.0) ** 3 * mu_c
+                au = timed("ipm_rhs", [(target, corrector)] * n_areas)
+                d_lam, eff = condense.solve_coupled(
+                    [(b[0], b[1], u[0]) for b, u in zip(blocks, au, strict=True)], rows_of,
+                    lam - lam_qp, mu)
+                dirs = timed("ipm_direction", [(e,) for e in eff])
+                alpha = min(d[0] for d in dirs)
             mu_c = sum(d[1] + d[2] * alpha + d[3] * alpha**2 for d in dirs) / count
             lam_qp = lam_qp + alpha * d_lam
+            log.debug("interior-point it %d alpha %.3f mu %.1e resid %.1e", it, alpha, mu_c, resid)
         log.warning("interior-point coordinator: not converged in %d iterations (residual "
                     "%.1e, complementarity %.1e)", s.interior_iter, resid, mu_c)
         return None

@@ -58,6 +58,26 @@ def flip(h: sp.spmatrix, floor: float) -> sp.csc_matrix:
     )
 
 
+def shift(h: sp.spmatrix, floor: float) -> sp.csc_matrix:
+    """A positive definite copy that keeps the sparsity: each block of the matrix's
+    sparsity graph shifted by (floor - its smallest eigenvalue) I where that is below
+    ``floor``. Coarser than :func:`flip` (every direction of a block moves), but a
+    flipped block is dense, and its fill made the areas' factorizations 10x slower."""
+    h = sp.csr_matrix((h + h.T) / 2)
+    n_blocks, label = connected_components(h != 0, directed=False)
+    size = np.bincount(label, minlength=n_blocks)
+    add = np.zeros(h.shape[0])
+    diag = h.diagonal()
+    single = size[label] == 1
+    add[single] = np.maximum(floor - diag[single], 0.0)
+    for b in np.flatnonzero(size > 1):
+        idx = np.flatnonzero(label == b)
+        w_min = sla.eigvalsh(h[idx][:, idx].toarray(), subset_by_index=(0, 0))[0]
+        if w_min < floor:
+            add[idx] = floor - w_min
+    return sp.csc_matrix(h + sp.diags(add))
+
+
 class AreaBlock:
     """One area's block of the coordination QP at its local solution, and its working set.
 
@@ -189,15 +209,15 @@ def solve_coupled(
     return lam_qp, [lam_qp[r] - nu[off[i] : off[i + 1]] for i, r in enumerate(rows_of)]
 
 
-def _factor(m: sp.csc_matrix) -> spla.SuperLU:
+def _factor(m: sp.csc_matrix, permc_spec: str = "COLAMD") -> spla.SuperLU:
     """Sparse LU; a singular matrix gets delta I on its first block tried (rarely needed)."""
     try:
-        lu = spla.splu(m)
+        lu = spla.splu(m, permc_spec=permc_spec)
         if np.all(np.isfinite(lu.U.diagonal())) and np.all(lu.U.diagonal() != 0):
             return lu
     except RuntimeError:
         pass
-    return spla.splu(m + 1e-10 * sp.identity(m.shape[0], format="csc"))
+    return spla.splu(m + 1e-10 * sp.identity(m.shape[0], format="csc"), permc_spec=permc_spec)
 
 
 class AreaQp:
@@ -211,12 +231,16 @@ class AreaQp:
     equality rows. Multipliers follow the Lagrangian f + kappa' c (a row's is z_u - z_l)."""
 
     fraction = 0.995  # fraction to the boundary of t and z
+    start_floor = 1e-3
 
     def __init__(
         self, h: sp.spmatrix, jac: sp.spmatrix, grad: np.ndarray, g: np.ndarray, y: np.ndarray,
         bounds: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
         cons_col: np.ndarray, cons_sign: np.ndarray,
+        lam_g: np.ndarray | None = None, lam_x: np.ndarray | None = None,
     ) -> None:
+        """``lam_g``, ``lam_x``: the local solution's multipliers, the start of the rows'
+        (their sign as in the Lagrangian f + lam' c)."""
         lbx, ubx, lbg, ubg = bounds
         n = y.size
         jac = sp.csr_matrix(jac)
@@ -239,17 +263,21 @@ class AreaQp:
         self.has_lo, self.has_hi = np.isfinite(self.lo), np.isfinite(self.hi)
         self.cols, self.sign = cons_col, cons_sign
         self.d_diag = sp.diags(np.bincount(cons_col, np.full(cons_col.size, CONS_REG), n))
-        # Start: dy = 0, slacks at the local solution's distances (at least 1e-2), z = 1.
-        k = lim.size
+        # Start: dy = 0, the slacks at the local solution's distances to the limits and
+        # the multipliers the local solution's, both kept off zero by ``start_floor``.
+        lam_g = np.zeros(g.size) if lam_g is None else lam_g
+        lam_x = np.zeros(n) if lam_x is None else lam_x
+        mult = np.r_[lam_g[ineq], lam_x][lim]
+        f0 = self.start_floor
         self.dy = np.zeros(n)
-        self.kappa = np.zeros(self.c.shape[0])
-        self.t_lo = np.where(self.has_lo, np.maximum(-self.lo, 1e-2), 1.0)
-        self.t_hi = np.where(self.has_hi, np.maximum(self.hi, 1e-2), 1.0)
-        self.z_lo = np.where(self.has_lo, 1.0, 0.0)
-        self.z_hi = np.where(self.has_hi, 1.0, 0.0)
+        self.kappa = np.r_[lam_g[eq], np.zeros(self.fixed_rows.size)]
+        self.t_lo = np.where(self.has_lo, np.maximum(-self.lo, f0), 1.0)
+        self.t_hi = np.where(self.has_hi, np.maximum(self.hi, f0), 1.0)
+        self.z_lo = np.where(self.has_lo, np.maximum(-mult, f0), 0.0)
+        self.z_hi = np.where(self.has_hi, np.maximum(mult, f0), 0.0)
         self._step: tuple[np.ndarray, ...] | None = None
         self._lu: spla.SuperLU | None = None
-        self._k = k
+        self._mt = sp.csr_matrix(self.m.T)
 
     # -- residuals ------------------------------------------------------------------
     def _residuals(self, lam_qp: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -269,41 +297,52 @@ class AreaQp:
                   + self.t_hi[self.has_hi] @ self.z_hi[self.has_hi])
         return s, int(self.has_lo.sum() + self.has_hi.sum())
 
-    def newton(
-        self, lam_qp: np.ndarray, target: float
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        """Factor the Newton block at the current iterate for complementarity ``target``
-        and condense it: (S, A (y + dy), A u, max residual of the area's rows)."""
+    def factor(self, lam_qp: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """Factor the Newton block at the current iterate and condense it: (S,
+        A (y + dy), the largest residual of the area's rows). The right-hand side follows
+        from :meth:`rhs` (one factorization, a predictor and a corrector)."""
         r_d, r_eq, r_lo, r_hi = self._residuals(lam_qp)
         with np.errstate(divide="ignore", invalid="ignore"):
-            s_lo = np.where(self.has_lo, self.z_lo / self.t_lo, 0.0)
-            s_hi = np.where(self.has_hi, self.z_hi / self.t_hi, 0.0)
-            q_lo = np.where(self.has_lo, (target - self.z_lo * r_lo) / self.t_lo - self.z_lo, 0)
-            q_hi = np.where(self.has_hi, (target - self.z_hi * r_hi) / self.t_hi - self.z_hi, 0)
-        sigma = s_lo + s_hi
-        rhs_d = -(r_d + self.m.T @ (q_hi - q_lo))
-        h_hat = self.h + self.m.T @ sp.diags(sigma) @ self.m
+            sigma = (np.where(self.has_lo, self.z_lo / self.t_lo, 0.0)
+                     + np.where(self.has_hi, self.z_hi / self.t_hi, 0.0))
+        h_hat = self.h + self._mt @ sp.diags(sigma) @ self.m
         nc = self.c.shape[0]
         kkt = sp.bmat([[h_hat + self.d_diag, self.c.T], [self.c, -EPS_C * sp.identity(nc)]],
                       format="csc")
         self._lu = _factor(kkt)
         n, cols = self.n, self.cols
-        rhs = np.zeros((n + nc, cols.size + 1))
-        rhs[:n, 0] = rhs_d
-        rhs[n:, 0] = -r_eq
-        rhs[cols, 1 + np.arange(cols.size)] = self.sign
-        sol = self._lu.solve(rhs)
-        schur = self.sign[:, None] * sol[cols, 1:]
-        self._newton = (rhs[:, 0], r_lo, r_hi, target)
-        resid = max(float(np.max(np.abs(x), initial=0.0)) for x in (r_d, r_eq, r_lo, r_hi))
-        ay = self.sign * (self.y[cols] + self.dy[cols])
-        return (schur + schur.T) / 2, ay, self.sign * sol[cols, 0], resid
+        unit = np.zeros((n + nc, cols.size))
+        unit[cols, np.arange(cols.size)] = self.sign
+        schur = self.sign[:, None] * self._lu.solve(unit)[cols]
+        self._res = (r_d, r_eq, r_lo, r_hi)
+        resid = max(float(np.max(np.abs(x), initial=0.0)) for x in self._res)
+        ay = self.sign * (self.y[self.cols] + self.dy[self.cols])
+        return (schur + schur.T) / 2, ay, resid
+
+    def rhs(self, target: float, corrector: bool) -> np.ndarray:
+        """Set the Newton right-hand side for complementarity ``target`` (a predictor: 0),
+        with the predictor's second-order term if ``corrector`` (Mehrotra); returns A u,
+        the step's consensus part at zero consensus multipliers."""
+        r_d, r_eq, r_lo, r_hi = self._res
+        w_lo = np.full(self.t_lo.size, target)
+        w_hi = np.full(self.t_hi.size, target)
+        if corrector:
+            _, _, d_t_lo, d_t_hi, d_z_lo, d_z_hi = self._step
+            w_lo = w_lo - d_t_lo * d_z_lo
+            w_hi = w_hi - d_t_hi * d_z_hi
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q_lo = np.where(self.has_lo, (w_lo - self.z_lo * r_lo) / self.t_lo - self.z_lo, 0)
+            q_hi = np.where(self.has_hi, (w_hi - self.z_hi * r_hi) / self.t_hi - self.z_hi, 0)
+        rhs = np.r_[-(r_d + self._mt @ (q_hi - q_lo)), -r_eq]
+        self._rhs = (rhs, w_lo, w_hi)
+        return self.sign * self._lu.solve(rhs)[self.cols]
 
     def direction(self, eff: np.ndarray) -> tuple[float, float, float, float]:
         """The Newton step for eff = E' dlam - nu; returns the largest step length <= 1
         keeping t and z positive (fraction to the boundary) and the coefficients
         (c0, c1, c2) of the complementarity sum after a step alpha, c0 + c1 a + c2 a^2."""
-        rhs0, r_lo, r_hi, target = self._newton
+        rhs0, w_lo, w_hi = self._rhs
+        r_d, r_eq, r_lo, r_hi = self._res
         rhs = rhs0.copy()
         np.add.at(rhs, self.cols, -self.sign * eff)
         sol = self._lu.solve(rhs)
@@ -312,9 +351,9 @@ class AreaQp:
         with np.errstate(divide="ignore", invalid="ignore"):
             d_t_lo = np.where(self.has_lo, r_lo + md, 0.0)
             d_t_hi = np.where(self.has_hi, r_hi - md, 0.0)
-            d_z_lo = np.where(self.has_lo, (target - self.t_lo * self.z_lo
+            d_z_lo = np.where(self.has_lo, (w_lo - self.t_lo * self.z_lo
                                             - self.z_lo * d_t_lo) / self.t_lo, 0.0)
-            d_z_hi = np.where(self.has_hi, (target - self.t_hi * self.z_hi
+            d_z_hi = np.where(self.has_hi, (w_hi - self.t_hi * self.z_hi
                                             - self.z_hi * d_t_hi) / self.t_hi, 0.0)
         self._step = (d_dy, d_kappa, d_t_lo, d_t_hi, d_z_lo, d_z_hi)
         alpha = 1.0
