@@ -114,7 +114,7 @@ class AreaBlock:
             work = (lo, ~lo & (self.m_hi <= active_tol))
         self.work_lo = work[0] | self.fixed
         self.work_hi = work[1] & ~self.work_lo
-        self._lu: spla.SuperLU | None = None
+        self._lu: _Refined | None = None
         self._act = np.zeros(0, dtype=int)
         self._r = np.zeros(0)
 
@@ -125,7 +125,7 @@ class AreaBlock:
         r = np.r_[self.r_eq, np.where(self.work_lo[act], self.m_lo[act], self.m_hi[act])]
         na = c.shape[0]
         kkt = sp.bmat([[self.h + self.d_diag, c.T], [c, -EPS_C * sp.identity(na)]], format="csc")
-        self._lu = _factor(kkt)
+        self._lu = _Refined(kkt)
         self._act, self._r = act, r
         n, cols = self.n, self.cols
         rhs = np.zeros((n + na, cols.size + 1))
@@ -204,9 +204,26 @@ def solve_coupled(
     mat = sp.csc_matrix(
         (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(nn + n, nn + n)
     )
-    sol = _factor(mat).solve(rhs)
+    sol = _Refined(mat).solve(rhs)
     nu, lam_qp = sol[:nn], sol[nn:]
     return lam_qp, [lam_qp[r] - nu[off[i] : off[i + 1]] for i, r in enumerate(rows_of)]
+
+
+class _Refined:
+    """A sparse LU and solves refined against the matrix (two steps of iterative
+    refinement: the Newton blocks carry z / t from 1e-12 to 1e12)."""
+
+    steps = 2
+
+    def __init__(self, m: sp.csc_matrix) -> None:
+        self.m = m
+        self.lu = _factor(m)
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        x = self.lu.solve(rhs)
+        for _ in range(self.steps):
+            x = x + self.lu.solve(rhs - self.m @ x)
+        return x
 
 
 def _factor(m: sp.csc_matrix, permc_spec: str = "COLAMD") -> spla.SuperLU:
@@ -276,7 +293,7 @@ class AreaQp:
         self.z_lo = np.where(self.has_lo, np.maximum(-mult, f0), 0.0)
         self.z_hi = np.where(self.has_hi, np.maximum(mult, f0), 0.0)
         self._step: tuple[np.ndarray, ...] | None = None
-        self._lu: spla.SuperLU | None = None
+        self._lu: _Refined | None = None
         self._mt = sp.csr_matrix(self.m.T)
 
     # -- residuals ------------------------------------------------------------------
@@ -309,7 +326,7 @@ class AreaQp:
         nc = self.c.shape[0]
         kkt = sp.bmat([[h_hat + self.d_diag, self.c.T], [self.c, -EPS_C * sp.identity(nc)]],
                       format="csc")
-        self._lu = _factor(kkt)
+        self._lu = _Refined(kkt)
         n, cols = self.n, self.cols
         unit = np.zeros((n + nc, cols.size))
         unit[cols, np.arange(cols.size)] = self.sign

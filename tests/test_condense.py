@@ -1,0 +1,148 @@
+"""The coordination QP in the coupling space (solver/condense.py) against the whole QP.
+
+Each area condenses its block onto its consensus rows; the coordinator solves only the
+coupled system of those rows. The references here assemble the whole QP (every area's
+block and the consensus rows) and solve it in one piece: the condensed answers must be
+the same, and ALADIN with the condensed coordinators must still meet the centralized solve.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from conftest import matpower_path
+
+from solver import condense
+from solver.aladin import AladinSettings, AladinSolver
+from solver.cases import case_profiles_path, load_case
+from solver.centralized import CentralizedSolver
+from solver.inputs import constant_profiles, peak_index, read_profiles, window
+from solver.network import graph_areas
+
+
+def _lebanon13():
+    net = load_case("lebanon13")
+    prof = read_profiles(case_profiles_path("lebanon13"), net)
+    return net, window(net, prof, peak_index(prof), 5)
+
+
+def _case30():
+    net = load_case(matpower_path("case30"))
+    return net, window(net, constant_profiles(net, 1), 0, 1)
+
+
+def _case118():
+    net = load_case(matpower_path("case118"))
+    net = net.with_areas(graph_areas(net, 4))
+    return net, window(net, constant_profiles(net, 1), 0, 1)
+
+
+def _first_steps(net, inp, coordinator="full"):
+    """An ALADIN solver and its areas' first local steps (with sensitivities)."""
+    solver = AladinSolver(net, inp.T, inp.dt_h, AladinSettings(coordinator=coordinator))
+    starts = solver._begin(inp)
+    lam = np.zeros(solver.part.n_cons)
+    steps = solver.pool.call(
+        "step", [(lam[r], starts[i], 1e2) for i, r in enumerate(solver.rows_of)])
+    assert all(st.status == "optimal" for st in steps)
+    return solver, steps, lam
+
+
+@pytest.mark.parametrize("make", [_lebanon13, _case30], ids=["lebanon13 T=5", "case30 T=1"])
+def test_condensed_step_is_the_whole_kkt_solve(make):
+    """For a working set of the fixed variables and the limits binding at the local
+    solutions with nonzero multipliers, the condensed solve (area Schur complements + the
+    coupled system with D taken out) equals one sparse solve of the whole KKT system.
+    lebanon13's area 2 has no reference bus: alone it is singular."""
+    net, inp = make()
+    solver, steps, lam = _first_steps(net, inp)
+    mu = 1e3
+    blocks = []
+    for st, agent in zip(steps, solver.pool.agents, strict=True):
+        lbx, ubx, lbg, ubg = agent._bounds
+        ineq = np.flatnonzero(lbg != ubg)
+        mult = np.r_[st.lam_g[ineq], agent._last[2]]  # the local multipliers of M's rows
+        work = (mult < -1e-6, mult > 1e-6)
+        blocks.append(condense.AreaBlock(
+            condense.flip(st.hess, 1e-4), st.jac, st.grad, st.g, st.y, agent._bounds,
+            agent._cons_col, agent._cons_sign, work, 1e-6))
+        act = np.flatnonzero(blocks[-1].work_lo | blocks[-1].work_hi)
+        c = sp.vstack([blocks[-1].j_eq, blocks[-1].m_rows[act]]).toarray()
+        assert np.linalg.matrix_rank(c) == c.shape[0]  # independent rows
+    lam_qp, eff = condense.solve_coupled([b.condense() for b in blocks], solver.rows_of, lam, mu)
+    works = [(b.work_lo.copy(), b.work_hi.copy()) for b in blocks]  # expand may change them
+    dys = [b.expand(e)[0] for b, e in zip(blocks, eff, strict=True)]
+    # The whole KKT: [H_i C_i'; C_i -eps] per area, the consensus rows A y - s = 0 with
+    # s = (lam_qp - lam) / mu eliminated: sum_i A_i dy_i - lam_qp / mu = -A y - lam / mu.
+    kkts, rhss, a_cols = [], [], []
+    for b, a, (lo, hi) in zip(blocks, solver.part.consensus, works, strict=True):
+        act = np.flatnonzero(lo | hi)
+        c = sp.vstack([b.j_eq, b.m_rows[act]])
+        na = c.shape[0]
+        kkts.append(sp.bmat([[b.h, c.T], [c, -condense.EPS_C * sp.identity(na)]]))
+        rhss.append(np.r_[-b.grad, b.r_eq, np.where(lo[act], b.m_lo[act], b.m_hi[act])])
+        a_cols.append(sp.hstack([a, sp.csr_matrix((a.shape[0], na))]))
+    whole_a = sp.hstack(a_cols)
+    y_all = np.concatenate([np.r_[b.y, np.zeros(k.shape[0] - b.n)]
+                            for b, k in zip(blocks, kkts, strict=True)])
+    n = whole_a.shape[1]
+    whole = sp.bmat([[sp.block_diag(kkts), whole_a.T],
+                     [whole_a, -sp.identity(whole_a.shape[0]) / mu]], format="csc")
+    sol = spla.spsolve(whole, np.r_[np.concatenate(rhss), -(whole_a @ y_all) - lam / mu])
+    assert np.max(np.abs(sol[n:] - lam_qp)) <= 1e-7 * max(1.0, np.max(np.abs(lam_qp)))
+    off = 0
+    for b, k, dy in zip(blocks, kkts, dys, strict=True):
+        assert np.max(np.abs(sol[off : off + b.n] - dy)) <= 1e-7 * max(1.0, np.max(np.abs(dy)))
+        off += k.shape[0]
+    solver.close()
+
+
+def test_interior_point_coordinator_solves_the_same_qp_as_the_active_set_one():
+    """Same convex coordination QP (Hessians flipped), two methods: the active-set QP on
+    the whole problem, and the interior-point method in the coupling space."""
+    net, inp = _case30()
+    full, steps, lam = _first_steps(net, inp)
+    mu = 1e3
+    dy_full, lam_full, _ = full._coordinate(steps, [st.y for st in steps], lam, mu, 1.0)
+    settings = AladinSettings(coordinator="interior", convexify="flip", interior_tol=1e-11)
+    interior = AladinSolver(net, inp.T, inp.dt_h, settings)
+    interior._begin(inp)
+    for mine, theirs, st in zip(interior.pool.agents, full.pool.agents, steps, strict=True):
+        mine._full, mine._last = st, theirs._last  # the same local solutions
+    full.close()
+    dy_int, lam_int, _ = interior._coordinate(steps, [st.y for st in steps], lam, mu, 1.0)
+    assert interior._rounds < settings.interior_iter  # converged, no fall-back
+    interior.close()
+    for a, b in zip(dy_full, dy_int, strict=True):
+        assert np.max(np.abs(a - b)) <= 1e-6
+    assert np.max(np.abs(lam_full - lam_int)) <= 1e-5 * max(1.0, np.max(np.abs(lam_full)))
+
+
+@pytest.mark.parametrize("coordinator", ["interior", "condensed"])
+@pytest.mark.parametrize("make", [_lebanon13, _case30, _case118],
+                         ids=["lebanon13 T=5", "case30 T=1", "case118 4 areas T=1"])
+def test_aladin_with_the_coupling_space_coordinators_matches_centralized(make, coordinator):
+    net, inp = make()
+    ref = CentralizedSolver(net, inp.T, inp.dt_h).solve(inp)
+    assert ref.ok
+    with AladinSolver(net, inp.T, inp.dt_h, AladinSettings(coordinator=coordinator)) as al:
+        res = al.solve(inp)
+    assert res.status == "optimal", res.message
+    assert res.iterations <= 30
+    assert abs(res.objective - ref.objective) / abs(ref.objective) <= 1e-6
+    assert res.consensus_violation <= 1e-6
+    assert np.max(np.abs(res.lmp_usd_per_mwh - ref.lmp_usd_per_mwh)) <= 0.01
+    hist = res.history
+    assert all(h["qp_rounds"] >= 1 for h in hist)
+    # The coordinator's own time is the coupled system's, the areas' is theirs.
+    assert all(h["local_max_seconds"] > 0 and h["qp_seconds"] >= 0 for h in hist)
+
+
+def test_unknown_coordinator_is_refused():
+    net, inp = _lebanon13()
+    with pytest.raises(ValueError, match="coordinator"):
+        AladinSolver(net, 5, inp.dt_h, replace(AladinSettings(), coordinator="dense"))
