@@ -12,7 +12,10 @@ T = 5, one EMPC solve:
 - ideal parallel: per iteration the slowest area's local solve plus the coordinator,
   summed (what as many cores as areas would take);
 - coordinator: the coordination QP's seconds per iteration, and the number of coupling
-  (consensus) rows it couples;
+  (consensus) rows it couples; one row per coordinator (``--coordinators``): "full" (the
+  whole QP assembled and solved by active sets here) and "interior" (each area condenses
+  its block onto its consensus rows in parallel, the coordinator solves only the coupled
+  system of those rows, by an interior-point method: ``solver/condense.py``);
 - ADMM (its defaults, at most 300 iterations, T = 1, up to ``--admm-max-buses`` buses):
   iterations to consensus and gap <= 1e-4, beside ALADIN's.
 
@@ -21,7 +24,7 @@ the log-log points of each T) and of the coordinator's time per iteration agains
 coupling rows.
 
     .venv/bin/python benchmarks/scale.py [--max-buses N] [--executors serial,process,ray]
-        [--horizons 1,5] [--json out.json]
+        [--horizons 1,5] [--coordinators full,interior] [--json out.json]
 
 ``--max-buses 100`` finishes in under a minute.
 """
@@ -77,6 +80,7 @@ class Row:
     buses: int
     areas: int
     T: int
+    coordinator: str
     coupling_rows: int
     centralized_s: float
     centralized_status: str
@@ -110,7 +114,7 @@ def _gap(j: float, ref: float) -> float:
 
 
 def measure(label: str, spec: str, n_areas: int, T: int, executors: list[str],
-            admm_max_buses: int, repeats: int = 3) -> Row:
+            admm_max_buses: int, coordinator: str, repeats: int = 3) -> Row:
     net, inp = load(spec, n_areas, T)
     n_cons = partition(net, T, inp.dt_h).n_cons
     cen = CentralizedSolver(net, T, inp.dt_h)
@@ -120,12 +124,14 @@ def measure(label: str, spec: str, n_areas: int, T: int, executors: list[str],
         ref = cen.solve(inp)
         secs.append(time.perf_counter() - t0)
     assert ref is not None
-    row = Row(label, net.n_bus, n_areas, T, n_cons, float(np.median(secs)), ref.status)
+    row = Row(label, net.n_bus, n_areas, T, coordinator, n_cons, float(np.median(secs)),
+              ref.status)
     if not ref.ok:
         row.notes.append(f"centralized {ref.status}: no reference")
     for kind in executors:
         try:
-            solver = AladinSolver(net, T, inp.dt_h, AladinSettings(), executor=kind)
+            solver = AladinSolver(net, T, inp.dt_h, AladinSettings(coordinator=coordinator),
+                                  executor=kind)
         except Exception as exc:  # e.g. Ray failing to start: report it, go on
             row.notes.append(f"{kind}: {type(exc).__name__}: {exc}")
             continue
@@ -144,7 +150,7 @@ def measure(label: str, spec: str, n_areas: int, T: int, executors: list[str],
             row.ideal_parallel_s = sum(h["local_max_seconds"] + h["qp_seconds"] for h in hist)
             row.coordinator_s_per_iter = (sum(h["qp_seconds"] for h in hist) / len(hist)
                                           if hist else None)
-    if net.n_bus <= admm_max_buses and ref.ok and T == 1:
+    if net.n_bus <= admm_max_buses and ref.ok and T == 1 and coordinator == "full":
         with AdmmSolver(net, T, inp.dt_h, AdmmSettings(max_iter=ADMM_MAX_ITER)) as admm:
             res = admm.solve(inp)
         row.admm_iterations_1e4 = next(
@@ -169,7 +175,8 @@ def _f(x: float | None, fmt: str) -> str:
 
 
 def table(rows: list[Row]) -> str:
-    head = (f"{'case':<18}{'buses':>6}{'areas':>6}{'T':>3}{'coupl.':>7}{'central s':>10}"
+    head = (f"{'case':<18}{'buses':>6}{'areas':>6}{'T':>3}{'coord.':>9}{'coupl.':>7}"
+            f"{'central s':>10}"
             f"{'it':>4}{'cons':>9}{'gap':>9}{'serial s':>10}{'process s':>10}{'Ray s':>9}"
             f"{'ideal par s':>12}{'ideal/cen':>10}{'QP s/it':>9}{'ADMM it':>8}")
     lines = [head, "-" * len(head)]
@@ -179,15 +186,15 @@ def table(rows: list[Row]) -> str:
         it = "-" if r.aladin_iterations is None else (
             f"{r.aladin_iterations}" + ("" if r.aladin_status == "optimal" else "*"))
         lines.append(
-            f"{r.case:<18}{r.buses:>6}{r.areas:>6}{r.T:>3}{r.coupling_rows:>7}"
+            f"{r.case:<18}{r.buses:>6}{r.areas:>6}{r.T:>3}{r.coordinator:>9}{r.coupling_rows:>7}"
             f"{r.centralized_s:>10.3f}{it:>4}{_f(r.consensus, '.1e'):>9}{_f(r.gap, '.1e'):>9}"
             f"{_f(r.serial_s, '.2f'):>10}{_f(r.process_s, '.2f'):>10}{_f(r.ray_s, '.2f'):>9}"
             f"{_f(r.ideal_parallel_s, '.2f'):>12}{_f(ratio, '.1f'):>10}"
             f"{_f(r.coordinator_s_per_iter, '.3f'):>9}{str(r.admm_iterations_1e4 or '-'):>8}")
         lines.extend(f"    {r.case} T={r.T}: {n}" for n in r.notes)
     lines.append("(* ALADIN stopped without meeting its test: the status is in --json)")
-    for T in sorted({r.T for r in rows}):
-        sub = [r for r in rows if r.T == T]
+    for T, coordinator in sorted({(r.T, r.coordinator) for r in rows}):
+        sub = [r for r in rows if r.T == T and r.coordinator == coordinator]
         xs = [float(r.buses) for r in sub]
         parts = [f"{name} {_f(exponent(xs, [getattr(r, key) for r in sub]), '.2f')}"
                  for name, key in (("centralized", "centralized_s"), ("serial", "serial_s"),
@@ -195,7 +202,7 @@ def table(rows: list[Row]) -> str:
                                    ("ideal parallel", "ideal_parallel_s"))]
         coord = exponent([float(r.coupling_rows) for r in sub],
                          [r.coordinator_s_per_iter for r in sub])
-        lines.append(f"T={T}: time ~ buses^p: " + ", ".join(parts)
+        lines.append(f"T={T}, {coordinator}: time ~ buses^p: " + ", ".join(parts)
                      + f"; coordinator s/iteration ~ coupling rows^{_f(coord, '.2f')}")
     return "\n".join(lines)
 
@@ -209,19 +216,25 @@ def main() -> None:
     ap.add_argument("--admm-max-buses", type=int, default=150,
                     help=f"ADMM (up to {ADMM_MAX_ITER} iterations, T = 1) only on cases "
                     "this small")
+    ap.add_argument("--coordinators", default="full,interior",
+                    help="comma list of full, interior, condensed")
     ap.add_argument("--json", type=Path, help="also write the rows here")
     args = ap.parse_args()
     executors = [e.strip() for e in args.executors.split(",") if e.strip()]
     horizons = [int(t) for t in args.horizons.split(",")]
+    coordinators = [c.strip() for c in args.coordinators.split(",") if c.strip()]
     t_start = time.perf_counter()
     rows: list[Row] = []
     for label, spec, areas, buses in CASES:
         if buses > args.max_buses:
             continue
         for T in horizons:
-            t0 = time.perf_counter()
-            rows.append(measure(label, spec, areas, T, executors, args.admm_max_buses))
-            print(f"  {label} T={T}: {time.perf_counter() - t0:.1f} s", flush=True)
+            for coordinator in coordinators:
+                t0 = time.perf_counter()
+                rows.append(measure(label, spec, areas, T, executors, args.admm_max_buses,
+                                    coordinator))
+                print(f"  {label} T={T} {coordinator}: {time.perf_counter() - t0:.1f} s",
+                      flush=True)
     print()
     print(table(rows))
     print(f"\n{len(rows)} rows in {time.perf_counter() - t_start:.0f} s, "

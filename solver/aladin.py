@@ -611,12 +611,15 @@ class AladinSolver(DistributedSolver):
                 return [o[0] for o in out], lam_qp, [o[1] for o in out]
             # Mehrotra: a predictor to complementarity 0, then a corrector centred at
             # sigma mu_c with sigma = (predicted / current)^3, on the same factorizations.
-            alpha = 1.0
+            alpha, dirs = 1.0, []
             for corrector in (False, True):
                 target = 0.0
                 if corrector:
                     mu_aff = sum(d[1] + d[2] * alpha + d[3] * alpha**2 for d in dirs) / count
                     target = min(max(mu_aff / mu_c, 0.0), 1.0) ** 3 * mu_c
+                    # ... but complementarity not far below the residuals: a barrier that
+                    # collapses before the rows are met jams the steps at the boundary.
+                    target = max(target, min(mu_c, 0.1 * resid))
                 au = timed("ipm_rhs", [(target, corrector)] * n_areas)
                 d_lam, eff = condense.solve_coupled(
                     [(b[0], b[1], u[0]) for b, u in zip(blocks, au, strict=True)], rows_of,
