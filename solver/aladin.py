@@ -15,7 +15,7 @@ from __future__ import annotations
 import logging
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -70,11 +70,16 @@ class AladinSettings:
     active_tol: float = 1e-6
     qp_max_rounds: int = 500  # active-set changes in one coordination QP
     qp_guess_rounds: int = 4  # primal-dual active-set rounds tried first
-    # "full": the coordination QP assembled and solved whole here; "condensed": each area
-    # condenses its block onto its consensus rows (``solver.condense``, in parallel), the
-    # coordinator solves the coupled system of the consensus rows only, and the working
-    # set is found by primal-dual rounds of that; the full QP only if they do not settle.
-    coordinator: str = "full"
+    # "full": the coordination QP assembled and solved whole here, its limits by active
+    # sets; "interior": each area condenses its block onto its consensus rows (in
+    # parallel, ``solver.condense``), the coordinator solves the coupled system of those
+    # rows only, by a primal-dual interior-point method; "condensed": the same condensing
+    # with the active-set working set found by primal-dual rounds (the full QP if they do
+    # not settle); "auto": "full" below ``interior_from`` variables, "interior" above
+    # (measured: the full QP is quicker on small cases, and has not finished its first QP
+    # in 25 minutes on the 1,000-bus feeder).
+    coordinator: str = "auto"
+    interior_from: int = 5000
     condensed_rounds: int = 30
     # How the interior-point coordinator makes the areas' Hessians positive definite while
     # consensus is above flip_until: "flip" (eigenvalues mirrored, dense blocks) or
@@ -381,9 +386,14 @@ class AladinSolver(DistributedSolver):
             raise ValueError(f"step_rule {s.step_rule!r}: 'full' or 'damped'")
         if s.warm_penalties not in ("keep", "reset"):
             raise ValueError(f"warm_penalties {s.warm_penalties!r}: 'keep' or 'reset'")
-        if s.coordinator not in ("full", "condensed", "interior"):
-            raise ValueError(f"coordinator {s.coordinator!r}: 'full', 'condensed' or 'interior'")
+        if s.coordinator not in ("auto", "full", "condensed", "interior"):
+            raise ValueError(
+                f"coordinator {s.coordinator!r}: 'auto', 'full', 'condensed' or 'interior'")
         super().__init__(net, T, dt_h, s.ipopt, executor, ray_address, cost_scale or s.cost_scale)
+        if s.coordinator == "auto":
+            n_vars = sum(m.layout.n for m in self.part.models)
+            self.settings = s = replace(
+                s, coordinator="interior" if n_vars >= s.interior_from else "full")
         # The coordination QP's last working set (lower, upper), the next QP's first guess.
         self._last_work: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -591,6 +601,7 @@ class AladinSolver(DistributedSolver):
         lam_qp = lam.copy()
         alpha: float | None = None
         pool = self.pool
+        history: list[float] = []
 
         def timed(method: str, args: list[tuple]) -> list[Any]:
             t0 = time.perf_counter()
@@ -606,7 +617,12 @@ class AladinSolver(DistributedSolver):
                 r_c[r] += b[1]
             resid = max(max(b[2] for b in blocks), float(np.max(np.abs(r_c), initial=0)))
             self._rounds = it
-            if resid <= s.interior_tol and mu_c <= s.interior_tol:
+            history.append(resid)
+            # Done at the tolerances; or stalled at the solves' accuracy (no tenfold gain
+            # in 5 iterations, complementarity met, residuals <= 1e3 x the tolerance).
+            stalled = (len(history) > 5 and resid > 0.1 * min(history[-6:-1])
+                       and resid <= 1e3 * s.interior_tol)
+            if mu_c <= s.interior_tol and (resid <= s.interior_tol or stalled):
                 out = pool.call("ipm_result", [()] * n_areas)
                 return [o[0] for o in out], lam_qp, [o[1] for o in out]
             # Mehrotra: a predictor to complementarity 0, then a corrector centred at
@@ -629,6 +645,11 @@ class AladinSolver(DistributedSolver):
             mu_c = sum(d[1] + d[2] * alpha + d[3] * alpha**2 for d in dirs) / count
             lam_qp = lam_qp + alpha * d_lam
             log.debug("interior-point it %d alpha %.3f mu %.1e resid %.1e", it, alpha, mu_c, resid)
+        if resid <= 1e-6 and mu_c <= 1e-6:  # an inexact step is still a step
+            log.info("interior-point coordinator: %d iterations, residual %.1e, "
+                     "complementarity %.1e: step taken as is", s.interior_iter, resid, mu_c)
+            out = pool.call("ipm_result", [()] * n_areas)
+            return [o[0] for o in out], lam_qp, [o[1] for o in out]
         log.warning("interior-point coordinator: not converged in %d iterations (residual "
                     "%.1e, complementarity %.1e)", s.interior_iter, resid, mu_c)
         return None

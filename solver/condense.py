@@ -210,8 +210,10 @@ def solve_coupled(
 
 
 class _Refined:
-    """A sparse LU and solves refined against the matrix (two steps of iterative
-    refinement: the Newton blocks carry z / t from 1e-12 to 1e12)."""
+    """A sparse LU and solves refined against the matrix (iterative refinement: the
+    Newton blocks carry z / t from 1e-12 to 1e12). ``steps=0`` for the Schur complements:
+    an inexact one only makes the coupled step inexact, which the next Newton step's
+    consensus residual corrects."""
 
     steps = 2
 
@@ -219,9 +221,9 @@ class _Refined:
         self.m = m
         self.lu = _factor(m)
 
-    def solve(self, rhs: np.ndarray) -> np.ndarray:
+    def solve(self, rhs: np.ndarray, steps: int | None = None) -> np.ndarray:
         x = self.lu.solve(rhs)
-        for _ in range(self.steps):
+        for _ in range(self.steps if steps is None else steps):
             x = x + self.lu.solve(rhs - self.m @ x)
         return x
 
@@ -330,7 +332,7 @@ class AreaQp:
         n, cols = self.n, self.cols
         unit = np.zeros((n + nc, cols.size))
         unit[cols, np.arange(cols.size)] = self.sign
-        schur = self.sign[:, None] * self._lu.solve(unit)[cols]
+        schur = self.sign[:, None] * self._lu.solve(unit, steps=0)[cols]
         self._res = (r_d, r_eq, r_lo, r_hi)
         resid = max(float(np.max(np.abs(x), initial=0.0)) for x in self._res)
         ay = self.sign * (self.y[self.cols] + self.dy[self.cols])
