@@ -188,11 +188,12 @@ class AreaAgent:
         return self._full
 
     # -- the coordination QP's block, condensed here (``solver.condense``) ------------
-    def qp_begin(self, flip: bool, floor: float, active_tol: float) -> None:
-        """The area's block of the coordination QP at the last step (Hessian flipped
-        positive definite if ``flip``), starting from the area's last working set."""
+    def qp_begin(self, convexify: str | None, floor: float, active_tol: float) -> None:
+        """The area's block of the coordination QP at the last step (Hessian made positive
+        definite by ``convexify``: "flip", "shift" or None), starting from the area's last
+        working set."""
         st = self._full
-        h = condense.flip(st.hess, floor) if flip else st.hess
+        h = getattr(condense, convexify)(st.hess, floor) if convexify else st.hess
         self._qp = condense.AreaBlock(
             h, st.jac, st.grad, st.g, st.y, self._bounds, self._cons_col, self._cons_sign,
             self._work, active_tol,
@@ -231,6 +232,9 @@ class AreaAgent:
         return (*out, time.perf_counter() - t0)
 
     def ipm_result(self) -> tuple[np.ndarray, np.ndarray]:
+        """The interior point's step and multipliers; its working set becomes the area's
+        (the polishing round's start)."""
+        self._work = self._ipm.working_set()
         return self._ipm.result()
 
     def qp_condense(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:

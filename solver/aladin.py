@@ -88,6 +88,7 @@ class AladinSettings:
     interior_iter: int = 60  # "interior": the coordinator's interior-point iterations
     interior_sigma: float = 0.1  # ... centering
     interior_tol: float = 1e-10  # ... residuals and complementarity to reach
+    polish_rounds: int = 2  # condensed active-set rounds polishing its solution
     # Across MPC steps (warm starts): "keep" the last rho and mu (measured on the lebanon13
     # day: 6.4 iterations per step instead of 10.7, and 10x smaller cost deviations) or
     # "reset" them to rho0, mu0.
@@ -554,7 +555,7 @@ class AladinSolver(DistributedSolver):
         return dys, lam_qp, kappa
 
     def _coordinate_condensed(
-        self, lam: np.ndarray, mu: float, flip: bool
+        self, lam: np.ndarray, mu: float, flip: bool, rounds: int | None = None
     ) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray]] | None:
         """The coordination QP in the coupling space (``solver.condense``): per round, each
         area condenses its block for its working set, the coordinator solves the coupled
@@ -564,9 +565,10 @@ class AladinSolver(DistributedSolver):
         ``_area_seconds`` (the slowest area per call, summed) and ``_area_wall``."""
         s, n_areas = self.settings, len(self.part.areas)
         t0 = time.perf_counter()
-        self.pool.call("qp_begin", [(flip, s.hess_floor, s.active_tol)] * n_areas)
+        how = ("flip" if s.coordinator == "condensed" else s.convexify) if flip else None
+        self.pool.call("qp_begin", [(how, s.hess_floor, s.active_tol)] * n_areas)
         self._area_wall += time.perf_counter() - t0
-        for rnd in range(1, s.condensed_rounds + 1):
+        for rnd in range(1, (rounds or s.condensed_rounds) + 1):
             t0 = time.perf_counter()
             blocks = self.pool.call("qp_condense", [()] * n_areas)
             t1 = time.perf_counter()
@@ -579,8 +581,9 @@ class AladinSolver(DistributedSolver):
             self._rounds = rnd
             if all(o[2] for o in out):
                 return [o[0] for o in out], lam_qp, [o[1] for o in out]
-        log.warning("condensed coordination QP: working set not settled in %d rounds",
-                    s.condensed_rounds)
+        if rounds is None:
+            log.warning("condensed coordination QP: working set not settled in %d rounds",
+                        s.condensed_rounds)
         return None
 
     def _coordinate_interior(
@@ -619,12 +622,11 @@ class AladinSolver(DistributedSolver):
             self._rounds = it
             history.append(resid)
             # Done at the tolerances; or stalled at the solves' accuracy (no tenfold gain
-            # in 5 iterations, complementarity met, residuals <= 1e3 x the tolerance).
-            stalled = (len(history) > 5 and resid > 0.1 * min(history[-6:-1])
-                       and resid <= 1e3 * s.interior_tol)
+            # in 10 iterations, complementarity met, residuals <= 10 x the tolerance).
+            stalled = (len(history) > 10 and resid > 0.1 * min(history[-11:-1])
+                       and resid <= 10 * s.interior_tol)
             if mu_c <= s.interior_tol and (resid <= s.interior_tol or stalled):
-                out = pool.call("ipm_result", [()] * n_areas)
-                return [o[0] for o in out], lam_qp, [o[1] for o in out]
+                return self._polished(lam, mu, flip, lam_qp)
             # Mehrotra: a predictor to complementarity 0, then a corrector centred at
             # sigma mu_c with sigma = (predicted / current)^3, on the same factorizations.
             alpha, dirs = 1.0, []
@@ -633,9 +635,12 @@ class AladinSolver(DistributedSolver):
                 if corrector:
                     mu_aff = sum(d[1] + d[2] * alpha + d[3] * alpha**2 for d in dirs) / count
                     target = min(max(mu_aff / mu_c, 0.0), 1.0) ** 3 * mu_c
-                    # ... but complementarity not far below the residuals: a barrier that
-                    # collapses before the rows are met jams the steps at the boundary.
-                    target = max(target, min(mu_c, 0.1 * resid))
+                    # ... but, while the rows are far from met (residual > 1), not far
+                    # below the residual: a barrier that collapses first jams the steps
+                    # at the boundary (the 1,000-bus feeder's first QP). Kept on later,
+                    # the floor costs accuracy (case118's ALADIN stalled at 1e-9).
+                    if resid > 1.0:
+                        target = max(target, min(mu_c, 0.1 * resid))
                 au = timed("ipm_rhs", [(target, corrector)] * n_areas)
                 d_lam, eff = condense.solve_coupled(
                     [(b[0], b[1], u[0]) for b, u in zip(blocks, au, strict=True)], rows_of,
@@ -648,11 +653,27 @@ class AladinSolver(DistributedSolver):
         if resid <= 1e-6 and mu_c <= 1e-6:  # an inexact step is still a step
             log.info("interior-point coordinator: %d iterations, residual %.1e, "
                      "complementarity %.1e: step taken as is", s.interior_iter, resid, mu_c)
-            out = pool.call("ipm_result", [()] * n_areas)
-            return [o[0] for o in out], lam_qp, [o[1] for o in out]
+            return self._polished(lam, mu, flip, lam_qp)
         log.warning("interior-point coordinator: not converged in %d iterations (residual "
                     "%.1e, complementarity %.1e)", s.interior_iter, resid, mu_c)
         return None
+
+    def _polished(
+        self, lam: np.ndarray, mu: float, flip: bool, lam_qp: np.ndarray
+    ) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray]]:
+        """The interior point's step, polished: the limits it holds are held exactly in a
+        condensed active-set round (``solver.condense.AreaBlock``), kept if that meets the
+        QP's KKT conditions (else the interior point's step). An interior point sits near
+        the centre of a flat optimal face, which moves from one QP to the next: on case118
+        ALADIN's step norm cycled at 1e-6..5e-5 instead of going to 0."""
+        n_areas = len(self.part.areas)
+        out = self.pool.call("ipm_result", [()] * n_areas)
+        rounds = self._rounds
+        exact = self._coordinate_condensed(lam, mu, flip, rounds=self.settings.polish_rounds)
+        self._rounds = rounds
+        if exact is not None:
+            return exact
+        return [o[0] for o in out], lam_qp, [o[1] for o in out]
 
     def _qp_guess(self, qp: _Qp) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """A few primal-dual active-set rounds (add the violated rows, drop the wrong-sign

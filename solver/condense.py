@@ -332,7 +332,7 @@ class AreaQp:
         n, cols = self.n, self.cols
         unit = np.zeros((n + nc, cols.size))
         unit[cols, np.arange(cols.size)] = self.sign
-        schur = self.sign[:, None] * self._lu.solve(unit, steps=0)[cols]
+        schur = self.sign[:, None] * self._lu.solve(unit)[cols]
         self._res = (r_d, r_eq, r_lo, r_hi)
         resid = max(float(np.max(np.abs(x), initial=0.0)) for x in self._res)
         ay = self.sign * (self.y[self.cols] + self.dy[self.cols])
@@ -409,3 +409,12 @@ class AreaQp:
         fixed_g = self.fixed_rows < self.ineq.size
         kappa[self.ineq[self.fixed_rows[fixed_g]]] = self.kappa[n_eq:][fixed_g]
         return self.dy.copy(), kappa
+
+    def working_set(self) -> tuple[np.ndarray, np.ndarray]:
+        """The limits the interior point holds (slack below its multiplier), as (lower,
+        upper) masks over all rows of M = [J_ineq; I]: the start of the polishing round."""
+        n_m = self.ineq.size + self.n
+        lo, hi = np.zeros(n_m, dtype=bool), np.zeros(n_m, dtype=bool)
+        lo[self.lim] = self.has_lo & (self.t_lo < self.z_lo)
+        hi[self.lim] = self.has_hi & (self.t_hi < self.z_hi) & ~lo[self.lim]
+        return lo, hi

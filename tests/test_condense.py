@@ -108,7 +108,7 @@ def test_interior_point_coordinator_solves_the_same_qp_as_the_active_set_one():
     full, steps, lam = _first_steps(net, inp)
     mu = 1e3
     dy_full, lam_full, _ = full._coordinate(steps, [st.y for st in steps], lam, mu, 1.0)
-    settings = AladinSettings(coordinator="interior", convexify="flip", interior_tol=1e-11)
+    settings = AladinSettings(coordinator="interior", convexify="flip")
     interior = AladinSolver(net, inp.T, inp.dt_h, settings)
     interior._begin(inp)
     for mine, theirs, st in zip(interior.pool.agents, full.pool.agents, steps, strict=True):
