@@ -572,7 +572,12 @@ class AladinSolver(DistributedSolver):
             t0 = time.perf_counter()
             blocks = self.pool.call("qp_condense", [()] * n_areas)
             t1 = time.perf_counter()
-            lam_qp, eff = condense.solve_coupled([b[:3] for b in blocks], self.rows_of, lam, mu)
+            try:
+                lam_qp, eff = condense.solve_coupled([b[:3] for b in blocks], self.rows_of,
+                                                     lam, mu)
+            except np.linalg.LinAlgError as exc:
+                log.warning("condensed coordination QP: coupled system: %s", exc)
+                return None
             t2 = time.perf_counter()
             out = self.pool.call("qp_expand", [(e,) for e in eff])
             t3 = time.perf_counter()
@@ -642,9 +647,13 @@ class AladinSolver(DistributedSolver):
                     if resid > 1.0:
                         target = max(target, min(mu_c, 0.1 * resid))
                 au = timed("ipm_rhs", [(target, corrector)] * n_areas)
-                d_lam, eff = condense.solve_coupled(
-                    [(b[0], b[1], u[0]) for b, u in zip(blocks, au, strict=True)], rows_of,
-                    lam - lam_qp, mu)
+                try:
+                    d_lam, eff = condense.solve_coupled(
+                        [(b[0], b[1], u[0]) for b, u in zip(blocks, au, strict=True)],
+                        rows_of, lam - lam_qp, mu)
+                except np.linalg.LinAlgError as exc:
+                    log.warning("interior-point coordinator: coupled system: %s", exc)
+                    return None
                 dirs = timed("ipm_direction", [(e,) for e in eff])
                 alpha = min(d[0] for d in dirs)
             mu_c = sum(d[1] + d[2] * alpha + d[3] * alpha**2 for d in dirs) / count

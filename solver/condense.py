@@ -96,7 +96,7 @@ class AreaBlock:
         jac = sp.csr_matrix(jac)
         self.eq = np.flatnonzero(lbg == ubg)
         self.ineq = np.flatnonzero(lbg != ubg)
-        self.h = sp.csc_matrix(h)
+        self.h = sp.csc_matrix(h) + AreaQp.prox * sp.identity(n, format="csc")
         self.grad = grad
         self.y = y
         self.j_eq = jac[self.eq]
@@ -236,7 +236,15 @@ def _factor(m: sp.csc_matrix, permc_spec: str = "COLAMD") -> spla.SuperLU:
             return lu
     except RuntimeError:
         pass
-    return spla.splu(m + 1e-10 * sp.identity(m.shape[0], format="csc"), permc_spec=permc_spec)
+    if not np.all(np.isfinite(m.data)):
+        raise np.linalg.LinAlgError("the matrix has entries that are not finite")
+    for delta in (1e-10, 1e-6):
+        try:
+            return spla.splu(m + delta * sp.identity(m.shape[0], format="csc"),
+                             permc_spec=permc_spec)
+        except RuntimeError:
+            continue
+    raise np.linalg.LinAlgError("the matrix is singular")
 
 
 class AreaQp:
@@ -250,6 +258,7 @@ class AreaQp:
     equality rows. Multipliers follow the Lagrangian f + kappa' c (a row's is z_u - z_l)."""
 
     fraction = 0.995  # fraction to the boundary of t and z
+    prox = 1e-6  # scaled cost units per (p.u.)^2
     start_floor = 1e-3
 
     def __init__(
@@ -271,7 +280,11 @@ class AreaQp:
         fixed = m_lo == m_hi
         lim = np.flatnonzero(~fixed & (np.isfinite(m_lo) | np.isfinite(m_hi)))
         self.n, self.n_g, self.eq, self.ineq = n, g.size, eq, ineq
-        self.h, self.grad, self.y = sp.csc_matrix(h), grad, y
+        # A small proximal term: a direction that only the coupled problem fixes (no
+        # curvature, no row of the area's but the consensus) would make the area's block
+        # singular and its Schur complement 1e17 (synthetic:60:3 at T = 1).
+        self.h = sp.csc_matrix(h) + self.prox * sp.identity(n, format="csc")
+        self.grad, self.y = grad, y
         # Equality rows: the area's own and the rows held at equal limits.
         self.c = sp.vstack([jac[eq], m_rows[np.flatnonzero(fixed)]], format="csr")
         self.r = np.r_[lbg[eq] - g[eq], m_lo[fixed]]
@@ -324,6 +337,7 @@ class AreaQp:
         with np.errstate(divide="ignore", invalid="ignore"):
             sigma = (np.where(self.has_lo, self.z_lo / self.t_lo, 0.0)
                      + np.where(self.has_hi, self.z_hi / self.t_hi, 0.0))
+        sigma = np.minimum(np.nan_to_num(sigma, nan=0.0, posinf=1e20), 1e20)
         h_hat = self.h + self._mt @ sp.diags(sigma) @ self.m
         nc = self.c.shape[0]
         kkt = sp.bmat([[h_hat + self.d_diag, self.c.T], [self.c, -EPS_C * sp.identity(nc)]],
