@@ -641,11 +641,12 @@ class AladinSolver(DistributedSolver):
                     mu_aff = sum(d[1] + d[2] * alpha + d[3] * alpha**2 for d in dirs) / count
                     target = min(max(mu_aff / mu_c, 0.0), 1.0) ** 3 * mu_c
                     # ... but, while the rows are far from met (residual > 1), not far
-                    # below the residual: a barrier that collapses first jams the steps
-                    # at the boundary (the 1,000-bus feeder's first QP). Kept on later,
-                    # the floor costs accuracy (case118's ALADIN stalled at 1e-9).
+                    # below the residual (and back up if it fell): a barrier that
+                    # collapses first jams the steps at the boundary (the 1,000-bus
+                    # feeder's first QP; synthetic:60:3 at T = 5). Kept on later, the
+                    # floor costs accuracy (case118's ALADIN stalled at 1e-9).
                     if resid > 1.0:
-                        target = max(target, min(mu_c, 0.1 * resid))
+                        target = max(target, min(mu_c, 0.1 * resid), 1e-3 * resid)
                 au = timed("ipm_rhs", [(target, corrector)] * n_areas)
                 try:
                     d_lam, eff = condense.solve_coupled(
