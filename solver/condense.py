@@ -14,9 +14,12 @@ With nu_i = D A_i dy_i, which takes D out again exactly, the QP's consensus mult
 solve one sparse symmetric system of size sum_i m_i + n_cons (:func:`solve_coupled`), and
 each area's step is dx_i = K^_i^-1 (r_i - B_i (E_i' lam_qp - nu_i)).
 
-The working set of each area's limits (inequality rows and bounds held at a limit) is
-found by primal-dual active-set rounds (add the violated rows, drop the wrong-sign ones),
-each area checking its own rows after every coupled solve (:class:`AreaBlock`).
+The limits (inequality rows and bounds) are handled either by a primal-dual interior-point
+method whose Newton steps are condensed the same way (:class:`AreaQp`, the ``interior``
+coordinator), or by a working set (:class:`AreaBlock`): held exactly, with primal-dual
+active-set rounds (add the violated rows, drop the wrong-sign ones), each area checking
+its own rows after every coupled solve (the ``condensed`` coordinator, and the polishing
+round of the interior point's solution).
 """
 
 from __future__ import annotations
@@ -249,7 +252,7 @@ def _factor(m: sp.csc_matrix, permc_spec: str = "COLAMD") -> spla.SuperLU:
 
 class AreaQp:
     """One area's block of the coordination QP, solved by a primal-dual interior-point
-    method together with the other areas (``AladinSolver._coordinate_condensed``).
+    method together with the other areas (``AladinSolver._coordinate_interior``).
 
     Each limit row r of M (lower and upper sides where finite) gets a slack t > 0 and a
     multiplier z > 0; every Newton step reduces to the area's block with
@@ -416,8 +419,7 @@ class AreaQp:
         kappa = np.zeros(self.n_g)
         n_eq = self.eq.size
         kappa[self.eq] = self.kappa[:n_eq]
-        z = np.zeros(self.lim.size + 0)
-        z[:] = self.z_hi - self.z_lo
+        z = self.z_hi - self.z_lo
         in_g = self.lim < self.ineq.size
         kappa[self.ineq[self.lim[in_g]]] = z[in_g]
         fixed_g = self.fixed_rows < self.ineq.size

@@ -201,3 +201,15 @@ def module_database_url(database_kind: str, tmp_path_factory: pytest.TempPathFac
 
 def is_sqlite(url: str) -> bool:
     return url.startswith("sqlite")
+
+
+def assert_matches_centralized(res, ref, max_iterations: int = 30, lmp_atol: float = 0.01):
+    """A distributed solve meets the centralized reference: converged within
+    ``max_iterations``, objective within 1e-6 (relative), consensus 1e-6, LMPs ``lmp_atol``."""
+    import numpy as np
+
+    assert res.status == "optimal", res.message
+    assert res.iterations <= max_iterations
+    assert abs(res.objective - ref.objective) <= 1e-6 * abs(ref.objective)
+    assert res.consensus_violation <= 1e-6
+    assert np.max(np.abs(res.lmp_usd_per_mwh - ref.lmp_usd_per_mwh)) <= lmp_atol

@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import scipy.sparse as sp
-from conftest import matpower_path, run_cli
+from conftest import assert_matches_centralized, matpower_path, run_cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.sparse.csgraph import connected_components
@@ -96,11 +96,7 @@ def test_graph_areas_rejects_impossible_splits():
 def _check_matches_centralized(net, inp, ref, max_iterations):
     with AladinSolver(net, inp.T, inp.dt_h) as solver:
         res = solver.solve(inp)
-    assert res.status == "optimal", res.message
-    assert res.iterations <= max_iterations
-    assert abs(res.objective - ref.objective) / abs(ref.objective) <= 1e-6
-    assert res.consensus_violation <= 1e-6
-    assert np.max(np.abs(res.lmp_usd_per_mwh - ref.lmp_usd_per_mwh)) <= 0.01
+    assert_matches_centralized(res, ref, max_iterations)
     hist = res.history
     assert len(hist) == res.iterations
     assert hist[-1]["consensus_violation"] == pytest.approx(res.consensus_violation)

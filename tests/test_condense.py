@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-from conftest import matpower_path
+from conftest import assert_matches_centralized, matpower_path
 
 from solver import condense
 from solver.aladin import AladinSettings, AladinSolver
@@ -122,20 +122,25 @@ def test_interior_point_coordinator_solves_the_same_qp_as_the_active_set_one():
     assert np.max(np.abs(lam_full - lam_int)) <= 1e-5 * max(1.0, np.max(np.abs(lam_full)))
 
 
-@pytest.mark.parametrize("coordinator", ["interior", "condensed"])
-@pytest.mark.parametrize("make", [_lebanon13, _case30, _case118],
-                         ids=["lebanon13 T=5", "case30 T=1", "case118 4 areas T=1"])
+SLOW = pytest.mark.slow  # 13-21 s each: pytest -m slow
+
+
+@pytest.mark.parametrize(
+    ("make", "coordinator"),
+    [(_lebanon13, "interior"), (_lebanon13, "condensed"),
+     pytest.param(_case30, "interior", marks=SLOW), (_case30, "condensed"),
+     pytest.param(_case118, "interior", marks=SLOW),
+     pytest.param(_case118, "condensed", marks=SLOW)],
+    ids=["lebanon13 T=5 interior", "lebanon13 T=5 condensed", "case30 T=1 interior",
+         "case30 T=1 condensed", "case118 4 areas T=1 interior", "case118 4 areas T=1 condensed"],
+)
 def test_aladin_with_the_coupling_space_coordinators_matches_centralized(make, coordinator):
     net, inp = make()
     ref = CentralizedSolver(net, inp.T, inp.dt_h).solve(inp)
     assert ref.ok
     with AladinSolver(net, inp.T, inp.dt_h, AladinSettings(coordinator=coordinator)) as al:
         res = al.solve(inp)
-    assert res.status == "optimal", res.message
-    assert res.iterations <= 30
-    assert abs(res.objective - ref.objective) / abs(ref.objective) <= 1e-6
-    assert res.consensus_violation <= 1e-6
-    assert np.max(np.abs(res.lmp_usd_per_mwh - ref.lmp_usd_per_mwh)) <= 0.01
+    assert_matches_centralized(res, ref, max_iterations=30)
     hist = res.history
     assert all(h["qp_rounds"] >= 1 for h in hist)
     # The coordinator's own time is the coupled system's, the areas' is theirs.

@@ -10,6 +10,7 @@ from functools import cache
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from conftest import assert_matches_centralized
 from pypower.api import ppoption, runpf
 from scipy.sparse.csgraph import connected_components
 
@@ -270,11 +271,7 @@ def test_aladin_step_of_40_buses_3_areas_matches_centralized():
     assert ref.ok
     with AladinSolver(net, 5, inp.dt_h) as solver:
         res = solver.solve(inp)
-    assert res.status == "optimal", res.message
-    assert res.iterations <= 30
-    assert abs(res.objective - ref.objective) / abs(ref.objective) <= 1e-6
-    assert res.consensus_violation <= 1e-6
-    assert np.max(np.abs(res.lmp_usd_per_mwh - ref.lmp_usd_per_mwh)) <= 0.01
+    assert_matches_centralized(res, ref, max_iterations=30)
 
 
 @pytest.mark.slow
