@@ -193,9 +193,9 @@ class AreaAgent:
         definite by ``convexify``: "flip", "shift" or None), starting from the area's last
         working set."""
         st = self._full
-        h = getattr(condense, convexify)(st.hess, floor) if convexify else st.hess
         self._qp = condense.AreaBlock(
-            h, st.jac, st.grad, st.g, st.y, self._bounds, self._cons_col, self._cons_sign,
+            condense.convexified(st.hess, convexify, floor),
+            st.jac, st.grad, st.g, st.y, self._bounds, self._cons_col, self._cons_sign,
             self._work, active_tol,
         )
 
@@ -204,7 +204,7 @@ class AreaAgent:
         (``condense.AreaQp``), its Hessian made positive definite by ``convexify``
         ("flip", "shift" or None); returns its starting complementarity (sum, count)."""
         st = self._full
-        h = getattr(condense, convexify)(st.hess, floor) if convexify else st.hess
+        h = condense.convexified(st.hess, convexify, floor)
         self._ipm = condense.AreaQp(h, st.jac, st.grad, st.g, st.y, self._bounds,
                                     self._cons_col, self._cons_sign, st.lam_g, self._last[2])
         return self._ipm.complementarity()
@@ -256,10 +256,8 @@ class AreaAgent:
 class SerialExecutor:
     """Agents in this process, solved one after another."""
 
-    def __init__(
-        self, builders: list[tuple[AgentSpec, sp.csr_matrix, np.ndarray]], agent: type = AreaAgent
-    ) -> None:
-        self.agents = [agent(*b) for b in builders]
+    def __init__(self, builders: list[tuple[AgentSpec, sp.csr_matrix, np.ndarray]]) -> None:
+        self.agents = [AreaAgent(*b) for b in builders]
 
     def call(self, method: str, args: list[tuple]) -> list[Any]:
         return [getattr(a, method)(*x) for a, x in zip(self.agents, args, strict=True)]
@@ -268,10 +266,9 @@ class SerialExecutor:
         self.agents = []
 
 
-def _worker(conn: Any, builder: tuple, agent_cls: type) -> None:
+def _worker(conn: Any, builder: tuple) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    os.environ.setdefault("MKL_NUM_THREADS", "1")
-    agent = agent_cls(*builder)
+    agent = AreaAgent(*builder)
     conn.send("ready")
     while True:
         msg = conn.recv()
@@ -288,14 +285,12 @@ def _worker(conn: Any, builder: tuple, agent_cls: type) -> None:
 class ProcessExecutor:
     """One worker process per area (spawned), talking over pipes."""
 
-    def __init__(
-        self, builders: list[tuple[AgentSpec, sp.csr_matrix, np.ndarray]], agent: type = AreaAgent
-    ) -> None:
+    def __init__(self, builders: list[tuple[AgentSpec, sp.csr_matrix, np.ndarray]]) -> None:
         ctx = mp.get_context("spawn")
         self.conns, self.procs = [], []
         for b in builders:
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(child, b, agent), daemon=True)
+            proc = ctx.Process(target=_worker, args=(child, b), daemon=True)
             proc.start()
             self.conns.append(parent)
             self.procs.append(proc)
@@ -330,8 +325,7 @@ class RayExecutor:
     """One Ray actor per area; a local Ray instance unless an address is given."""
 
     def __init__(
-        self, builders: list[tuple[AgentSpec, sp.csr_matrix, np.ndarray]], address: str | None,
-        agent: type = AreaAgent,
+        self, builders: list[tuple[AgentSpec, sp.csr_matrix, np.ndarray]], address: str | None
     ) -> None:
         import ray
 
@@ -342,7 +336,7 @@ class RayExecutor:
             else:
                 ray.init(num_cpus=max(2, os.cpu_count() or 2), include_dashboard=False,
                          log_to_driver=False)
-        actor = ray.remote(num_cpus=0)(agent)
+        actor = ray.remote(num_cpus=0)(AreaAgent)
         self.actors = [actor.remote(*b) for b in builders]
 
     def call(self, method: str, args: list[tuple]) -> list[Any]:
@@ -359,13 +353,11 @@ def make_executor(
     kind: str,
     builders: list[tuple[AgentSpec, sp.csr_matrix, np.ndarray]],
     ray_address: str | None = None,
-    agent: type = AreaAgent,
 ) -> SerialExecutor | ProcessExecutor | RayExecutor:
-    """Executors of ``agent`` objects (an :class:`AreaAgent` or a subclass), one per area."""
     if kind == "serial":
-        return SerialExecutor(builders, agent)
+        return SerialExecutor(builders)
     if kind == "process":
-        return ProcessExecutor(builders, agent)
+        return ProcessExecutor(builders)
     if kind == "ray":
-        return RayExecutor(builders, ray_address or os.environ.get("DEMPC_RAY_ADDRESS"), agent)
+        return RayExecutor(builders, ray_address or os.environ.get("DEMPC_RAY_ADDRESS"))
     raise ValueError(f"unknown executor {kind!r} (serial, process, ray)")

@@ -19,12 +19,11 @@ from dataclasses import dataclass, field, replace
 from typing import Any, NamedTuple
 
 import numpy as np
-import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from solver import condense
-from solver.agents import AgentSpec, AreaAgent, LocalStep, make_executor
+from solver.agents import AgentSpec, LocalStep, make_executor
 from solver.centralized import IpoptSettings
 from solver.formulation import EmpcModel, build_model
 from solver.inputs import EmpcInputs
@@ -197,28 +196,6 @@ class AladinWarm:
     rho: float
     mu: float
     cost_scale: float
-    tau: float = 0.0  # the barrier weight reached (the condensed coordinator's)
-
-
-def _flip(h: sp.csc_matrix, floor: float) -> sp.csc_matrix:
-    """Eigenvalues of a symmetric matrix mirrored and floored: a positive definite copy.
-
-    Done per block of the matrix's sparsity graph (the intervals of the horizon and the
-    decoupled variables are separate blocks): exact, and cheaper than one decomposition."""
-    from scipy.sparse.csgraph import connected_components
-
-    h = sp.csr_matrix((h + h.T) / 2)
-    dense = h.toarray()
-    n_blocks, label = connected_components(h != 0, directed=False)
-    size = np.bincount(label, minlength=n_blocks)
-    out = np.zeros_like(dense)
-    single = np.flatnonzero(size[label] == 1)
-    out[single, single] = np.maximum(np.abs(dense[single, single]), floor)
-    for b in np.flatnonzero(size > 1):
-        idx = np.flatnonzero(label == b)
-        w, v = sla.eigh(dense[np.ix_(idx, idx)])
-        out[np.ix_(idx, idx)] = (v * np.maximum(np.abs(w), floor)) @ v.T
-    return sp.csc_matrix(out)
 
 
 class _Qp(NamedTuple):
@@ -255,7 +232,6 @@ class DistributedSolver:
         ray_address: str | None = None,
         cost_scale: float | None = None,
         sigma_uncoupled: float = 1.0,
-        agent: type = AreaAgent,
     ) -> None:
         """``sigma_uncoupled``: weight of the proximal term on the variables no consensus row
         touches (ALADIN keeps 1; ADMM drops it, as consensus ADMM has none)."""
@@ -280,7 +256,7 @@ class DistributedSolver:
             for i, (area, buses) in enumerate(zip(p.areas, p.buses, strict=True))
         ]
         self.executor_kind = executor
-        self.pool = make_executor(executor, builders, ray_address, agent)
+        self.pool = make_executor(executor, builders, ray_address)
 
     def close(self) -> None:
         self.pool.close()
@@ -322,7 +298,6 @@ class DistributedSolver:
         self, inp: EmpcInputs, steps: list[LocalStep], kappa: list[np.ndarray],
         z: list[np.ndarray], lam: np.ndarray, rho: float, mu: float, status: str, message: str,
         iterations: int, seconds: float, cons_viol: float, history: tuple[dict[str, float], ...],
-        tau: float = 0.0,
     ) -> EmpcResult:
         net, T, p = self.net, self.T, self.part
         n, ng, nd = net.n_bus, net.gens.n, net.demand.n
@@ -350,8 +325,7 @@ class DistributedSolver:
             vm_pu=vm, va_rad=va, pg_pu=pg, qg_pu=qg, pvg_pu=pvg, x_pu_h=x,
             lam_p=lam_p, lam_q=lam_q, cost_scale=self.cost_scale, history=history,
             message=message,
-            warm=AladinWarm(z=tuple(z), lam=lam, rho=rho, mu=mu, cost_scale=self.cost_scale,
-                            tau=tau),
+            warm=AladinWarm(z=tuple(z), lam=lam, rho=rho, mu=mu, cost_scale=self.cost_scale),
         )
 
     def shifted(self, result: EmpcResult) -> AladinWarm:
@@ -364,7 +338,7 @@ class DistributedSolver:
             table = np.empty((self.T, p.cons_pair.max() + 1), dtype=int)
             table[p.cons_k, p.cons_pair] = np.arange(p.n_cons)
             lam[table[:-1]] = w.lam[table[1:]]
-        return AladinWarm(z=z, lam=lam, rho=w.rho, mu=w.mu, cost_scale=w.cost_scale, tau=w.tau)
+        return AladinWarm(z=z, lam=lam, rho=w.rho, mu=w.mu, cost_scale=w.cost_scale)
 
 
 class AladinSolver(DistributedSolver):
@@ -435,7 +409,6 @@ class AladinSolver(DistributedSolver):
             cons_viol = float(np.max(np.abs(resid))) if resid.size else 0.0
             dual = rho * max(float(np.max(np.abs(y - zi))) for y, zi in zip(ys, z, strict=True))
             t1 = time.perf_counter()
-            self._area_seconds = 0.0
             dy, lam_qp, kappa = self._coordinate(steps, ys, lam, mu, cons_viol)
             t_qp = time.perf_counter() - t1 - self._area_wall
             obj = sum(st.f for st in steps)
@@ -509,7 +482,7 @@ class AladinSolver(DistributedSolver):
             if got is not None:
                 return got
             steps = self.pool.call("full_step", [() for _ in steps])
-        hs = [(_flip(st.hess, s.hess_floor) if flip else st.hess) for st in steps]
+        hs = [(condense.flip(st.hess, s.hess_floor) if flip else st.hess) for st in steps]
         h = sp.block_diag(hs, format="csc")
         a = self.consensus
         jac = sp.block_diag([st.jac for st in steps], format="csr")

@@ -32,6 +32,7 @@ from scipy.sparse.csgraph import connected_components
 
 CONS_REG = 1.0  # D (scaled cost units: the order of the Hessians' entries)
 EPS_C = 1e-12  # -eps I on the rows: degenerate working sets stay solvable
+PROX = 1e-6  # proximal term on the areas' Hessians (scaled cost units per (p.u.)^2)
 
 
 def flip(h: sp.spmatrix, floor: float) -> sp.csc_matrix:
@@ -81,6 +82,45 @@ def shift(h: sp.spmatrix, floor: float) -> sp.csc_matrix:
     return sp.csc_matrix(h + sp.diags(add))
 
 
+def convexified(h: sp.spmatrix, how: str | None, floor: float) -> sp.spmatrix:
+    """h made positive definite by ``how`` ("flip", "shift") or, with None, h itself."""
+    if how is None:
+        return h
+    if how not in ("flip", "shift"):
+        raise ValueError(f"convexify {how!r}: 'flip' or 'shift'")
+    return flip(h, floor) if how == "flip" else shift(h, floor)
+
+
+class _Limits:
+    """An area's rows of the coordination QP at its local solution: its equality rows
+    (``j_eq`` dy = ``r_eq``) and its limits ``m_lo`` <= M dy <= ``m_hi``, M = [J_ineq; I]
+    (the linearized inequality rows and the variable bounds, as offsets from y), with the
+    proximal term on H and D on the consensus variables that both condensed paths use."""
+
+    def __init__(
+        self, h: sp.spmatrix, jac: sp.spmatrix, g: np.ndarray, y: np.ndarray,
+        bounds: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], cons_col: np.ndarray,
+    ) -> None:
+        lbx, ubx, lbg, ubg = bounds
+        n = y.size
+        jac = sp.csr_matrix(jac)
+        self.n, self.n_g = n, g.size
+        self.eq = np.flatnonzero(lbg == ubg)
+        self.ineq = np.flatnonzero(lbg != ubg)
+        # A small proximal term: a direction that only the coupled problem fixes (no
+        # curvature, no row of the area's but the consensus) would make the area's block
+        # singular and its Schur complement 1e17 (synthetic:60:3 at T = 1).
+        self.h = sp.csc_matrix(h) + PROX * sp.identity(n, format="csc")
+        self.j_eq = jac[self.eq]
+        self.r_eq = lbg[self.eq] - g[self.eq]
+        self.m_rows = sp.vstack([jac[self.ineq], sp.identity(n, format="csr")], format="csr")
+        self.m_lo = np.r_[lbg[self.ineq] - g[self.ineq], lbx - y]
+        self.m_hi = np.r_[ubg[self.ineq] - g[self.ineq], ubx - y]
+        self.fixed = self.m_lo == self.m_hi
+        # D on the consensus variables (a variable in several rows gets each row's D).
+        self.d_diag = sp.diags(np.bincount(cons_col, np.full(cons_col.size, CONS_REG), n))
+
+
 class AreaBlock:
     """One area's block of the coordination QP at its local solution, and its working set.
 
@@ -93,25 +133,14 @@ class AreaBlock:
         cons_col: np.ndarray, cons_sign: np.ndarray,
         work: tuple[np.ndarray, np.ndarray] | None, active_tol: float,
     ) -> None:
-        lbx, ubx, lbg, ubg = bounds
-        n = y.size
-        self.n = n
-        jac = sp.csr_matrix(jac)
-        self.eq = np.flatnonzero(lbg == ubg)
-        self.ineq = np.flatnonzero(lbg != ubg)
-        self.h = sp.csc_matrix(h) + AreaQp.prox * sp.identity(n, format="csc")
+        rows = _Limits(h, jac, g, y, bounds, cons_col)
+        self.n, self.n_g, self.eq, self.ineq = rows.n, rows.n_g, rows.eq, rows.ineq
+        self.h, self.j_eq, self.r_eq, self.d_diag = rows.h, rows.j_eq, rows.r_eq, rows.d_diag
+        self.m_rows, self.m_lo, self.m_hi = rows.m_rows, rows.m_lo, rows.m_hi
+        self.fixed = rows.fixed
         self.grad = grad
         self.y = y
-        self.j_eq = jac[self.eq]
-        self.r_eq = lbg[self.eq] - g[self.eq]
-        self.m_rows = sp.vstack([jac[self.ineq], sp.identity(n, format="csr")], format="csr")
-        self.m_lo = np.r_[lbg[self.ineq] - g[self.ineq], lbx - y]
-        self.m_hi = np.r_[ubg[self.ineq] - g[self.ineq], ubx - y]
-        self.fixed = self.m_lo == self.m_hi
-        self.n_g = g.size
         self.cols, self.sign = cons_col, cons_sign
-        # D on the consensus variables (a variable in several rows gets each row's D).
-        self.d_diag = sp.diags(np.bincount(cons_col, np.full(cons_col.size, CONS_REG), n))
         if work is None or work[0].size != self.m_lo.size:
             lo = self.fixed | (self.m_lo >= -active_tol)
             work = (lo, ~lo & (self.m_hi <= active_tol))
@@ -261,7 +290,6 @@ class AreaQp:
     equality rows. Multipliers follow the Lagrangian f + kappa' c (a row's is z_u - z_l)."""
 
     fraction = 0.995  # fraction to the boundary of t and z
-    prox = 1e-6  # scaled cost units per (p.u.)^2
     start_floor = 1e-3
 
     def __init__(
@@ -272,32 +300,22 @@ class AreaQp:
     ) -> None:
         """``lam_g``, ``lam_x``: the local solution's multipliers, the start of the rows'
         (their sign as in the Lagrangian f + lam' c)."""
-        lbx, ubx, lbg, ubg = bounds
-        n = y.size
-        jac = sp.csr_matrix(jac)
-        eq = np.flatnonzero(lbg == ubg)
-        ineq = np.flatnonzero(lbg != ubg)
-        m_rows = sp.vstack([jac[ineq], sp.identity(n, format="csr")], format="csr")
-        m_lo = np.r_[lbg[ineq] - g[ineq], lbx - y]
-        m_hi = np.r_[ubg[ineq] - g[ineq], ubx - y]
-        fixed = m_lo == m_hi
+        rows = _Limits(h, jac, g, y, bounds, cons_col)
+        n, eq, ineq = rows.n, rows.eq, rows.ineq
+        m_rows, m_lo, m_hi, fixed = rows.m_rows, rows.m_lo, rows.m_hi, rows.fixed
         lim = np.flatnonzero(~fixed & (np.isfinite(m_lo) | np.isfinite(m_hi)))
-        self.n, self.n_g, self.eq, self.ineq = n, g.size, eq, ineq
-        # A small proximal term: a direction that only the coupled problem fixes (no
-        # curvature, no row of the area's but the consensus) would make the area's block
-        # singular and its Schur complement 1e17 (synthetic:60:3 at T = 1).
-        self.h = sp.csc_matrix(h) + self.prox * sp.identity(n, format="csc")
+        self.n, self.n_g, self.eq, self.ineq = n, rows.n_g, eq, ineq
+        self.h, self.d_diag = rows.h, rows.d_diag
         self.grad, self.y = grad, y
         # Equality rows: the area's own and the rows held at equal limits.
-        self.c = sp.vstack([jac[eq], m_rows[np.flatnonzero(fixed)]], format="csr")
-        self.r = np.r_[lbg[eq] - g[eq], m_lo[fixed]]
+        self.c = sp.vstack([rows.j_eq, m_rows[np.flatnonzero(fixed)]], format="csr")
+        self.r = np.r_[rows.r_eq, m_lo[fixed]]
         self.fixed_rows = np.flatnonzero(fixed)
         self.m = m_rows[lim]
         self.lim = lim
         self.lo, self.hi = m_lo[lim], m_hi[lim]
         self.has_lo, self.has_hi = np.isfinite(self.lo), np.isfinite(self.hi)
         self.cols, self.sign = cons_col, cons_sign
-        self.d_diag = sp.diags(np.bincount(cons_col, np.full(cons_col.size, CONS_REG), n))
         # Start: dy = 0, the slacks at the local solution's distances to the limits and
         # the multipliers the local solution's, both kept off zero by ``start_floor``.
         lam_g = np.zeros(g.size) if lam_g is None else lam_g
