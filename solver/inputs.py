@@ -153,6 +153,9 @@ def read_profiles(path: str | Path, net: Network) -> Profiles:
                 raise CaseError(f"{path}:{line}: column {name}: not a number: {row[k]!r}") from None
             if not math.isfinite(v):
                 raise CaseError(f"{path}:{line}: column {name}: not a finite number")
+            if v < 0 and name.endswith("_a_usd_per_mw2h"):
+                raise CaseError(f"{path}:{line}: column {name}: {v} < 0 (a bid's quadratic "
+                                "coefficient A must be >= 0: a convex cost)")
             data[r, k] = v
     ts = tuple(row[col["timestamp"]] for row in body)
 

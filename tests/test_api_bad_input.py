@@ -176,6 +176,8 @@ BID_CASES = (
                                  None, [1.0], {"value": 1.0})]
     + [pytest.param({"json": GOOD | {"p_flex_mw": v}}, "p_flex_mw", id=f"p_flex_mw={v}")
        for v in (-0.1, -1e-9, -1e308)]
+    + [pytest.param({"json": GOOD | {"a_usd_per_mw2h": v}}, "a_usd_per_mw2h",
+                    id=f"a_usd_per_mw2h={v}") for v in (-1.0, -1e-9)]
     + [pytest.param({"json": without(GOOD, f)}, f, id=f"missing-{f}") for f in FIELDS]
     + [pytest.param({"json": GOOD | {"colour": "red"}}, "colour", id="unknown-field"),
        pytest.param({"json": GOOD | {"A_usd_per_mw2h": 1.0}}, "A_usd_per_mw2h",

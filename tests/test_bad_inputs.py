@@ -517,3 +517,21 @@ def test_json_deep_nesting_is_case_error():
     """Bug (see the report): json.loads' RecursionError escapes as a non-CaseError."""
     with pytest.raises(CaseError):
         parse_case_json("[" * 100_000 + "]" * 100_000, "deep.json")
+
+
+def test_profile_bid_with_negative_quadratic_term_names_file_line_and_column(tmp_path):
+    """A bid's A must be >= 0 (its cost convex): a negative one is refused where it is."""
+    from solver.cases import case_profiles_path, load_case
+    from solver.inputs import read_profiles
+
+    net = load_case("lebanon13")
+    lines = case_profiles_path("lebanon13").read_text().splitlines()
+    header = lines[0].split(",")
+    col = next(k for k, c in enumerate(header) if c.endswith("_a_usd_per_mw2h"))
+    row = lines[4].split(",")
+    row[col] = "-0.5"
+    lines[4] = ",".join(row)
+    bad = tmp_path / "profiles.csv"
+    bad.write_text("\n".join(lines) + "\n")
+    with pytest.raises(CaseError, match=rf"profiles.csv:5: column {header[col]}: -0.5 < 0"):
+        read_profiles(bad, net)

@@ -204,7 +204,8 @@ class BidIn(Strict):
         None, description="The interval (UTC, on the 5-minute grid); omit with standing=true")
     standing: bool = Field(False, strict=True,
                            description="A standing bid covers intervals with none")
-    a_usd_per_mw2h: Finite = Field(description="A, $/MW^2h")
+    a_usd_per_mw2h: NonNegative = Field(
+        description="A, $/MW^2h, >= 0 (a convex cost, as the formulation's A[k] >= 0)")
     b_usd_per_mwh: Finite = Field(description="B, $/MWh")
     c_usd_per_h: Finite = Field(description="C, $/h")
     p_flex_mw: NonNegative = Field(description="The most it gives up in the interval, MW")
