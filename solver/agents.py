@@ -113,12 +113,20 @@ class AreaAgent:
         self._last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # -- per MPC step ---------------------------------------------------------------
-    def set_inputs(self, inp: EmpcInputs, cost_scale: float) -> np.ndarray:
-        """Take the step's data and cost scale; returns the flat start of the local variables."""
+    def set_inputs(self, inp: EmpcInputs, cost_scale: float, warm: bool = False) -> np.ndarray:
+        """Take the step's data and cost scale; returns the flat start of the local variables.
+        ``warm`` (the next MPC step): the first local solve starts warm from the last one,
+        shifted one interval earlier with its multipliers kept, as the centralized solver's
+        MPC warm start does (measured on the lebanon13 day: a cold first solve took 16 of
+        IPOPT's iterations, 45 % of all the local iterations); else it starts cold."""
         m = self.model
         self._p = np.r_[m.params(inp), 1.0 / cost_scale]
         self._bounds = (*m.bounds(inp), *m.g_bounds(inp))
-        self._last = None
+        if warm and self._last is not None:
+            y, lam_g, lam_x = self._last
+            self._last = (m.shift(y), lam_g, lam_x)
+        else:
+            self._last = None
         return m.flat_start(inp)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:

@@ -267,11 +267,12 @@ class DistributedSolver:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _begin(self, inp: EmpcInputs) -> list[np.ndarray]:
-        """Send the step's data to the agents; returns their flat starts."""
+    def _begin(self, inp: EmpcInputs, warm: bool = False) -> list[np.ndarray]:
+        """Send the step's data to the agents (``warm``: an MPC step after the last one, so
+        their first local solves start warm); returns their flat starts."""
         p = self.part
         self.cost_scale = self.fixed_scale or auto_cost_scale(self.net, inp)
-        starts = self.pool.call("set_inputs", [(inp, self.cost_scale) for _ in p.areas])
+        starts = self.pool.call("set_inputs", [(inp, self.cost_scale, warm) for _ in p.areas])
         # The step's variable bounds and constraint bounds of all areas, stacked.
         box = [m.bounds(inp) for m in p.models]
         gbox = [m.g_bounds(inp) for m in p.models]
@@ -378,7 +379,7 @@ class AladinSolver(DistributedSolver):
         if isinstance(warm, EmpcResult):
             warm = warm.warm
         t_start = time.perf_counter()
-        starts = self._begin(inp)
+        starts = self._begin(inp, warm is not None)
         if warm is not None:
             z = [zi.copy() for zi in warm.z]
             lam = warm.lam * (warm.cost_scale / self.cost_scale)  # same prices, new scale

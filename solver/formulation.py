@@ -38,6 +38,11 @@ from solver.inputs import EmpcInputs
 from solver.network import Network, branch_admittances
 
 INF = np.inf
+# An area's copy of a neighbour's |V| is kept within the neighbour's limits widened by this
+# (p.u.). Free copies let a small area "buy" power through impossible copy voltages: on
+# case118 cut at random into [7, 111] buses, the 7-bus area's first local solve put a copy at
+# 1.73 p.u. and ALADIN diverged (consensus 1.5 -> 306 in 7 iterations); bounded, 17 iterations.
+COPY_VM_MARGIN_PU = 0.05
 
 
 @dataclass(frozen=True)
@@ -120,14 +125,18 @@ class EmpcModel:
         return np.concatenate(parts)
 
     def bounds(self, inp: EmpcInputs) -> tuple[np.ndarray, np.ndarray]:
-        """Variable bounds lbx, ubx (copies are free: their owners bound them)."""
+        """Variable bounds lbx, ubx (copies' |V| loosely: their owners bound them)."""
         net, lay, base = self.net, self.layout, self.net.base_mva
         lbx, ubx = np.full(lay.n, -INF), np.full(lay.n, INF)
         n_own = self.owned.size
         b = net.buses
         lbx[lay.vm[:, :n_own]] = b.vmin_pu[self.owned]
         ubx[lay.vm[:, :n_own]] = b.vmax_pu[self.owned]
-        lbx[lay.vm[:, n_own:]] = 0.0  # copies: only kept positive; their owners bound them
+        # Copies: their owners' |V| limits widened by COPY_VM_MARGIN_PU, so never binding at
+        # consensus (where the owner's own limits hold), but no area can price power
+        # through a copy voltage no bus can have.
+        lbx[lay.vm[:, n_own:]] = np.maximum(b.vmin_pu[self.copies] - COPY_VM_MARGIN_PU, 0.0)
+        ubx[lay.vm[:, n_own:]] = b.vmax_pu[self.copies] + COPY_VM_MARGIN_PU
         for ref, angle in zip(net.refs, np.deg2rad(net.ref_angles_deg()), strict=True):
             at = np.flatnonzero(self.owned == ref)
             if at.size:

@@ -336,3 +336,33 @@ def graph_areas(net: Network, k: int) -> np.ndarray:
                 neigh = neigh[neigh != part]
                 area[stray] = np.bincount(neigh).argmax() if neigh.size else part
     return area + 1
+
+
+def random_areas(net: Network, k: int, seed: int) -> np.ndarray:
+    """A seeded random k-way split of the bus graph into connected control areas (1..k),
+    unbalanced by design: k seed buses drawn at random, then one bus at a time joins the
+    area of a random edge leaving the areas grown so far (an area with a long border grows
+    faster, so sizes spread widely). Every area is connected; with a connected bus graph
+    every bus gets an area. For testing the distributed solve on any partition."""
+    n, br = net.n_bus, net.branches
+    if not 2 <= k <= n:
+        raise CaseError(f"{net.name}: cannot split {n} buses into {k} areas")
+    rng = np.random.default_rng(seed)
+    adj = sp.coo_matrix((np.ones(br.n), (br.f, br.t)), shape=(n, n)).tocsr()
+    adj = ((adj + adj.T) > 0).tocsr()
+    area = np.zeros(n, dtype=int)
+    seeds = rng.choice(n, size=k, replace=False)
+    area[seeds] = np.arange(1, k + 1)
+    edges = [(int(s), int(v)) for s in seeds for v in adj.indices[adj.indptr[s]:adj.indptr[s + 1]]]
+    while edges:
+        j = int(rng.integers(len(edges)))
+        edges[j], edges[-1] = edges[-1], edges[j]
+        u, v = edges.pop()
+        if area[v]:
+            continue
+        area[v] = area[u]
+        edges.extend((v, w) for w in adj.indices[adj.indptr[v]:adj.indptr[v + 1]] if not area[w])
+    if not area.all():
+        raise CaseError(f"{net.name}: the bus graph is not connected "
+                        f"({int((area == 0).sum())} buses unreachable from the areas' seeds)")
+    return area

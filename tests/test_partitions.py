@@ -1,0 +1,128 @@
+"""ALADIN on any connected partition: ``solver.network.random_areas`` draws unbalanced
+connected control areas (2-16, sizes from 1 bus up), and ALADIN must meet the centralized
+solve on each drawn partition of MATPOWER's case118 and case300 (objective and consensus
+within 1e-6, at most 30 iterations, LMPs within 0.01 $/MWh).
+
+The README's run draws a few partitions, reproducibly (``derandomize``); ``pytest -m slow``
+draws many more, and T = 5."""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import cache
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from conftest import assert_matches_centralized, matpower_path
+from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import strategies as st
+from scipy.sparse.csgraph import connected_components
+
+from solver.aladin import AladinSolver
+from solver.cases import load_case
+from solver.centralized import CentralizedSolver
+from solver.inputs import EmpcInputs, constant_profiles, window
+from solver.network import CaseError, Network, random_areas
+
+
+@cache
+def _case(name: str, T: int) -> tuple[Network, EmpcInputs, object]:
+    net = load_case(matpower_path(name))
+    inp = window(net, constant_profiles(net, T), 0, T)
+    return net, inp, CentralizedSolver(net, T, inp.dt_h).solve(inp)
+
+
+def _connected(net: Network, members: np.ndarray) -> bool:
+    br = net.branches
+    inside = np.isin(br.f, members) & np.isin(br.t, members)
+    adj = sp.coo_matrix((np.ones(inside.sum()), (br.f[inside], br.t[inside])),
+                        shape=(net.n_bus, net.n_bus))
+    _, label = connected_components(adj, directed=False)
+    return np.unique(label[members]).size == 1
+
+
+@pytest.mark.parametrize("name", ["case118", "case300"])
+@pytest.mark.parametrize("k", [2, 5, 16])
+def test_random_areas_are_connected_cover_every_bus_and_repeat_by_seed(name, k):
+    net = load_case(matpower_path(name))
+    for seed in range(5):
+        area = random_areas(net, k, seed)
+        assert area.shape == (net.n_bus,)
+        assert sorted(np.unique(area)) == list(range(1, k + 1))
+        for a in range(1, k + 1):
+            assert _connected(net, np.flatnonzero(area == a)), (seed, a)
+        np.testing.assert_array_equal(area, random_areas(net, k, seed))
+    sizes = [np.bincount(random_areas(net, k, s))[1:] for s in range(20)]
+    # Unbalanced by design: over 20 draws some area is under a third of the mean size.
+    assert min(sz.min() for sz in sizes) <= net.n_bus / k / 3
+
+
+def test_random_areas_refuse_what_cannot_be_split(tmp_path):
+    net = load_case(matpower_path("case9"))
+    with pytest.raises(CaseError, match="cannot split 9 buses into 1 areas"):
+        random_areas(net, 1, 0)
+    with pytest.raises(CaseError, match="cannot split 9 buses into 10 areas"):
+        random_areas(net, 10, 0)
+    br = net.branches
+    keep = ~((br.f == 8) | (br.t == 8))  # cut off bus 9 (index 8) by hand
+    cut = dataclasses.replace(net, branches=dataclasses.replace(
+        br, **{f.name: getattr(br, f.name)[keep] for f in dataclasses.fields(br)
+               if isinstance(getattr(br, f.name), np.ndarray)
+               and getattr(br, f.name).shape[:1] == keep.shape}))
+    with pytest.raises(CaseError, match="not connected"):
+        for seed in range(20):  # some draw leaves bus 9 unreached (it is not a seed)
+            random_areas(cut, 2, seed)
+
+
+def _check(name: str, T: int, k: int, seed: int) -> None:
+    net, inp, ref = _case(name, T)
+    part = net.with_areas(random_areas(net, k, seed))
+    with AladinSolver(part, T, inp.dt_h) as solver:
+        res = solver.solve(inp)
+    sizes = np.bincount(part.buses.area)[1:].tolist()
+    try:
+        assert_matches_centralized(res, ref)
+    except AssertionError as exc:
+        raise AssertionError(f"{name} T={T}, {k} areas {sizes} (seed {seed}): {res.status} "
+                             f"after {res.iterations} iterations, consensus "
+                             f"{res.consensus_violation:.1e}: {exc}") from exc
+
+
+# Reproducible draws, no shrinking (each example is a solve; a failure names its partition).
+_DRAW = settings(deadline=None, derandomize=True, database=None,
+                 phases=[Phase.explicit, Phase.generate],
+                 suppress_health_check=[HealthCheck.too_slow])
+
+
+@settings(_DRAW, max_examples=4)
+@given(k=st.integers(2, 16), seed=st.integers(0, 2**16))
+def test_aladin_meets_centralized_on_random_partitions_of_case118(k, seed):
+    _check("case118", 1, k, seed)
+
+
+@settings(_DRAW, max_examples=1)
+@given(k=st.integers(2, 16), seed=st.integers(0, 2**16))
+def test_aladin_meets_centralized_on_a_random_partition_of_case300(k, seed):
+    _check("case300", 1, k, seed)
+
+
+@pytest.mark.slow
+@settings(_DRAW, max_examples=40)
+@given(k=st.integers(2, 16), seed=st.integers(0, 2**16))
+def test_many_random_partitions_of_case118(k, seed):
+    _check("case118", 1, k, seed)
+
+
+@pytest.mark.slow
+@settings(_DRAW, max_examples=10)
+@given(k=st.integers(2, 16), seed=st.integers(0, 2**16))
+def test_many_random_partitions_of_case300(k, seed):
+    _check("case300", 1, k, seed)
+
+
+@pytest.mark.slow
+@settings(_DRAW, max_examples=5)
+@given(k=st.integers(2, 16), seed=st.integers(0, 2**16))
+def test_random_partitions_of_case118_over_five_intervals(k, seed):
+    _check("case118", 5, k, seed)
