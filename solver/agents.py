@@ -124,7 +124,7 @@ class AreaAgent:
         self._bounds = (*m.bounds(inp), *m.g_bounds(inp))
         if warm and self._last is not None:
             y, lam_g, lam_x = self._last
-            self._last = (m.shift(y), lam_g, lam_x)
+            self._last = (m.shift(y), m.shift_rows(lam_g), m.shift(lam_x))
         else:
             self._last = None
         return m.flat_start(inp)

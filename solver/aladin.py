@@ -198,6 +198,62 @@ class AladinWarm:
     cost_scale: float
 
 
+class _Kkt:
+    """One coordination QP's KKT matrix, assembled once; each active-set round adds its
+    working rows of M (taken straight from M's CSR arrays) and solves.
+
+    [H  A'     C']
+    [A  -I/mu  0 ]   C = [J_eq; M_W], -eps I on C's block (keeps the matrix regular when
+    [C  0      0 ]   working rows are linearly dependent, at no visible cost in accuracy)
+    """
+
+    def __init__(self, h: sp.spmatrix, a: sp.spmatrix, j_eq: sp.spmatrix,
+                 m_rows: sp.csr_matrix, mu: float) -> None:
+        n, nc, ne = h.shape[0], a.shape[0], j_eq.shape[0]
+        hc, ac, ec = h.tocoo(), a.tocoo(), j_eq.tocoo()
+        diag = np.arange(n, n + nc + ne)
+        self.rows = np.concatenate([hc.row, n + ac.row, ac.col, n + nc + ec.row, ec.col, diag])
+        self.cols = np.concatenate([hc.col, ac.col, n + ac.row, ec.col, n + nc + ec.row, diag])
+        self.vals = np.concatenate([hc.data, ac.data, ac.data, ec.data, ec.data,
+                                    np.r_[np.full(nc, -1.0 / mu), np.full(ne, -1e-12)]])
+        self.n, self.nc, self.base = n, nc, n + nc + ne
+        self.m = m_rows
+
+    def solve(self, act: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        """Solve with the rows ``act`` of M as working rows; regularize (delta I on H,
+        -1e-10 I on C) if the matrix is singular."""
+        m, n, base = self.m, self.n, self.base
+        start = m.indptr[act]
+        count = m.indptr[act + 1] - start
+        at = base + np.repeat(np.arange(act.size), count)
+        idx = np.repeat(start - np.cumsum(count) + count, count) + np.arange(count.sum())
+        cols, vals = m.indices[idx], m.data[idx]
+        w = base + np.arange(act.size)
+        dim = base + act.size
+        kkt0 = sp.csc_matrix(
+            (np.concatenate([self.vals, vals, vals, np.full(act.size, -1e-12)]),
+             (np.concatenate([self.rows, at, cols, w]), np.concatenate([self.cols, cols, at, w]))),
+            shape=(dim, dim))
+        delta = 0.0
+        for _attempt in range(8):
+            if delta:
+                reg = np.r_[np.full(n, delta), np.zeros(self.nc),
+                            np.full(dim - n - self.nc, -1e-10)]
+                kkt = (kkt0 + sp.diags(reg, format="csc")).tocsc()
+            else:
+                kkt = kkt0
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", spla.MatrixRankWarning)
+                try:
+                    sol = spla.spsolve(kkt, rhs)
+                    if np.all(np.isfinite(sol)):
+                        return sol
+                except (RuntimeError, spla.MatrixRankWarning):
+                    pass
+            delta = 1e-8 if delta == 0 else delta * 100
+        raise RuntimeError("the coordination QP's KKT system is singular")
+
+
 class _Qp(NamedTuple):
     """One coordination QP's data (see ``AladinSolver._coordinate``)."""
 
@@ -214,6 +270,7 @@ class _Qp(NamedTuple):
     m_hi: np.ndarray
     fixed: np.ndarray
     base: int  # offset of the working rows' multipliers in the KKT solution
+    kkt: _Kkt  # the KKT matrix but for the working rows, assembled once per QP
 
 
 class DistributedSolver:
@@ -501,7 +558,8 @@ class AladinSolver(DistributedSolver):
         fixed = m_lo == m_hi
         base = n + nc + eq.size  # where the working rows' multipliers start in sol
         # Near convergence the active set settles, so the last one is usually right.
-        qp = _Qp(m_rows, j_eq, h, a, grad, y, lam, mu, lbg[eq] - gv[eq], m_lo, m_hi, fixed, base)
+        qp = _Qp(m_rows, j_eq, h, a, grad, y, lam, mu, lbg[eq] - gv[eq], m_lo, m_hi, fixed, base,
+                 _Kkt(h, a, j_eq, m_rows, mu))
         guess = self._qp_guess(qp)
         if guess is None and flip:
             # A convex QP (flipped Hessians): an interior-point solve finds its active set in
@@ -696,10 +754,9 @@ class AladinSolver(DistributedSolver):
         """The KKT solve with the working set's rows held at their limits; returns the
         solution and the working rows (in the order of their multipliers in it)."""
         act = np.flatnonzero(work_lo | work_hi)
-        c = sp.vstack([qp.j_eq, qp.m_rows[act]], format="csc")
         r = np.r_[qp.r_eq, np.where(work_lo[act], qp.m_lo[act], qp.m_hi[act])]
         rhs = np.r_[-qp.grad, -(qp.a @ qp.y) - qp.lam / qp.mu, r]
-        return self._kkt_solve(qp.h, qp.a, c, qp.mu, rhs), act
+        return qp.kkt.solve(act, rhs), act
 
     @staticmethod
     def _wrong_sign(
@@ -716,7 +773,7 @@ class AladinSolver(DistributedSolver):
         solver), as (lower, upper) masks over the rows of M; None if PIQP fails."""
         import piqp
 
-        m_rows, j_eq, h, a, grad, y, lam, mu, r_eq, m_lo, m_hi, fixed, _ = qp
+        m_rows, j_eq, h, a, grad, y, lam, mu, r_eq, m_lo, m_hi, fixed, _, _ = qp
         p_mat = sp.csc_matrix(sp.triu(h + mu * (a.T @ a)))
         c = grad + a.T @ (lam + mu * (a @ y))
         lim = np.flatnonzero(np.isfinite(m_lo[:n_ineq]) | np.isfinite(m_hi[:n_ineq]))
@@ -775,45 +832,3 @@ class AladinSolver(DistributedSolver):
             log.warning("coordination QP: active set not settled in %d rounds", s.qp_max_rounds)
         self._last_work = (work_lo.copy(), work_hi.copy())
         return dy, sol, used, _round + 1
-
-    @staticmethod
-    def _kkt_solve(
-        h: sp.csc_matrix, a: sp.csc_matrix, c: sp.csc_matrix, mu: float, rhs: np.ndarray
-    ) -> np.ndarray:
-        """Solve the KKT system; regularize (delta I on H, -eps I on C) if it is singular.
-
-        [H  A'     C']
-        [A  -I/mu  0 ]   assembled straight from COO triplets (one of these per
-        [C  0      0 ]   active-set round, so no generic block assembly)
-        """
-        n, nc, na = h.shape[0], a.shape[0], c.shape[0]
-        hc, ac, cc = h.tocoo(), a.tocoo(), c.tocoo()
-        dim = n + nc + na
-        # -eps I on the constraint block keeps the matrix regular when working rows are
-        # linearly dependent (degenerate active sets), at no visible cost in accuracy.
-        n_all = np.arange(nc + na)
-        rows = [hc.row, n + ac.row, ac.col, n + nc + cc.row, cc.col, n + n_all]
-        cols = [hc.col, ac.col, n + ac.row, cc.col, n + nc + cc.row, n + n_all]
-        vals = [hc.data, ac.data, ac.data, cc.data, cc.data,
-                np.r_[np.full(nc, -1.0 / mu), np.full(na, -1e-12)]]
-        base = sp.csc_matrix(
-            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-            shape=(dim, dim),
-        )
-        delta = 0.0
-        for _attempt in range(8):
-            if delta:
-                reg = np.r_[np.full(n, delta), np.zeros(nc), np.full(na, -1e-10)]
-                kkt = (base + sp.diags(reg, format="csc")).tocsc()
-            else:
-                kkt = base
-            with warnings.catch_warnings():
-                warnings.simplefilter("error", spla.MatrixRankWarning)
-                try:
-                    sol = spla.spsolve(kkt, rhs)
-                    if np.all(np.isfinite(sol)):
-                        return sol
-                except (RuntimeError, spla.MatrixRankWarning):
-                    pass
-            delta = 1e-8 if delta == 0 else delta * 100
-        raise RuntimeError("the coordination QP's KKT system is singular")

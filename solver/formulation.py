@@ -211,6 +211,15 @@ class EmpcModel:
                 out[idx[:-1]] = y[idx[1:]]
         return out
 
+    def shift_rows(self, v: np.ndarray) -> np.ndarray:
+        """The same shift of a vector over the constraint rows g (their multipliers)."""
+        out = v.copy()
+        r = self.rows
+        for idx in (r.p_balance, r.q_balance, r.ramp, r.flow, r.angle, r.pwl):
+            if idx.size and self.T > 1:
+                out[idx[:-1]] = v[idx[1:]]
+        return out
+
 
 def pwl_scales(net: Network) -> np.ndarray:
     """S of each piecewise-linear cost term ($/h per unit of its variable): baseMVA x the mean
