@@ -5,7 +5,8 @@ The reference is MATPOWER's own ``runopf`` run by GNU Octave at tightened MIPS t
 retried with ``opf.start = 3``, ``mips.step_control = 1`` before it counts as a failure).
 Each file either solves at T = 1 to MATPOWER's objective (1e-6 relative) and LMPs
 (1e-3 $/MWh), fails where MATPOWER's OPF fails, or is refused with a message naming the
-file and the reason. Cases of more than 3,000 buses are marked ``slow``.
+file and the reason. Cases of more than 2,000 buses are marked ``slow`` (they took 80 s of
+the README run, which stays under 20 minutes).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from solver.network import CaseError, branch_flows, make_ybus
 DATA = Path(matpower.__file__).resolve().parent / "data"
 REFERENCE_FILE = Path(__file__).resolve().parent / "matpower_reference" / "reference.json"
 REFERENCE = json.loads(REFERENCE_FILE.read_text(encoding="utf-8"))["cases"]
-SLOW_BUSES = 3000
+SLOW_BUSES = 2000
 # Cases that take long (slow) and where ours ends at another local optimum than MATPOWER:
 HARD = {
     # IPOPT needs ~1,600 iterations (90 s) and finds a local optimum 0.41 $/h (7.8e-6)

@@ -126,3 +126,27 @@ def test_many_random_partitions_of_case300(k, seed):
 @given(k=st.integers(2, 16), seed=st.integers(0, 2**16))
 def test_random_partitions_of_case118_over_five_intervals(k, seed):
     _check("case118", 5, k, seed)
+
+
+def test_copies_of_neighbour_voltages_keep_within_their_owners_limits_widened():
+    """A copy's |V| box: the owner's limits +- COPY_VM_MARGIN_PU (never binding at consensus,
+    where the owner's own limits hold)."""
+    from solver.formulation import COPY_VM_MARGIN_PU, build_model
+
+    net, inp, _ = _case("case118", 1)
+    part = net.with_areas(random_areas(net, 2, 15))
+    for buses in part.areas().values():
+        m = build_model(part, 1, inp.dt_h, buses)
+        lbx, ubx = m.bounds(inp)
+        own, cop = m.layout.vm[0, : m.owned.size], m.layout.vm[0, m.owned.size :]
+        assert cop.size > 0
+        np.testing.assert_array_equal(lbx[own], net.buses.vmin_pu[m.owned])
+        np.testing.assert_allclose(lbx[cop], net.buses.vmin_pu[m.copies] - COPY_VM_MARGIN_PU)
+        np.testing.assert_allclose(ubx[cop], net.buses.vmax_pu[m.copies] + COPY_VM_MARGIN_PU)
+
+
+def test_a_small_exporting_area_no_longer_diverges():
+    """case118 cut at random into 7 and 111 buses (seed 15): the 7-bus area has 5 generators.
+    With free copies its first local solve put a copy at 1.73 p.u. and ALADIN diverged
+    (consensus 1.5 -> 306 in 7 iterations, then a local NLP failed)."""
+    _check("case118", 1, 2, 15)
