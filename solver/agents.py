@@ -57,13 +57,17 @@ class LocalStep:
     lam_g: np.ndarray
 
 
-def _to_scipy(m: ca.DM) -> sp.csc_matrix:
-    m = ca.DM(m)
-    s = m.sparsity()
-    return sp.csc_matrix(
-        (np.asarray(m.nonzeros()), np.asarray(s.row()), np.asarray(s.colind())),
-        shape=(m.size1(), m.size2()),
-    )
+class _ToScipy:
+    """A CasADi output of fixed sparsity as a scipy CSC matrix: the pattern's index arrays
+    are read once, each value only copies the nonzeros."""
+
+    def __init__(self, s: ca.Sparsity) -> None:
+        self.row = np.asarray(s.row(), dtype=np.int32)
+        self.colind = np.asarray(s.colind(), dtype=np.int32)
+        self.shape = (s.size1(), s.size2())
+
+    def __call__(self, m: ca.DM) -> sp.csc_matrix:
+        return sp.csc_matrix((np.asarray(m.nonzeros()), self.row, self.colind), shape=self.shape)
 
 
 class AreaAgent:
@@ -99,6 +103,7 @@ class AreaAgent:
             [m.y, ca.vertcat(m.p, w), kappa],
             [m.f, ca.gradient(f_scaled, m.y), ca.jacobian(m.g, m.y), hess, m.g],
         )
+        self._jac_csc, self._hess_csc = (_ToScipy(self._sens.sparsity_out(i)) for i in (2, 3))
         self._objective = ca.Function("f", [m.y, ca.vertcat(m.p, w)], [m.f])
         self._p = np.zeros(m.n_p)
         self._bounds: tuple[np.ndarray, ...] = ()
@@ -180,8 +185,8 @@ class AreaAgent:
             y=y,
             f=float(f),
             grad=np.asarray(grad).ravel(),
-            hess=_to_scipy(hess),
-            jac=_to_scipy(jac).tocsr(),
+            hess=self._hess_csc(hess) if sensitivities else sp.csc_matrix((0, 0)),
+            jac=self._jac_csc(jac).tocsr() if sensitivities else sp.csr_matrix((0, 0)),
             g=np.asarray(g_val).ravel(),
             lam_g=lam_g,
         )

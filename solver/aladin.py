@@ -198,6 +198,20 @@ class AladinWarm:
     cost_scale: float
 
 
+def _block_diag(mats: list[sp.spmatrix]) -> sp.coo_matrix:
+    """The areas' blocks side by side on the diagonal (``sp.block_diag`` without its
+    generic checks: two of these per coordination QP)."""
+    rows, cols, vals, r0, c0 = [], [], [], 0, 0
+    for m in mats:
+        c = m.tocoo()
+        rows.append(c.row + r0)
+        cols.append(c.col + c0)
+        vals.append(c.data)
+        r0, c0 = r0 + m.shape[0], c0 + m.shape[1]
+    return sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(r0, c0))
+
+
 class _Kkt:
     """One coordination QP's KKT matrix, assembled once; each active-set round adds its
     working rows of M (taken straight from M's CSR arrays) and solves.
@@ -541,9 +555,9 @@ class AladinSolver(DistributedSolver):
                 return got
             steps = self.pool.call("full_step", [() for _ in steps])
         hs = [(condense.flip(st.hess, s.hess_floor) if flip else st.hess) for st in steps]
-        h = sp.block_diag(hs, format="csc")
+        h = _block_diag(hs).tocsc()
         a = self.consensus
-        jac = sp.block_diag([st.jac for st in steps], format="csr")
+        jac = _block_diag([st.jac for st in steps]).tocsr()
         grad = np.concatenate([st.grad for st in steps])
         y = np.concatenate(ys)
         gv = np.concatenate([st.g for st in steps])

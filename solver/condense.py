@@ -33,6 +33,7 @@ from scipy.sparse.csgraph import connected_components
 CONS_REG = 1.0  # D (scaled cost units: the order of the Hessians' entries)
 EPS_C = 1e-12  # -eps I on the rows: degenerate working sets stay solvable
 PROX = 1e-6  # proximal term on the areas' Hessians (scaled cost units per (p.u.)^2)
+DENSE_FLIP = 2000  # flip takes a Hessian of up to this order as one dense array
 
 
 def flip(h: sp.spmatrix, floor: float) -> sp.csc_matrix:
@@ -50,9 +51,12 @@ def flip(h: sp.spmatrix, floor: float) -> sp.csc_matrix:
     rows.append(single)
     cols.append(single)
     vals.append(np.maximum(np.abs(diag[single]), floor))
+    # Small matrices whole as dense (one conversion instead of one slice per block).
+    dense = h.toarray() if n <= DENSE_FLIP else None
     for b in np.flatnonzero(size > 1):
         idx = np.flatnonzero(label == b)
-        w, v = sla.eigh(h[idx][:, idx].toarray())
+        w, v = sla.eigh(dense[np.ix_(idx, idx)] if dense is not None
+                        else h[idx][:, idx].toarray())
         block = (v * np.maximum(np.abs(w), floor)) @ v.T
         rows.append(np.repeat(idx, idx.size))
         cols.append(np.tile(idx, idx.size))
