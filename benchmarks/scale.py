@@ -12,7 +12,8 @@ T = 5, one EMPC solve:
 - ideal parallel: per iteration the slowest area's local solve plus the coordinator,
   summed (what as many cores as areas would take);
 - coordinator: the coordination QP's seconds per iteration, and the number of coupling
-  (consensus) rows it couples; one row per coordinator (``--coordinators``): "full" (the
+  (consensus) rows it couples; one row per coordinator (``--coordinators``, default "auto":
+  the solver's own choice by size, named in the row): "full" (the
   whole QP assembled and solved by active sets here) and "interior" (each area condenses
   its block onto its consensus rows in parallel, the coordinator solves only the coupled
   system of those rows, by an interior-point method: ``solver/condense.py``);
@@ -24,7 +25,7 @@ the log-log points of each T) and of the coordinator's time per iteration agains
 coupling rows.
 
     .venv/bin/python benchmarks/scale.py [--max-buses N] [--executors serial,process,ray]
-        [--horizons 1,5] [--coordinators full,interior] [--json out.json]
+        [--horizons 1,5] [--coordinators auto | full,interior] [--json out.json]
 
 ``--max-buses 100`` finishes in under a minute.
 """
@@ -142,6 +143,7 @@ def measure(label: str, spec: str, n_areas: int, T: int, executors: list[str],
         finally:
             solver.close()
         setattr(row, f"{kind}_s", wall)
+        row.coordinator = solver.settings.coordinator  # "auto" resolved
         if kind == executors[0]:  # the iterates are the same on every executor
             row.aladin_iterations, row.aladin_status = res.iterations, res.status
             row.consensus = res.consensus_violation
@@ -150,7 +152,7 @@ def measure(label: str, spec: str, n_areas: int, T: int, executors: list[str],
             row.ideal_parallel_s = sum(h["local_max_seconds"] + h["qp_seconds"] for h in hist)
             row.coordinator_s_per_iter = (sum(h["qp_seconds"] for h in hist) / len(hist)
                                           if hist else None)
-    if net.n_bus <= admm_max_buses and ref.ok and T == 1 and coordinator == "full":
+    if net.n_bus <= admm_max_buses and ref.ok and T == 1 and coordinator in ("full", "auto"):
         with AdmmSolver(net, T, inp.dt_h, AdmmSettings(max_iter=ADMM_MAX_ITER)) as admm:
             res = admm.solve(inp)
         row.admm_iterations_1e4 = next(
@@ -216,8 +218,9 @@ def main() -> None:
     ap.add_argument("--admm-max-buses", type=int, default=150,
                     help=f"ADMM (up to {ADMM_MAX_ITER} iterations, T = 1) only on cases "
                     "this small")
-    ap.add_argument("--coordinators", default="full,interior",
-                    help="comma list of full, interior, condensed")
+    ap.add_argument("--coordinators", default="auto",
+                    help="comma list of auto (the solver's choice by size: full below 5,000 "
+                    "QP variables, else interior), full, interior, condensed")
     ap.add_argument("--json", type=Path, help="also write the rows here")
     args = ap.parse_args()
     executors = [e.strip() for e in args.executors.split(",") if e.strip()]

@@ -184,3 +184,31 @@ def test_damped_step_rule_also_converges(peak):
         AladinSolver(net, 5, inp.dt_h, replace(settings, step_rule="wild"))
     with pytest.raises(ValueError, match="warm_penalties"):
         AladinSolver(net, 5, inp.dt_h, replace(settings, warm_penalties="sometimes"))
+
+
+def test_an_mpc_steps_first_local_solves_start_from_the_last_step_shifted():
+    """With a warm start (the next MPC step), each area's first local solve starts from its
+    last solution, multipliers included, moved one interval earlier; without one it starts
+    cold. The next step still meets the centralized solve."""
+    net = load_case("lebanon13")
+    prof = read_profiles(case_profiles_path("lebanon13"), net)
+    first, second = (window(net, prof, k, 5) for k in (96, 97))
+    with AladinSolver(net, 5, first.dt_h) as solver:
+        res = solver.solve(first)
+        agents = solver.pool.agents
+        last = [a._last for a in agents]
+        solver.pool.call("set_inputs", [(second, solver.cost_scale, True)] * len(agents))
+        for a, (y, lam_g, lam_x) in zip(agents, last, strict=True):
+            m = a.model
+            np.testing.assert_array_equal(a._last[0], m.shift(y))
+            np.testing.assert_array_equal(a._last[1], m.shift_rows(lam_g))
+            np.testing.assert_array_equal(a._last[2], m.shift(lam_x))
+            # The multipliers of interval k + 1 are now those of interval k.
+            p = m.rows.p_balance
+            np.testing.assert_array_equal(a._last[1][p[0]], lam_g[p[1]])
+        solver.pool.call("set_inputs", [(second, solver.cost_scale, False)] * len(agents))
+        assert all(a._last is None for a in agents)
+        nxt = solver.solve(second, solver.shifted(res))
+    ref = CentralizedSolver(net, 5, second.dt_h).solve(second)
+    assert_matches_centralized(nxt, ref)
+    assert nxt.iterations < res.iterations  # warm: 4 against 13 from a cold start
