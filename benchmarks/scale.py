@@ -27,7 +27,7 @@ coupling rows.
     .venv/bin/python benchmarks/scale.py [--max-buses N] [--executors serial,process,ray]
         [--horizons 1,5] [--coordinators auto | full,interior] [--json out.json]
 
-``--max-buses 100`` finishes in under a minute.
+``--max-buses 100`` (8 rows) took 67 s on 2 cores on 2026-12-17; the goal is under a minute.
 """
 
 from __future__ import annotations
