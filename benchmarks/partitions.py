@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scale import matpower_file  # benchmarks/ is the script's directory
 
 from solver.aladin import AladinSolver
 from solver.cases import load_case
@@ -27,14 +28,8 @@ from solver.inputs import constant_profiles, window
 from solver.network import random_areas
 
 
-def _matpower(name: str) -> Path:
-    import matpower
-
-    return Path(matpower.__file__).resolve().parent / "data" / f"{name}.m"
-
-
 def sweep(name: str, T: int, draws: int) -> dict:
-    net = load_case(_matpower(name))
+    net = load_case(matpower_file(name))
     inp = window(net, constant_profiles(net, T), 0, T)
     ref = CentralizedSolver(net, T, inp.dt_h).solve(inp)
     rows = []

@@ -204,21 +204,22 @@ class EmpcModel:
 
     def shift(self, y: np.ndarray) -> np.ndarray:
         """Shift a solution one interval earlier (last interval repeated): the MPC warm start."""
-        out = y.copy()
         lay = self.layout
-        for idx in (lay.vm, lay.va, lay.pg, lay.qg, lay.pvg, lay.cc, lay.x):
-            if idx.size and self.T > 1:
-                out[idx[:-1]] = y[idx[1:]]
-        return out
+        return _shifted(y, (lay.vm, lay.va, lay.pg, lay.qg, lay.pvg, lay.cc, lay.x))
 
     def shift_rows(self, v: np.ndarray) -> np.ndarray:
         """The same shift of a vector over the constraint rows g (their multipliers)."""
-        out = v.copy()
         r = self.rows
-        for idx in (r.p_balance, r.q_balance, r.ramp, r.flow, r.angle, r.pwl):
-            if idx.size and self.T > 1:
-                out[idx[:-1]] = v[idx[1:]]
-        return out
+        return _shifted(v, (r.p_balance, r.q_balance, r.ramp, r.flow, r.angle, r.pwl))
+
+
+def _shifted(v: np.ndarray, groups: tuple[np.ndarray, ...]) -> np.ndarray:
+    """v with each (T, ...) index group moved one interval earlier (the last one kept)."""
+    out = v.copy()
+    for idx in groups:
+        if idx.size and idx.shape[0] > 1:
+            out[idx[:-1]] = v[idx[1:]]
+    return out
 
 
 def pwl_scales(net: Network) -> np.ndarray:

@@ -273,13 +273,18 @@ def validate(net: Network, where: str) -> None:
         )
 
 
+def bus_adjacency(net: Network) -> sp.csr_matrix:
+    """The bus graph's symmetric 0/1 adjacency (parallel branches counted once)."""
+    n, br = net.n_bus, net.branches
+    adj = sp.coo_matrix((np.ones(br.n), (br.f, br.t)), shape=(n, n)).tocsr()
+    return ((adj + adj.T) > 0).astype(float)
+
+
 def islanded_buses(net: Network) -> np.ndarray:
     """Indices of buses with no path to a reference bus."""
     from scipy.sparse.csgraph import connected_components
 
-    n, br = net.n_bus, net.branches
-    adj = sp.coo_matrix((np.ones(br.n), (br.f, br.t)), shape=(n, n))
-    _, label = connected_components(adj, directed=False)
+    _, label = connected_components(bus_adjacency(net), directed=False)
     return np.flatnonzero(~np.isin(label, label[net.refs]))
 
 
@@ -305,11 +310,10 @@ def graph_areas(net: Network, k: int) -> np.ndarray:
     """
     from scipy.sparse.csgraph import connected_components, laplacian
 
-    n, br = net.n_bus, net.branches
+    n = net.n_bus
     if not 2 <= k <= n:
         raise CaseError(f"{net.name}: cannot split {n} buses into {k} areas")
-    adj = sp.coo_matrix((np.ones(br.n), (br.f, br.t)), shape=(n, n)).tocsr()
-    adj = ((adj + adj.T) > 0).astype(float)
+    adj = bus_adjacency(net)
     area = np.zeros(n, dtype=int)
     for new in range(1, k):
         sizes = np.bincount(area, minlength=new)
@@ -344,12 +348,11 @@ def random_areas(net: Network, k: int, seed: int) -> np.ndarray:
     area of a random edge leaving the areas grown so far (an area with a long border grows
     faster, so sizes spread widely). Every area is connected; with a connected bus graph
     every bus gets an area. For testing the distributed solve on any partition."""
-    n, br = net.n_bus, net.branches
+    n = net.n_bus
     if not 2 <= k <= n:
         raise CaseError(f"{net.name}: cannot split {n} buses into {k} areas")
     rng = np.random.default_rng(seed)
-    adj = sp.coo_matrix((np.ones(br.n), (br.f, br.t)), shape=(n, n)).tocsr()
-    adj = ((adj + adj.T) > 0).tocsr()
+    adj = bus_adjacency(net)
     area = np.zeros(n, dtype=int)
     seeds = rng.choice(n, size=k, replace=False)
     area[seeds] = np.arange(1, k + 1)

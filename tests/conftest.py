@@ -6,7 +6,9 @@ Helpers (plain functions, import them with ``from conftest import ...``):
 - ``run_cli(*args)``: run ``dempc`` in a subprocess, return the CompletedProcess;
 - ``two_bus_case()``: a small project-JSON case (as a dict) for hand-checkable solves,
   ``case_json(case)`` its text;
-- ``matpower_path(name)``: a case under tests/data/matpower.
+- ``matpower_path(name)``: a case under tests/data/matpower;
+- ``area_is_connected(net, members)``: a control area is one connected piece;
+- ``assert_matches_centralized(res, ref)``: a distributed solve meets the centralized one.
 
 Fixtures ``database_url`` (per test) and ``module_database_url`` (per module): the market
 service's tests run on SQLite and, when ``DEMPC_TEST_POSTGRES_URL`` is set (e.g.
@@ -201,6 +203,21 @@ def module_database_url(database_kind: str, tmp_path_factory: pytest.TempPathFac
 
 def is_sqlite(url: str) -> bool:
     return url.startswith("sqlite")
+
+
+def area_is_connected(net: Network, members) -> bool:
+    """Whether the buses ``members`` form one connected piece over the branches between
+    them (a control area's own lines, its tie lines left out)."""
+    import numpy as np
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    br = net.branches
+    inside = np.isin(br.f, members) & np.isin(br.t, members)
+    adj = sp.coo_matrix((np.ones(inside.sum()), (br.f[inside], br.t[inside])),
+                        shape=(net.n_bus, net.n_bus))
+    _, label = connected_components(adj, directed=False)
+    return np.unique(label[members]).size == 1
 
 
 def assert_matches_centralized(res, ref, max_iterations: int = 30, lmp_atol: float = 0.01):

@@ -7,11 +7,9 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-import scipy.sparse as sp
-from conftest import assert_matches_centralized, matpower_path, run_cli
+from conftest import area_is_connected, assert_matches_centralized, matpower_path, run_cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.sparse.csgraph import connected_components
 
 from solver.aladin import AladinSettings, AladinSolver, check_area_map
 from solver.cases import case_profiles_path, load_case
@@ -75,13 +73,8 @@ def test_graph_areas_are_connected_and_balanced(name, k):
     assert sizes.size == k and sizes.sum() == n
     # Balanced: halving the largest area each time keeps sizes within 0.3-2.2 x n / k.
     assert 0.3 * n / k <= sizes.min() and sizes.max() <= 2.2 * n / k
-    br = net.branches
     for a in range(1, k + 1):
-        members = np.flatnonzero(area == a)
-        inside = (area[br.f] == a) & (area[br.t] == a)
-        adj = sp.coo_matrix((np.ones(inside.sum()), (br.f[inside], br.t[inside])), shape=(n, n))
-        _, label = connected_components(adj, directed=False)
-        assert len(np.unique(label[members])) == 1, f"area {a} is not connected"
+        assert area_is_connected(net, np.flatnonzero(area == a)), f"area {a} is not connected"
     # Each split usable for ALADIN: a valid area map.
     check_area_map(net.with_areas(area))
 

@@ -13,11 +13,9 @@ from functools import cache
 
 import numpy as np
 import pytest
-import scipy.sparse as sp
-from conftest import assert_matches_centralized, matpower_path
+from conftest import area_is_connected, assert_matches_centralized, matpower_path
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
-from scipy.sparse.csgraph import connected_components
 
 from solver.aladin import AladinSolver
 from solver.cases import load_case
@@ -33,15 +31,6 @@ def _case(name: str, T: int) -> tuple[Network, EmpcInputs, object]:
     return net, inp, CentralizedSolver(net, T, inp.dt_h).solve(inp)
 
 
-def _connected(net: Network, members: np.ndarray) -> bool:
-    br = net.branches
-    inside = np.isin(br.f, members) & np.isin(br.t, members)
-    adj = sp.coo_matrix((np.ones(inside.sum()), (br.f[inside], br.t[inside])),
-                        shape=(net.n_bus, net.n_bus))
-    _, label = connected_components(adj, directed=False)
-    return np.unique(label[members]).size == 1
-
-
 @pytest.mark.parametrize("name", ["case118", "case300"])
 @pytest.mark.parametrize("k", [2, 5, 16])
 def test_random_areas_are_connected_cover_every_bus_and_repeat_by_seed(name, k):
@@ -51,7 +40,7 @@ def test_random_areas_are_connected_cover_every_bus_and_repeat_by_seed(name, k):
         assert area.shape == (net.n_bus,)
         assert sorted(np.unique(area)) == list(range(1, k + 1))
         for a in range(1, k + 1):
-            assert _connected(net, np.flatnonzero(area == a)), (seed, a)
+            assert area_is_connected(net, np.flatnonzero(area == a)), (seed, a)
         np.testing.assert_array_equal(area, random_areas(net, k, seed))
     sizes = [np.bincount(random_areas(net, k, s))[1:] for s in range(20)]
     # Unbalanced by design: over 20 draws some area is under a third of the mean size.

@@ -9,10 +9,8 @@ from functools import cache
 
 import numpy as np
 import pytest
-import scipy.sparse as sp
-from conftest import assert_matches_centralized
+from conftest import area_is_connected, assert_matches_centralized
 from pypower.api import ppoption, runpf
-from scipy.sparse.csgraph import connected_components
 
 from solver.aladin import AladinSolver
 from solver.cases import case_profiles, case_profiles_path, load_case
@@ -45,12 +43,6 @@ def _same(a: object, b: object) -> bool:
     return a == b
 
 
-def _connected(n: int, f: np.ndarray, t: np.ndarray, members: np.ndarray) -> bool:
-    adj = sp.coo_matrix((np.ones(f.size), (f, t)), shape=(n, n))
-    _, label = connected_components(adj, directed=False)
-    return np.unique(label[members]).size == 1
-
-
 @pytest.mark.parametrize(
     ("n", "k", "seed"), [(2, 1, 0), (13, 2, 0), (40, 3, 1), (100, 4, 2), (300, 10, 3),
                          (1000, 10, 0), (1000, 25, 4)]
@@ -71,7 +63,7 @@ def test_tree_with_connected_balanced_areas(n, k, seed):
     assert np.sum(~inside) == k - 1  # connected parts of a tree: K - 1 tie lines
     for a in range(1, k + 1):
         members = np.flatnonzero(area == a)
-        assert _connected(n, br.f[inside], br.t[inside], members), f"area {a}"
+        assert area_is_connected(net, members), f"area {a}"
 
 
 def test_tree_areas_rejects_and_splits():
