@@ -47,6 +47,18 @@ class AladinSettings:
     mu0: float = 1e3
     mu_max: float = 1e8
     mu_factor: float = 2.0
+    # Both penalties weighted per consensus row by its tie lines' series admittance y
+    # (``Partition.cons_admittance``, p.u., floored at 1): the QP's slack penalty mu y^1.5,
+    # the local proximal term rho y^0.5 on the row's two variables. Across a short tie line
+    # (y = 400-800 p.u. on the synthetic feeders) a gap of 5e-3 rad is 3 p.u. of flow; with
+    # unit weights the QP left it in its slack and an area exported it at the wholesale
+    # price (the feeders' objectives swung to -50 % for 6 iterations). Measured (ALADIN
+    # iterations, unit -> these weights): lebanon13 T = 5 13 -> 7, the 100-bus feeder
+    # 18 -> 7, case69 21 -> 7, case118 4 areas 18 -> 13, case300 random partitions
+    # 37 / 30 -> 32 / 23. Larger powers made local NLPs fail (IPOPT's search direction
+    # too small at rho y = 1e7) or the QP's working set swing.
+    slack_admittance_power: float = 1.5
+    prox_admittance_power: float = 0.5
     eps: float = 1e-6  # stop: consensus violation (max abs, p.u./rad) <= eps ...
     # ... and the dual residual rho ||y - z||_inf <= dual_eps (scaled cost units). With rho at
     # 1e5, eps = 1e-6 would ask ||y - z|| <= 1e-11, below the local NLPs' accuracy.
@@ -87,6 +99,10 @@ class AladinSettings:
     interior_iter: int = 60  # "interior": the coordinator's interior-point iterations
     interior_sigma: float = 0.1  # ... centering
     interior_tol: float = 1e-10  # ... residuals and complementarity to reach
+    # ... or, once complementarity is there, residuals stalled (no tenfold gain in 10
+    # iterations) at most this: the solves' accuracy as z / t reaches 1e10 (the 1,000-bus
+    # feeder's first QP: 1e-11 at complementarity 1e-5, then 1e-8, then, driven on, 1e-3).
+    interior_stall: float = 1e-7
     polish_rounds: int = 2  # condensed active-set rounds polishing its solution
     # Across MPC steps (warm starts): "keep" the last rho and mu (measured on the lebanon13
     # day: 6.4 iterations per step instead of 10.7, and 10x smaller cost deviations) or
@@ -110,6 +126,9 @@ class Partition:
     cons_k: np.ndarray  # interval of each consensus row
     cons_pair: np.ndarray  # (copy, quantity) pair id of each row
     n_cons: int
+    # Per row: the series admittance |1 / (r + jx)| (p.u.) of the tie lines between the
+    # copied bus and the copying area's own buses.
+    cons_admittance: np.ndarray
 
 
 def check_area_map(net: Network, areas: dict[int, np.ndarray] | None = None) -> None:
@@ -137,13 +156,18 @@ def partition(net: Network, T: int, dt_h: float) -> Partition:
     rows_i: list[list[int]] = [[] for _ in areas]
     cols_i: list[list[int]] = [[] for _ in areas]
     vals_i: list[list[float]] = [[] for _ in areas]
-    cons_k, cons_pair = [], []
+    cons_k, cons_pair, cons_adm = [], [], []
+    br = net.branches
+    y_series = 1.0 / np.abs(br.r_pu + 1j * br.x_pu)
     r, pair = 0, 0
     for i, m in enumerate(models):
         n_own = m.owned.size
+        own_i = owner == i
         for c, bus in enumerate(m.copies):
             o = owner[bus]
             mo = models[o]
+            ties = ((br.f == bus) & own_i[br.t]) | ((br.t == bus) & own_i[br.f])
+            adm = float(y_series[ties].sum())
             for q in ("vm", "va"):
                 mine, theirs = getattr(m.layout, q), getattr(mo.layout, q)
                 for k in range(T):
@@ -155,6 +179,7 @@ def partition(net: Network, T: int, dt_h: float) -> Partition:
                     vals_i[o].append(-1.0)
                     cons_k.append(k)
                     cons_pair.append(pair)
+                    cons_adm.append(adm)
                     r += 1
                 pair += 1
     consensus = tuple(
@@ -169,7 +194,13 @@ def partition(net: Network, T: int, dt_h: float) -> Partition:
         cons_k=np.array(cons_k, dtype=int),
         cons_pair=np.array(cons_pair, dtype=int),
         n_cons=r,
+        cons_admittance=np.array(cons_adm),
     )
+
+
+def admittance_weight(part: Partition, power: float) -> np.ndarray:
+    """Per consensus row max(1, y)^power, y its tie lines' series admittance (p.u.)."""
+    return np.maximum(part.cons_admittance, 1.0) ** power
 
 
 def auto_cost_scale(net: Network, inp: EmpcInputs) -> float:
@@ -303,9 +334,12 @@ class DistributedSolver:
         ray_address: str | None = None,
         cost_scale: float | None = None,
         sigma_uncoupled: float = 1.0,
+        prox_admittance_power: float = 0.0,
     ) -> None:
         """``sigma_uncoupled``: weight of the proximal term on the variables no consensus row
-        touches (ALADIN keeps 1; ADMM drops it, as consensus ADMM has none)."""
+        touches (ALADIN keeps 1; ADMM drops it, as consensus ADMM has none);
+        ``prox_admittance_power``: the consensus variables' weight is max(1, y)^p, y their
+        rows' tie admittance (ADMM keeps 1)."""
         self.net, self.T, self.dt_h = net, T, dt_h
         check_area_map(net)
         self.fixed_scale = cost_scale
@@ -315,9 +349,12 @@ class DistributedSolver:
         self.rows_of = [np.unique(a.tocoo().row) for a in p.consensus]
         # All areas' consensus rows side by side: sum_i A_i y_i = A y (the coordinator's A).
         self.consensus = sp.hstack(p.consensus, format="csc")
-        sigma = [np.full(m.layout.n, sigma_uncoupled) for m in p.models]
+        self.sigma = sigma = [np.full(m.layout.n, sigma_uncoupled) for m in p.models]
+        weight = admittance_weight(p, prox_admittance_power)
         for sig, a in zip(sigma, p.consensus, strict=True):
-            sig[np.unique(a.tocoo().col)] = 1.0
+            coo = a.tocoo()
+            sig[coo.col] = 0.0
+            np.maximum.at(sig, coo.col, weight[coo.row])
         builders = [
             (
                 AgentSpec(area, net, buses, T, dt_h, ipopt),
@@ -436,11 +473,13 @@ class AladinSolver(DistributedSolver):
         if s.coordinator not in ("auto", "full", "condensed", "interior"):
             raise ValueError(
                 f"coordinator {s.coordinator!r}: 'auto', 'full', 'condensed' or 'interior'")
-        super().__init__(net, T, dt_h, s.ipopt, executor, ray_address, cost_scale or s.cost_scale)
+        super().__init__(net, T, dt_h, s.ipopt, executor, ray_address, cost_scale or s.cost_scale,
+                         prox_admittance_power=s.prox_admittance_power)
         if s.coordinator == "auto":
             n_vars = sum(m.layout.n for m in self.part.models)
             self.settings = s = replace(
                 s, coordinator="interior" if n_vars >= s.interior_from else "full")
+        self.mu_weight = admittance_weight(self.part, s.slack_admittance_power)
         # The coordination QP's last working set (lower, upper), the next QP's first guess.
         self._last_work: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -479,7 +518,9 @@ class AladinSolver(DistributedSolver):
             ys = [st.y for st in steps]
             resid = sum(a @ y for a, y in zip(a_mats, ys, strict=True))
             cons_viol = float(np.max(np.abs(resid))) if resid.size else 0.0
-            dual = rho * max(float(np.max(np.abs(y - zi))) for y, zi in zip(ys, z, strict=True))
+            # The dual residual in the proximal term's own weights: rho Sigma (y - z).
+            dual = rho * max(float(np.max(np.abs(sig * (y - zi))))
+                             for y, zi, sig in zip(ys, z, self.sigma, strict=True))
             t1 = time.perf_counter()
             dy, lam_qp, kappa = self._coordinate(steps, ys, lam, mu, cons_viol)
             t_qp = time.perf_counter() - t1 - self._area_wall
@@ -546,6 +587,7 @@ class AladinSolver(DistributedSolver):
         """
         s = self.settings
         flip = cons_viol > s.flip_until
+        mu = mu * self.mu_weight
         self._area_wall, self._area_seconds, self._rounds = 0.0, 0.0, 0
         if s.coordinator in ("condensed", "interior"):
             run = (self._coordinate_condensed if s.coordinator == "condensed"
@@ -673,9 +715,9 @@ class AladinSolver(DistributedSolver):
             self._rounds = it
             history.append(resid)
             # Done at the tolerances; or stalled at the solves' accuracy (no tenfold gain
-            # in 10 iterations, complementarity met, residuals <= 10 x the tolerance).
+            # in 10 iterations, complementarity met, residuals <= interior_stall).
             stalled = (len(history) > 10 and resid > 0.1 * min(history[-11:-1])
-                       and resid <= 10 * s.interior_tol)
+                       and resid <= s.interior_stall)
             if mu_c <= s.interior_tol and (resid <= s.interior_tol or stalled):
                 return self._polished(lam, mu, flip, lam_qp)
             # Mehrotra: a predictor to complementarity 0, then a corrector centred at
@@ -693,6 +735,8 @@ class AladinSolver(DistributedSolver):
                     # floor costs accuracy (case118's ALADIN stalled at 1e-9).
                     if resid > 1.0:
                         target = max(target, min(mu_c, 0.1 * resid), 1e-3 * resid)
+                    # Never far below the tolerance: z / t past 1e12 only costs accuracy.
+                    target = max(target, 0.1 * s.interior_tol)
                 au = timed("ipm_rhs", [(target, corrector)] * n_areas)
                 try:
                     d_lam, eff = condense.solve_coupled(
@@ -788,7 +832,7 @@ class AladinSolver(DistributedSolver):
         import piqp
 
         m_rows, j_eq, h, a, grad, y, lam, mu, r_eq, m_lo, m_hi, fixed, _, _ = qp
-        p_mat = sp.csc_matrix(sp.triu(h + mu * (a.T @ a)))
+        p_mat = sp.csc_matrix(sp.triu(h + a.T @ sp.diags(np.broadcast_to(mu, a.shape[0])) @ a))
         c = grad + a.T @ (lam + mu * (a @ y))
         lim = np.flatnonzero(np.isfinite(m_lo[:n_ineq]) | np.isfinite(m_hi[:n_ineq]))
         solver = piqp.SparseSolver()

@@ -163,9 +163,11 @@ def test_solve_command_splits_a_case_into_graph_areas():
 
 def test_damped_step_rule_also_converges(peak):
     net, inp, ref = peak
-    # With the paper's mu_max (1e5) the consensus violation grows at some iteration of this
-    # window, so the rule has a step to damp (with 1e8 it never grows here).
-    settings = replace(AladinSettings(), step_rule="damped", mu_max=1e5)
+    # With the paper's mu_max (1e5) and unweighted penalties the consensus violation grows
+    # at some iteration of this window, so the rule has a step to damp (with 1e8, or with
+    # the penalties weighted by the tie admittance, it never grows here).
+    settings = replace(AladinSettings(), step_rule="damped", mu_max=1e5,
+                       slack_admittance_power=0.0, prox_admittance_power=0.0)
     with AladinSolver(net, 5, inp.dt_h, settings) as solver:
         res = solver.solve(inp)
     assert res.status == "optimal" and res.iterations <= 30
