@@ -26,6 +26,12 @@ coupling rows.
 
     .venv/bin/python benchmarks/scale.py [--max-buses N] [--executors serial,process,ray]
         [--horizons 1,5] [--coordinators auto | full,interior] [--json out.json]
+        [--plot FILE.png] [--from-json IN.json]
+
+``--plot FILE.png`` also draws the rows as one figure: the seconds per EMPC solve against
+buses, and the coordinator's seconds per iteration against the consensus rows (log-log).
+``--from-json IN.json`` measures nothing: it reads the rows an earlier ``--json`` wrote, then
+prints the table (and draws the figure, with ``--plot``) as if it had just measured them.
 
 ``--max-buses 100`` (8 rows) took 67 s on 2 cores on 2026-12-17; the goal is under a minute.
 """
@@ -35,6 +41,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -210,6 +217,122 @@ def table(rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
+# Left panel: (quantity, Row attribute, colour, whether an ALADIN time, whether lighter/dashed).
+PLOT_TIMES: list[tuple[str, str, str, bool, bool]] = [
+    ("centralized", "centralized_s", "black", False, False),
+    ("serial", "serial_s", "tab:blue", True, False),
+    ("ideal parallel", "ideal_parallel_s", "tab:green", True, False),
+    ("process", "process_s", "tab:orange", True, True),
+    ("Ray", "ray_s", "tab:purple", True, True),
+]
+PLOT_MARKERS = ["o", "s", "^", "D", "v", "P", "X"]  # by T, in increasing order
+PLOT_COLOURS = ["tab:blue", "tab:red", "tab:green", "tab:orange", "tab:purple"]  # coordinators
+# Coordinators, on the left panel when rows repeat a case: solid series, lighter series.
+PLOT_LINESTYLES = ["-", "-.", ":"]
+PLOT_LIGHT_LINESTYLES = ["--", (0, (1, 1)), (0, (5, 1, 1, 1, 1, 1))]
+
+
+def _series(ax: Any, points: list[tuple[float, float, bool]], label: str, colour: str,
+            marker: str, linestyle: str, alpha: float) -> None:
+    """One marker+line series of (x, y, filled) points, sorted by x; unfilled markers where
+    ``filled`` is False."""
+    points = sorted(points)
+    xs = [p[0] for p in points]
+    ys = [p[1] for p in points]
+    filled = [i for i, p in enumerate(points) if p[2]]
+    ax.plot(xs, ys, color=colour, marker=marker, linestyle=linestyle, alpha=alpha,
+            markevery=filled)
+    # The legend's entry: an empty line with a filled marker, whatever the points' markers.
+    ax.plot([], [], color=colour, marker=marker, linestyle=linestyle, alpha=alpha, label=label)
+    opened = [p for p in points if not p[2]]
+    if opened:
+        ax.plot([p[0] for p in opened], [p[1] for p in opened], linestyle="none",
+                marker=marker, markerfacecolor="none", markeredgecolor=colour, alpha=alpha)
+
+
+def plot(rows: list[Row], path: Path) -> None:
+    """One PNG of two log-log panels: the seconds per EMPC solve against buses (per T and
+    executor), and the coordinator's seconds per iteration against the consensus rows (per T
+    and coordinator, with its growth exponent). Unfilled markers: ALADIN stopped without
+    meeting its stopping test."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    horizons = sorted({r.T for r in rows})
+    marker = {T: PLOT_MARKERS[i % len(PLOT_MARKERS)] for i, T in enumerate(horizons)}
+    coordinators = sorted({r.coordinator for r in rows})
+    # Several rows of one (case, T), one per --coordinators entry: the ALADIN times are
+    # drawn per coordinator, the centralized time (measured in each) once, from the first.
+    per_coordinator = len({(r.case, r.T) for r in rows}) < len(rows)
+    fig, (left, right) = plt.subplots(1, 2, figsize=(14, 8), layout="constrained")
+    below: dict[str, Any] = {"fontsize": "small", "loc": "upper center",  # legends off the points
+                             "bbox_to_anchor": (0.5, -0.09)}
+
+    for T in horizons:
+        sub = [r for r in rows if r.T == T]
+        for name, key, colour, aladin, light in PLOT_TIMES:
+            groups: list[tuple[str, list[Row]]]
+            if aladin and per_coordinator:
+                groups = [(c, [r for r in sub if r.coordinator == c]) for c in coordinators]
+            else:
+                once: dict[str, Row] = {}
+                for r in sub:
+                    once.setdefault(r.case, r)
+                groups = [("", list(once.values()))]
+            for coordinator, group in groups:
+                points = [(float(r.buses), float(getattr(r, key)),
+                           not aladin or r.aladin_status == "optimal")
+                          for r in group if getattr(r, key) is not None and getattr(r, key) > 0]
+                if not points:
+                    continue
+                styles = PLOT_LIGHT_LINESTYLES if light else PLOT_LINESTYLES
+                style = styles[coordinators.index(coordinator) % len(styles) if coordinator else 0]
+                _series(left, points,
+                        f"{name} T={T}" + (f" {coordinator}" if coordinator else ""),
+                        colour, marker[T], style, 0.45 if light else 1.0)
+    left.set_xscale("log")
+    left.set_yscale("log")
+    left.set_xlabel("buses")
+    left.set_ylabel("seconds per EMPC solve")
+    left.set_title("EMPC solve time against size\n"
+                   "(unfilled markers: ALADIN did not meet its stopping test)")
+    left.grid(True, which="both", alpha=0.3)
+    left.legend(ncol=2, **below)
+
+    for T, coordinator in sorted({(r.T, r.coordinator) for r in rows}):
+        sub = [r for r in rows if r.T == T and r.coordinator == coordinator]
+        p = exponent([float(r.coupling_rows) for r in sub],
+                     [r.coordinator_s_per_iter for r in sub])
+        points = [(float(r.coupling_rows), r.coordinator_s_per_iter,
+                   r.aladin_status == "optimal")
+                  for r in sub if r.coordinator_s_per_iter is not None
+                  and r.coordinator_s_per_iter > 0 and r.coupling_rows > 0]
+        if not points:
+            continue
+        colour = PLOT_COLOURS[coordinators.index(coordinator) % len(PLOT_COLOURS)]
+        fit = "too few points to fit" if p is None else f"~ rows^{p:.2f}"
+        _series(right, points, f"T={T} {coordinator}: {fit}", colour, marker[T], "-", 1.0)
+    right.set_xscale("log")
+    right.set_yscale("log")
+    right.set_xlabel("consensus rows")
+    right.set_ylabel("coordinator s / iteration")
+    right.set_title("The coordinator's time per iteration against its coupling\n"
+                    "(unfilled markers: ALADIN did not meet its stopping test)")
+    right.grid(True, which="both", alpha=0.3)
+    right.legend(**below)
+
+    fig.suptitle(f"ALADIN at scale (benchmarks/scale.py, {os.cpu_count()} cores)")
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def read_rows(path: Path) -> list[Row]:
+    """The rows an earlier ``--json`` wrote; keys it lacks take the Row defaults."""
+    return [Row(**d) for d in json.loads(path.read_text())]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--max-buses", type=int, default=3000, help="skip larger cases")
@@ -223,7 +346,20 @@ def main() -> None:
                     help="comma list of auto (the solver's choice by size: full below 5,000 "
                     "QP variables, else interior), full, interior, condensed")
     ap.add_argument("--json", type=Path, help="also write the rows here")
+    ap.add_argument("--plot", type=Path, metavar="FILE.png",
+                    help="also draw the rows as one PNG figure here")
+    ap.add_argument("--from-json", type=Path, metavar="IN.json",
+                    help="measure nothing: read the rows an earlier --json wrote")
     args = ap.parse_args()
+    if args.from_json:
+        loaded = read_rows(args.from_json)
+        print(table(loaded))
+        print(f"\n{len(loaded)} rows from {args.from_json}")
+        if args.json:
+            args.json.write_text(json.dumps([asdict(r) for r in loaded], indent=1))
+        if args.plot:
+            plot(loaded, args.plot)
+        return
     executors = [e.strip() for e in args.executors.split(",") if e.strip()]
     horizons = [int(t) for t in args.horizons.split(",")]
     coordinators = [c.strip() for c in args.coordinators.split(",") if c.strip()]
@@ -245,6 +381,8 @@ def main() -> None:
           f"executors {', '.join(executors)}")
     if args.json:
         args.json.write_text(json.dumps([asdict(r) for r in rows], indent=1))
+    if args.plot:
+        plot(rows, args.plot)
     try:
         import ray
 

@@ -54,7 +54,7 @@ class AladinSettings:
     # unit weights the QP left it in its slack and an area exported it at the wholesale
     # price (the feeders' objectives swung to -50 % for 6 iterations). Measured (ALADIN
     # iterations, unit -> these weights): lebanon13 T = 5 13 -> 7, the 100-bus feeder
-    # 18 -> 7, case69 21 -> 7, case118 4 areas 18 -> 13, case300 random partitions
+    # 18 -> 7, case69 21 -> 8, case118 4 areas 18 -> 13, case300 random partitions
     # 37 / 30 -> 32 / 23. Larger powers made local NLPs fail (IPOPT's search direction
     # too small at rho y = 1e7) or the QP's working set swing.
     slack_admittance_power: float = 1.5
@@ -198,9 +198,17 @@ def partition(net: Network, T: int, dt_h: float) -> Partition:
     )
 
 
+# The weights' admittance range: 1 to 1e3 p.u. Past it (the synthetic feeders' trunk ties,
+# 2e3-3e4 p.u.) consensus reached 2e-8 in 7 iterations on the 300-bus feeder but the
+# stopping test never held (the local solves' accuracy under rho y^0.5 = 1e7); with the cap
+# it converged in 15 (unit weights: not in 50).
+ADMITTANCE_CAP = 1e3
+
+
 def admittance_weight(part: Partition, power: float) -> np.ndarray:
-    """Per consensus row max(1, y)^power, y its tie lines' series admittance (p.u.)."""
-    return np.maximum(part.cons_admittance, 1.0) ** power
+    """Per consensus row min(max(1, y), ADMITTANCE_CAP)^power, y its tie lines' series
+    admittance (p.u.)."""
+    return np.clip(part.cons_admittance, 1.0, ADMITTANCE_CAP) ** power
 
 
 def auto_cost_scale(net: Network, inp: EmpcInputs) -> float:
