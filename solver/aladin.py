@@ -48,15 +48,15 @@ class AladinSettings:
     mu_max: float = 1e8
     mu_factor: float = 2.0
     # Both penalties weighted per consensus row by its tie lines' series admittance y
-    # (``Partition.cons_admittance``, p.u., floored at 1): the QP's slack penalty mu y^1.5,
-    # the local proximal term rho y^0.5 on the row's two variables. Across a short tie line
-    # (y = 400-800 p.u. on the synthetic feeders) a gap of 5e-3 rad is 3 p.u. of flow; with
-    # unit weights the QP left it in its slack and an area exported it at the wholesale
-    # price (the feeders' objectives swung to -50 % for 6 iterations). Measured (ALADIN
-    # iterations, unit -> these weights): lebanon13 T = 5 13 -> 7, the 100-bus feeder
-    # 18 -> 7, case69 21 -> 8, case118 4 areas 18 -> 13, case300 random partitions
-    # 37 / 30 -> 32 / 23. Larger powers made local NLPs fail (IPOPT's search direction
-    # too small at rho y = 1e7) or the QP's working set swing.
+    # (``Partition.cons_admittance``, p.u., clipped to 1..ADMITTANCE_CAP): the QP's slack
+    # penalty mu y^1.5, the local proximal term rho y^0.5 on the row's two variables. Across
+    # a short tie line (y = 400-800 p.u. on the 100-bus feeder) a gap of 5e-3 rad is 3 p.u.
+    # of flow; with unit weights the QP left it in its slack and an area exported it at the
+    # wholesale price (the local objectives' sum at -52 % of the optimum for 6 iterations).
+    # Measured (ALADIN iterations, unit -> these weights): lebanon13 T = 5 13 -> 7, the
+    # 100-bus feeder 18 -> 7, case69 21 -> 8, case118 4 areas 18 -> 13, case300 random
+    # partitions (seeds 7, 11) 37 / 30 -> 24 / 24. Larger powers made local NLPs fail
+    # (IPOPT's search direction too small at rho y = 1e7) or the QP's working set swing.
     slack_admittance_power: float = 1.5
     prox_admittance_power: float = 0.5
     eps: float = 1e-6  # stop: consensus violation (max abs, p.u./rad) <= eps ...
@@ -94,8 +94,10 @@ class AladinSettings:
     condensed_rounds: int = 30
     # How the interior-point coordinator makes the areas' Hessians positive definite while
     # consensus is above flip_until: "flip" (eigenvalues mirrored, dense blocks) or
-    # "shift" (each block shifted, sparse).
-    convexify: str = "shift"
+    # "shift" (each block shifted, sparse). With the admittance weights, "shift" made
+    # ALADIN diverge on case118 (4 areas, T = 1; "flip": 13 iterations, as the full QP) and
+    # took 10 iterations and 45 s on the 100-bus feeder at T = 5 ("flip": 7 and 26 s).
+    convexify: str = "flip"
     interior_iter: int = 60  # "interior": the coordinator's interior-point iterations
     interior_sigma: float = 0.1  # ... centering
     interior_tol: float = 1e-10  # ... residuals and complementarity to reach
