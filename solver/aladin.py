@@ -627,10 +627,14 @@ class AladinSolver(DistributedSolver):
         qp = _Qp(m_rows, j_eq, h, a, grad, y, lam, mu, lbg[eq] - gv[eq], m_lo, m_hi, fixed, base,
                  _Kkt(h, a, j_eq, m_rows, mu))
         guess = self._qp_guess(qp)
-        if guess is None and flip:
-            # A convex QP (flipped Hessians): an interior-point solve finds its active set in
-            # one go, which the exact KKT solve of the guess then confirms and polishes.
-            start = self._qp_interior(qp, ineq.size)
+        if guess is None:
+            # An interior-point solve of the convex QP (flipped Hessians) finds its active set
+            # in one go, which the exact KKT solve of the guess then confirms and polishes.
+            # Once the Hessians are no longer flipped, the flipped QP's active set is still
+            # a guess worth one PIQP solve before the primal active-set method's rounds.
+            convex = qp if flip else qp._replace(
+                h=_block_diag([condense.flip(st.hess, s.hess_floor) for st in steps]).tocsc())
+            start = self._qp_interior(convex, ineq.size)
             if start is not None:
                 self._last_work = start
                 guess = self._qp_guess(qp)
