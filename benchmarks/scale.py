@@ -33,7 +33,8 @@ buses, and the coordinator's seconds per iteration against the consensus rows (l
 ``--from-json IN.json`` measures nothing: it reads the rows an earlier ``--json`` wrote, then
 prints the table (and draws the figure, with ``--plot``) as if it had just measured them.
 
-``--max-buses 100`` (8 rows) took 67 s on 2 cores on 2026-12-17; the goal is under a minute.
+``--max-buses 100`` (8 rows) took 56 s on 2 cores on 2026-12-17 (67 s before the admittance
+weights cut the feeders' ALADIN iterations); the goal is under a minute.
 """
 
 from __future__ import annotations

@@ -68,6 +68,13 @@ class AladinSettings:
     # steps agree with z, but z is not yet the coupled problem's KKT point): it counts only
     # with the QP step also <= step_accept.
     step_accept: float = 1e-6
+    # ... or a plateau: consensus <= eps over the last ``plateau`` iterations with the
+    # objective within ``plateau_rel`` (relative) over them. case1354pegase in 8 graph
+    # areas reached consensus 1e-7 and a gap of 6e-10 to the centralized solve by iteration
+    # 21, then stayed there (consensus 4e-8 - 9e-8, the objective the same to 8 digits) with
+    # rho (y - z) at 0.1 and the QP step above 1e-7: the local solves' accuracy.
+    plateau: int = 5
+    plateau_rel: float = 1e-8
     max_iter: int = 50
     alpha: tuple[float, float, float] = (1.0, 1.0, 1.0)  # a1 (y - z), a2 dy, a3 lambda
     # Step-size rule for hard cases: "full" (the paper's full steps, alpha as given) or
@@ -552,7 +559,12 @@ class AladinSolver(DistributedSolver):
             # step) or the coordinator's Newton step alone (which goes to 0 at a KKT point
             # even when rho |y - z| stalls at rho x the local solvers' accuracy).
             small_dual = dual <= dual_eps and step_norm <= s.step_accept
-            if cons_viol <= s.eps and (small_dual or step_norm <= s.step_eps):
+            last = history[-s.plateau:]
+            objs = [h["objective"] for h in last]
+            plateau = (len(last) == s.plateau
+                       and all(h["consensus_violation"] <= s.eps for h in last)
+                       and max(objs) - min(objs) <= s.plateau_rel * max(abs(obj), 1.0))
+            if cons_viol <= s.eps and (small_dual or step_norm <= s.step_eps or plateau):
                 status = "optimal"
                 break
             if s.step_rule == "damped":
