@@ -270,7 +270,7 @@ class _Kkt:
     """
 
     def __init__(self, h: sp.spmatrix, a: sp.spmatrix, j_eq: sp.spmatrix,
-                 m_rows: sp.csr_matrix, mu: float) -> None:
+                 m_rows: sp.csr_matrix, mu: np.ndarray) -> None:
         n, nc, ne = h.shape[0], a.shape[0], j_eq.shape[0]
         hc, ac, ec = h.tocoo(), a.tocoo(), j_eq.tocoo()
         diag = np.arange(n, n + nc + ne)
@@ -326,7 +326,7 @@ class _Qp(NamedTuple):
     grad: np.ndarray
     y: np.ndarray
     lam: np.ndarray
-    mu: float
+    mu: np.ndarray  # per consensus row
     r_eq: np.ndarray
     m_lo: np.ndarray
     m_hi: np.ndarray
@@ -355,8 +355,8 @@ class DistributedSolver:
     ) -> None:
         """``sigma_uncoupled``: weight of the proximal term on the variables no consensus row
         touches (ALADIN keeps 1; ADMM drops it, as consensus ADMM has none);
-        ``prox_admittance_power``: the consensus variables' weight is max(1, y)^p, y their
-        rows' tie admittance (ADMM keeps 1)."""
+        ``prox_admittance_power``: the consensus variables' weight is
+        :func:`admittance_weight` of their rows (ADMM keeps 0: weight 1)."""
         self.net, self.T, self.dt_h = net, T, dt_h
         check_area_map(net)
         self.fixed_scale = cost_scale
@@ -591,7 +591,7 @@ class AladinSolver(DistributedSolver):
     ) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray]]:
         """The coordination QP, with its limits handled by active sets over sparse KKT solves.
 
-        min sum 1/2 dy' H dy + g' dy + lam' s + mu/2 |s|^2
+        min sum 1/2 dy' H dy + g' dy + lam' s + 1/2 s' diag(mu w) s   (w: admittance weights)
         s.t. sum A (y + dy) = s                    (consensus, slack s)
              J_eq dy = b_eq - h(y)                 (equality rows of the local problems)
              l <= M dy <= u,  M = [J_ineq; I]      (linearized inequalities and the bounds)
@@ -669,7 +669,7 @@ class AladinSolver(DistributedSolver):
         return dys, lam_qp, kappa
 
     def _coordinate_condensed(
-        self, lam: np.ndarray, mu: float, flip: bool, rounds: int | None = None
+        self, lam: np.ndarray, mu: np.ndarray, flip: bool, rounds: int | None = None
     ) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray]] | None:
         """The coordination QP in the coupling space (``solver.condense``): per round, each
         area condenses its block for its working set, the coordinator solves the coupled
@@ -706,7 +706,7 @@ class AladinSolver(DistributedSolver):
         return None
 
     def _coordinate_interior(
-        self, lam: np.ndarray, mu: float, flip: bool
+        self, lam: np.ndarray, mu: np.ndarray, flip: bool
     ) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray]] | None:
         """The coordination QP by a primal-dual interior-point method in the coupling
         space (``condense.AreaQp``): per iteration each area factors and condenses its
@@ -785,7 +785,7 @@ class AladinSolver(DistributedSolver):
         return None
 
     def _polished(
-        self, lam: np.ndarray, mu: float, flip: bool, lam_qp: np.ndarray
+        self, lam: np.ndarray, mu: np.ndarray, flip: bool, lam_qp: np.ndarray
     ) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray]]:
         """The interior point's step, polished: the limits it holds are held exactly in a
         condensed active-set round (``solver.condense.AreaBlock``), kept if that meets the

@@ -210,7 +210,7 @@ class AreaBlock:
 
 def solve_coupled(
     blocks: list[tuple[np.ndarray, np.ndarray, np.ndarray]], rows_of: list[np.ndarray],
-    lam: np.ndarray, mu: float,
+    lam: np.ndarray, mu: np.ndarray | float,
 ) -> tuple[np.ndarray, list[np.ndarray]]:
     """The consensus multipliers from the areas' condensed blocks (S_i, A_i y_i, A_i u_i):
 
