@@ -374,14 +374,14 @@ def main() -> None:
                 t0 = time.perf_counter()
                 rows.append(measure(label, spec, areas, T, executors, args.admm_max_buses,
                                     coordinator))
+                if args.json:  # after every row: a run cut off keeps what it measured
+                    args.json.write_text(json.dumps([asdict(r) for r in rows], indent=1))
                 print(f"  {label} T={T} {coordinator}: {time.perf_counter() - t0:.1f} s",
                       flush=True)
     print()
     print(table(rows))
     print(f"\n{len(rows)} rows in {time.perf_counter() - t_start:.0f} s, "
           f"executors {', '.join(executors)}")
-    if args.json:
-        args.json.write_text(json.dumps([asdict(r) for r in rows], indent=1))
     if args.plot:
         plot(rows, args.plot)
     try:
