@@ -329,6 +329,11 @@ def plot(rows: list[Row], path: Path) -> None:
     plt.close(fig)
 
 
+def write_rows(path: Path, rows: list[Row]) -> None:
+    """The rows as JSON, for ``--from-json``."""
+    path.write_text(json.dumps([asdict(r) for r in rows], indent=1))
+
+
 def read_rows(path: Path) -> list[Row]:
     """The rows an earlier ``--json`` wrote; keys it lacks take the Row defaults."""
     return [Row(**d) for d in json.loads(path.read_text())]
@@ -357,7 +362,7 @@ def main() -> None:
         print(table(loaded))
         print(f"\n{len(loaded)} rows from {args.from_json}")
         if args.json:
-            args.json.write_text(json.dumps([asdict(r) for r in loaded], indent=1))
+            write_rows(args.json, loaded)
         if args.plot:
             plot(loaded, args.plot)
         return
@@ -375,7 +380,7 @@ def main() -> None:
                 rows.append(measure(label, spec, areas, T, executors, args.admm_max_buses,
                                     coordinator))
                 if args.json:  # after every row: a run cut off keeps what it measured
-                    args.json.write_text(json.dumps([asdict(r) for r in rows], indent=1))
+                    write_rows(args.json, rows)
                 print(f"  {label} T={T} {coordinator}: {time.perf_counter() - t0:.1f} s",
                       flush=True)
     print()

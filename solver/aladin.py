@@ -277,7 +277,7 @@ class _Kkt:
         self.rows = np.concatenate([hc.row, n + ac.row, ac.col, n + nc + ec.row, ec.col, diag])
         self.cols = np.concatenate([hc.col, ac.col, n + ac.row, ec.col, n + nc + ec.row, diag])
         self.vals = np.concatenate([hc.data, ac.data, ac.data, ec.data, ec.data,
-                                    np.r_[np.full(nc, -1.0 / mu), np.full(ne, -1e-12)]])
+                                    np.r_[-1.0 / mu, np.full(ne, -1e-12)]])
         self.n, self.nc, self.base = n, nc, n + nc + ne
         self.m = m_rows
 
@@ -858,7 +858,7 @@ class AladinSolver(DistributedSolver):
         import piqp
 
         m_rows, j_eq, h, a, grad, y, lam, mu, r_eq, m_lo, m_hi, fixed, _, _ = qp
-        p_mat = sp.csc_matrix(sp.triu(h + a.T @ sp.diags(np.broadcast_to(mu, a.shape[0])) @ a))
+        p_mat = sp.csc_matrix(sp.triu(h + a.T @ sp.diags(mu) @ a))
         c = grad + a.T @ (lam + mu * (a @ y))
         lim = np.flatnonzero(np.isfinite(m_lo[:n_ineq]) | np.isfinite(m_hi[:n_ineq]))
         solver = piqp.SparseSolver()

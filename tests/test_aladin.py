@@ -11,7 +11,7 @@ from conftest import area_is_connected, assert_matches_centralized, matpower_pat
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from solver.aladin import AladinSettings, AladinSolver, check_area_map
+from solver.aladin import ADMITTANCE_CAP, AladinSettings, AladinSolver, check_area_map
 from solver.cases import case_profiles_path, load_case
 from solver.centralized import CentralizedSolver
 from solver.inputs import constant_profiles, peak_index, read_profiles, window
@@ -213,22 +213,21 @@ def test_consensus_rows_carry_their_tie_lines_admittance():
     """lebanon13's two areas meet on one line; every consensus row (|V| and angle of its two
     ends, five intervals) carries that line's 1 / |r + jx|, computed here from the case."""
     net, inp, _ = _case(96)
-    solver = AladinSolver(net, 5, inp.dt_h)
     area, br = net.buses.area, net.branches
     tie = np.flatnonzero(area[br.f] != area[br.t])
     assert tie.size == 1
     y = 1.0 / abs(complex(br.r_pu[tie[0]], br.x_pu[tie[0]]))
-    assert solver.part.n_cons == 2 * 2 * 5  # two copies, |V| and angle, T = 5
-    np.testing.assert_allclose(solver.part.cons_admittance, y, rtol=1e-12)
-    s = solver.settings
-    np.testing.assert_allclose(solver.mu_weight, min(y, 1e3) ** s.slack_admittance_power)
-    # The proximal term's weights on the consensus variables, 1 on the others.
-    for sig, a in zip(solver.sigma, solver.part.consensus, strict=True):
-        cols = np.unique(a.tocoo().col)
-        np.testing.assert_allclose(sig[cols], min(y, 1e3) ** s.prox_admittance_power)
-        assert np.all(np.delete(sig, cols) == 1.0)
-    solver.close()
-
+    w = min(y, ADMITTANCE_CAP)
+    with AladinSolver(net, 5, inp.dt_h) as solver:
+        assert solver.part.n_cons == 2 * 2 * 5  # two copies, |V| and angle, T = 5
+        np.testing.assert_allclose(solver.part.cons_admittance, y, rtol=1e-12)
+        s = solver.settings
+        np.testing.assert_allclose(solver.mu_weight, w ** s.slack_admittance_power)
+        # The proximal term's weights on the consensus variables, 1 on the others.
+        for sig, a in zip(solver.sigma, solver.part.consensus, strict=True):
+            cols = np.unique(a.tocoo().col)
+            np.testing.assert_allclose(sig[cols], w ** s.prox_admittance_power)
+            assert np.all(np.delete(sig, cols) == 1.0)
 
 
 @pytest.mark.slow  # about 2.5 minutes
