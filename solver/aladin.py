@@ -49,15 +49,17 @@ class AladinSettings:
     mu_factor: float = 2.0
     # Both penalties weighted per consensus row by its tie lines' series admittance y
     # (``Partition.cons_admittance``, p.u., clipped to 1..ADMITTANCE_CAP): the QP's slack
-    # penalty mu y^1.5, the local proximal term rho y^0.5 on the row's two variables. Across
-    # a short tie line (y = 400-800 p.u. on the 100-bus feeder) a gap of 5e-3 rad is 3 p.u.
+    # penalty mu y, the local proximal term rho y^0.5 on the row's two variables. Across a
+    # short tie line (y = 400-800 p.u. on the 100-bus feeder) a gap of 5e-3 rad is 3 p.u.
     # of flow; with unit weights the QP left it in its slack and an area exported it at the
     # wholesale price (the local objectives' sum at -52 % of the optimum for 6 iterations).
-    # Measured (ALADIN iterations, unit -> these weights): lebanon13 T = 5 13 -> 7, the
-    # 100-bus feeder 18 -> 7, case69 21 -> 8, case118 4 areas 18 -> 13, case300 random
-    # partitions (seeds 7, 11) 37 / 30 -> 24 / 24. Larger powers made local NLPs fail
-    # (IPOPT's search direction too small at rho y = 1e7) or the QP's working set swing.
-    slack_admittance_power: float = 1.5
+    # Measured (ALADIN iterations, unit -> these weights): lebanon13 T = 5 13 -> 8, the
+    # 100-bus feeder 18 -> 9, case69 21 -> 11, case118 4 areas 18 -> 13; case300's 20
+    # random partitions 18 / 24 / 37 -> 15 / 20 / 26. A slack power of 1.5 took 1-3 fewer
+    # iterations on the feeders but diverged on a case118 partition into 14 areas (ties of
+    # 3-77 p.u.), as 1.25 did. Larger prox powers made local NLPs fail (IPOPT's search
+    # direction too small at rho y = 1e7), a slack power of 2 made the QP's working set swing.
+    slack_admittance_power: float = 1.0
     prox_admittance_power: float = 0.5
     eps: float = 1e-6  # stop: consensus violation (max abs, p.u./rad) <= eps ...
     # ... and the dual residual rho ||y - z||_inf <= dual_eps (scaled cost units). With rho at

@@ -77,7 +77,8 @@ def test_feeder_opf_aladin_over_graph_areas(name: str, k: int):
 def test_admittance_weights_take_fewer_iterations_on_a_feeder():
     """case69 cut into 4 graph areas, T = 5: its ties are short lines (y = 60-800 p.u.), where
     a consensus gap of 1e-3 rad is megawatts. With unit weights ALADIN needed 21 iterations
-    (measured); with the weights at most 10. Both meet the centralized solve."""
+    (measured); with the weights 11 (8 with a slack power of 1.5, which diverged on a
+    case118 partition). Both meet the centralized solve."""
     net = load_case(DATA / "case69.m")
     net = net.with_areas(graph_areas(net, 4))
     inp = window(net, constant_profiles(net, 5), 0, 5)
@@ -93,4 +94,4 @@ def test_admittance_weights_take_fewer_iterations_on_a_feeder():
         assert abs(res.objective - ref.objective) <= 1e-6 * abs(ref.objective), label
         np.testing.assert_allclose(res.lmp_usd_per_mwh, ref.lmp_usd_per_mwh, atol=1e-3)
         its[label] = res.iterations
-    assert its["weighted"] <= 10 < 15 < its["unit"], its
+    assert its["weighted"] <= 12 < 15 < its["unit"], its

@@ -107,10 +107,7 @@ def test_many_random_partitions_of_case118(k, seed):
 @settings(_DRAW, max_examples=10)
 @given(k=st.integers(2, 16), seed=st.integers(0, 2**16))
 def test_many_random_partitions_of_case300(k, seed):
-    """The issue asks for <= 30 iterations; measured (benchmarks/partitions.py, seeds 0-19):
-    5 of 20 case300 partitions take 31-37 (consensus alternating 1e-5 / 1e-3 once rho is
-    at its cap, the coordinator's largest steps in generators' Q), so 40 here."""
-    _check("case300", 1, k, seed, max_iterations=40)
+    _check("case300", 1, k, seed)
 
 
 @pytest.mark.slow
