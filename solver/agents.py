@@ -203,8 +203,8 @@ class AreaAgent:
     # -- the coordination QP's block, condensed here (``solver.condense``) ------------
     def qp_begin(self, convexify: str | None, floor: float, active_tol: float) -> None:
         """The area's block of the coordination QP at the last step (Hessian made positive
-        definite by ``convexify``: "flip", "shift" or None), starting from the area's last
-        working set."""
+        definite by ``convexify``: "flip", "dominant", "shift" or None), starting from the
+        area's last working set."""
         st = self._full
         self._qp = condense.AreaBlock(
             condense.convexified(st.hess, convexify, floor),
@@ -215,7 +215,7 @@ class AreaAgent:
     def ipm_begin(self, convexify: str | None, floor: float) -> tuple[float, int]:
         """The area's block of the coordination QP for the interior-point coordinator
         (``condense.AreaQp``), its Hessian made positive definite by ``convexify``
-        ("flip", "shift" or None); returns its starting complementarity (sum, count)."""
+        ("flip", "dominant", "shift" or None); returns its starting complementarity (sum, count)."""
         st = self._full
         h = condense.convexified(st.hess, convexify, floor)
         self._ipm = condense.AreaQp(h, st.jac, st.grad, st.g, st.y, self._bounds,

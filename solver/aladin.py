@@ -101,11 +101,15 @@ class AladinSettings:
     coordinator: str = "auto"
     interior_from: int = 5000
     condensed_rounds: int = 30
-    # How the interior-point coordinator makes the areas' Hessians positive definite while
-    # consensus is above flip_until: "flip" (eigenvalues mirrored, dense blocks) or
-    # "shift" (each block shifted, sparse). With the admittance weights, "shift" made
-    # ALADIN diverge on case118 (4 areas, T = 1; "flip": 13 iterations, as the full QP) and
-    # took 10 iterations and 45 s on the 100-bus feeder at T = 5 ("flip": 7 and 26 s).
+    # How the coordinators make the areas' Hessians positive definite while consensus is
+    # above flip_until: "flip" (eigenvalues mirrored: exact, but each block of the sparsity
+    # graph becomes dense), "dominant" (each row's diagonal raised to make it diagonally
+    # dominant: sparse, only the rows that need it move) or "shift" (each block shifted by
+    # its smallest eigenvalue, sparse). With the admittance weights, "shift" made ALADIN
+    # diverge on case118 (4 areas, T = 1; "flip": 13 iterations, "dominant": 15) and took 10
+    # iterations and 45 s on the 100-bus feeder at T = 5 ("flip": 7 and 26 s). On case300 at
+    # T = 5 (blocks of up to 1,700 variables) only "dominant" finishes: the full QP, 23-26
+    # iterations in about 2 minutes ("flip": the first QP not done in 25 minutes).
     convexify: str = "flip"
     interior_iter: int = 60  # "interior": the coordinator's interior-point iterations
     interior_sigma: float = 0.1  # ... centering
@@ -620,7 +624,8 @@ class AladinSolver(DistributedSolver):
             if got is not None:
                 return got
             steps = self.pool.call("full_step", [() for _ in steps])
-        hs = [(condense.flip(st.hess, s.hess_floor) if flip else st.hess) for st in steps]
+        hs = [condense.convexified(st.hess, s.convexify if flip else None, s.hess_floor)
+              for st in steps]
         h = _block_diag(hs).tocsc()
         a = self.consensus
         jac = _block_diag([st.jac for st in steps]).tocsr()
@@ -647,7 +652,8 @@ class AladinSolver(DistributedSolver):
             # Once the Hessians are no longer flipped, the flipped QP's active set is still
             # a guess worth one PIQP solve before the primal active-set method's rounds.
             convex = qp if flip else qp._replace(
-                h=_block_diag([condense.flip(st.hess, s.hess_floor) for st in steps]).tocsc())
+                h=_block_diag([condense.convexified(st.hess, s.convexify, s.hess_floor)
+                               for st in steps]).tocsc())
             start = self._qp_interior(convex, ineq.size)
             if start is not None:
                 self._last_work = start

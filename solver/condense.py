@@ -86,13 +86,26 @@ def shift(h: sp.spmatrix, floor: float) -> sp.csc_matrix:
     return sp.csc_matrix(h + sp.diags(add))
 
 
+def dominant(h: sp.spmatrix, floor: float) -> sp.csc_matrix:
+    """A positive definite copy that keeps the sparsity and moves each row only as far as
+    it needs: the diagonal raised to ``floor`` + the row's off-diagonal absolute sum where
+    it is below that (Gershgorin: strictly diagonally dominant, so positive definite). A
+    row coupled to nothing indefinite keeps its entries; :func:`shift` moves a whole block."""
+    h = sp.csr_matrix((h + h.T) / 2)
+    diag = h.diagonal()
+    off = np.asarray(abs(h).sum(axis=1)).ravel() - np.abs(diag)
+    return sp.csc_matrix(h + sp.diags(np.maximum(floor + off - diag, 0.0)))
+
+
 def convexified(h: sp.spmatrix, how: str | None, floor: float) -> sp.spmatrix:
-    """h made positive definite by ``how`` ("flip", "shift") or, with None, h itself."""
+    """h made positive definite by ``how`` ("flip", "shift", "dominant") or, with None, h
+    itself."""
     if how is None:
         return h
-    if how not in ("flip", "shift"):
-        raise ValueError(f"convexify {how!r}: 'flip' or 'shift'")
-    return flip(h, floor) if how == "flip" else shift(h, floor)
+    makers = {"flip": flip, "shift": shift, "dominant": dominant}
+    if how not in makers:
+        raise ValueError(f"convexify {how!r}: 'flip', 'shift' or 'dominant'")
+    return makers[how](h, floor)
 
 
 class _Limits:

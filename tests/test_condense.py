@@ -151,3 +151,45 @@ def test_unknown_coordinator_is_refused():
     net, inp = _lebanon13()
     with pytest.raises(ValueError, match="coordinator"):
         AladinSolver(net, 5, inp.dt_h, replace(AladinSettings(), coordinator="dense"))
+
+
+def test_dominant_convexification_is_positive_definite_and_keeps_the_sparsity():
+    """``condense.dominant`` on case118's local Hessians (indefinite: the power-flow terms
+    weighted by their multipliers): positive definite with its smallest eigenvalue >= the
+    floor (Gershgorin), the same off-diagonal entries, the diagonal raised only on rows that
+    were not dominant already; ``flip`` of the same matrix is far denser."""
+    net, inp = _case118()
+    solver, steps, _ = _first_steps(net, inp)
+    solver.close()
+    floor = 1e-4
+    for st in steps:
+        h = sp.csr_matrix((st.hess + st.hess.T) / 2)
+        assert np.linalg.eigvalsh(h.toarray())[0] < -1e-3  # indefinite: something to do
+        d = condense.dominant(h, floor)
+        assert np.linalg.eigvalsh(d.toarray())[0] >= floor * (1 - 1e-9)
+        off = sp.csr_matrix(d - sp.diags(d.diagonal()))
+        np.testing.assert_array_equal((off - (h - sp.diags(h.diagonal()))).toarray(), 0.0)
+        raised = d.diagonal() - h.diagonal()
+        assert np.all(raised >= 0)
+        row_off = np.asarray(abs(h).sum(axis=1)).ravel() - np.abs(h.diagonal())
+        dominant_already = h.diagonal() >= floor + row_off
+        assert dominant_already.any() and not dominant_already.all()
+        np.testing.assert_array_equal(raised[dominant_already], 0.0)
+        assert condense.flip(h, floor).nnz > 3 * d.nnz
+
+
+@pytest.mark.parametrize("make", [_lebanon13, _case118], ids=["lebanon13 T=5", "case118 4 areas"])
+def test_aladin_with_dominant_convexification_matches_centralized(make):
+    """The full QP with the areas' Hessians made dominant instead of flipped: measured 8
+    and 15 iterations (flip: 8 and 13; shift: 11 and 23)."""
+    net, inp = make()
+    ref = CentralizedSolver(net, inp.T, inp.dt_h).solve(inp)
+    settings = AladinSettings(coordinator="full", convexify="dominant")
+    with AladinSolver(net, inp.T, inp.dt_h, settings) as al:
+        res = al.solve(inp)
+    assert_matches_centralized(res, ref, max_iterations=20)
+
+
+def test_unknown_convexification_is_refused():
+    with pytest.raises(ValueError, match="'flip', 'shift' or 'dominant'"):
+        condense.convexified(sp.identity(2, format="csc"), "mirror", 1e-4)

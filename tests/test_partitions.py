@@ -17,7 +17,7 @@ from conftest import area_is_connected, assert_matches_centralized, matpower_pat
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from solver.aladin import AladinSolver
+from solver.aladin import AladinSettings, AladinSolver
 from solver.cases import load_case
 from solver.centralized import CentralizedSolver
 from solver.inputs import EmpcInputs, constant_profiles, window
@@ -64,10 +64,11 @@ def test_random_areas_refuse_what_cannot_be_split(tmp_path):
             random_areas(cut, 2, seed)
 
 
-def _check(name: str, T: int, k: int, seed: int, max_iterations: int = 30) -> None:
+def _check(name: str, T: int, k: int, seed: int, max_iterations: int = 30,
+           settings: AladinSettings | None = None) -> None:
     net, inp, ref = _case(name, T)
     part = net.with_areas(random_areas(net, k, seed))
-    with AladinSolver(part, T, inp.dt_h) as solver:
+    with AladinSolver(part, T, inp.dt_h, settings) as solver:
         res = solver.solve(inp)
     sizes = np.bincount(part.buses.area)[1:].tolist()
     try:
@@ -115,6 +116,18 @@ def test_many_random_partitions_of_case300(k, seed):
 @given(k=st.integers(2, 16), seed=st.integers(0, 2**16))
 def test_random_partitions_of_case118_over_five_intervals(k, seed):
     _check("case118", 5, k, seed)
+
+
+@pytest.mark.slow  # about 2 minutes each
+@pytest.mark.parametrize(("k", "seed"), [(2, 0), (6, 4)])
+def test_random_partitions_of_case300_over_five_intervals_with_sparse_convexification(k, seed):
+    """case300 at T = 5 (about 12,000 variables): the full QP with the areas' Hessians made
+    diagonally dominant (``convexify="dominant"``, sparse). Measured: 23 and 26 iterations,
+    about 2 minutes each. With flipped Hessians (dense blocks of up to 1,700 variables) the
+    default coordinator had not finished the first draw in 25 minutes; with "shift" the
+    full QP diverged on it (a local NLP failed at iteration 9)."""
+    _check("case300", 5, k, seed,
+           settings=AladinSettings(coordinator="full", convexify="dominant"))
 
 
 def test_copies_of_neighbour_voltages_keep_within_their_owners_limits_widened():
