@@ -108,8 +108,9 @@ class AladinSettings:
     # its smallest eigenvalue, sparse). With the admittance weights, "shift" made ALADIN
     # diverge on case118 (4 areas, T = 1; "flip": 13 iterations, "dominant": 15) and took 10
     # iterations and 45 s on the 100-bus feeder at T = 5 ("flip": 7 and 26 s). On case300 at
-    # T = 5 (blocks of up to 1,700 variables) only "dominant" finishes: the full QP, 23-26
-    # iterations in about 2 minutes ("flip": the first QP not done in 25 minutes).
+    # T = 5 in 2 areas (blocks of up to 498 variables), the full QP: "dominant" 23
+    # iterations and 115 s, "flip" 20 and 621 s (the interior-point coordinator, flipped:
+    # not done in 25 minutes). At T = 1 "dominant" is the less robust (README).
     convexify: str = "flip"
     interior_iter: int = 60  # "interior": the coordinator's interior-point iterations
     interior_sigma: float = 0.1  # ... centering

@@ -121,11 +121,12 @@ def test_random_partitions_of_case118_over_five_intervals(k, seed):
 @pytest.mark.slow  # about 2 minutes each
 @pytest.mark.parametrize(("k", "seed"), [(2, 0), (6, 4)])
 def test_random_partitions_of_case300_over_five_intervals_with_sparse_convexification(k, seed):
-    """case300 at T = 5 (about 12,000 variables): the full QP with the areas' Hessians made
-    diagonally dominant (``convexify="dominant"``, sparse). Measured: 23 and 26 iterations,
-    about 2 minutes each. With flipped Hessians (dense blocks of up to 1,700 variables) the
-    default coordinator had not finished the first draw in 25 minutes; with "shift" the
-    full QP diverged on it (a local NLP failed at iteration 9)."""
+    """case300 at T = 5 (5,350 variables in 2 areas): the full QP with the areas' Hessians
+    made diagonally dominant (``convexify="dominant"``, sparse). Measured: 23 and 26
+    iterations, about 2 minutes each. Flipped (dense blocks of up to 498 variables), the
+    full QP took 20 iterations and 621 s on the first draw, and the default coordinator
+    (interior-point) had not finished it in 25 minutes; with "shift" the full QP diverged
+    on it (a local NLP failed at iteration 9)."""
     _check("case300", 5, k, seed,
            settings=AladinSettings(coordinator="full", convexify="dominant"))
 
