@@ -260,9 +260,9 @@ def solve_coupled(
 
 class _Refined:
     """A sparse LU and solves refined against the matrix (iterative refinement: the
-    Newton blocks carry z / t from 1e-12 to 1e12). ``steps=0`` for the Schur complements:
-    an inexact one only makes the coupled step inexact, which the next Newton step's
-    consensus residual corrects."""
+    Newton blocks carry z / t from 1e-12 to 1e12). The Schur complements are refined too
+    (``steps`` times, one right-hand side per consensus column): on case300's 2-area
+    partition at T = 5 that is most of the interior-point coordinator's time."""
 
     steps = 2
 
