@@ -33,8 +33,9 @@ buses, and the coordinator's seconds per iteration against the consensus rows (l
 ``--from-json IN.json`` measures nothing: it reads the rows an earlier ``--json`` wrote, then
 prints the table (and draws the figure, with ``--plot``) as if it had just measured them.
 
-``--max-buses 100`` (8 rows) took 56 s on 2 cores on 2026-12-17 (67 s before the admittance
-weights cut the feeders' ALADIN iterations); the goal is under a minute.
+``--max-buses 100`` (8 rows) took 68 s on 2 cores on 2026-12-17 with the slack weighted by y
+(56 s with y^1.5, 67 s before the admittance weights); the goal is under a minute, and the
+Ray rows' start-up (1-4.4 s a row) is more than the solves.
 """
 
 from __future__ import annotations

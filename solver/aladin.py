@@ -497,6 +497,7 @@ class AladinSolver(DistributedSolver):
         if s.coordinator not in ("auto", "full", "condensed", "interior"):
             raise ValueError(
                 f"coordinator {s.coordinator!r}: 'auto', 'full', 'condensed' or 'interior'")
+        condense.check_convexify(s.convexify)
         super().__init__(net, T, dt_h, s.ipopt, executor, ray_address, cost_scale or s.cost_scale,
                          prox_admittance_power=s.prox_admittance_power)
         if s.coordinator == "auto":
@@ -625,9 +626,12 @@ class AladinSolver(DistributedSolver):
             if got is not None:
                 return got
             steps = self.pool.call("full_step", [() for _ in steps])
-        hs = [condense.convexified(st.hess, s.convexify if flip else None, s.hess_floor)
-              for st in steps]
-        h = _block_diag(hs).tocsc()
+
+        def hessian(how: str | None) -> sp.csc_matrix:
+            return _block_diag([condense.convexified(st.hess, how, s.hess_floor)
+                                for st in steps]).tocsc()
+
+        h = hessian(s.convexify if flip else None)
         a = self.consensus
         jac = _block_diag([st.jac for st in steps]).tocsr()
         grad = np.concatenate([st.grad for st in steps])
@@ -652,9 +656,7 @@ class AladinSolver(DistributedSolver):
             # in one go, which the exact KKT solve of the guess then confirms and polishes.
             # Once the Hessians are no longer flipped, the flipped QP's active set is still
             # a guess worth one PIQP solve before the primal active-set method's rounds.
-            convex = qp if flip else qp._replace(
-                h=_block_diag([condense.convexified(st.hess, s.convexify, s.hess_floor)
-                               for st in steps]).tocsc())
+            convex = qp if flip else qp._replace(h=hessian(s.convexify))
             start = self._qp_interior(convex, ineq.size)
             if start is not None:
                 self._last_work = start

@@ -97,15 +97,22 @@ def dominant(h: sp.spmatrix, floor: float) -> sp.csc_matrix:
     return sp.csc_matrix(h + sp.diags(np.maximum(floor + off - diag, 0.0)))
 
 
+CONVEXIFIERS = {"flip": flip, "shift": shift, "dominant": dominant}
+
+
+def check_convexify(how: str) -> None:
+    """ValueError unless ``how`` names one of :data:`CONVEXIFIERS`."""
+    if how not in CONVEXIFIERS:
+        raise ValueError(f"convexify {how!r}: 'flip', 'shift' or 'dominant'")
+
+
 def convexified(h: sp.spmatrix, how: str | None, floor: float) -> sp.spmatrix:
     """h made positive definite by ``how`` ("flip", "shift", "dominant") or, with None, h
     itself."""
     if how is None:
         return h
-    makers = {"flip": flip, "shift": shift, "dominant": dominant}
-    if how not in makers:
-        raise ValueError(f"convexify {how!r}: 'flip', 'shift' or 'dominant'")
-    return makers[how](h, floor)
+    check_convexify(how)
+    return CONVEXIFIERS[how](h, floor)
 
 
 class _Limits:

@@ -193,3 +193,6 @@ def test_aladin_with_dominant_convexification_matches_centralized(make):
 def test_unknown_convexification_is_refused():
     with pytest.raises(ValueError, match="'flip', 'shift' or 'dominant'"):
         condense.convexified(sp.identity(2, format="csc"), "mirror", 1e-4)
+    net, inp = _lebanon13()  # at construction, not in the first QP of a solve
+    with pytest.raises(ValueError, match="convexify 'mirror'"):
+        AladinSolver(net, 5, inp.dt_h, AladinSettings(convexify="mirror"))
