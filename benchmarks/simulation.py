@@ -83,6 +83,8 @@ def main() -> None:
     print(f"  ALADIN/centralized day: {a / c:.1f}x")
 
     n = args.rebuild_steps
+    if n <= 0:
+        return
     print(f"\nRebuilding the NLP every step ({n} steps from interval 0, fresh solver + cold "
           f"solve), against the reused solver on the same steps of the run above:")
     for m in METHODS:

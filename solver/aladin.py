@@ -274,6 +274,11 @@ class _Kkt:
     [H  A'     C']
     [A  -I/mu  0 ]   C = [J_eq; M_W], -eps I on C's block (keeps the matrix regular when
     [C  0      0 ]   working rows are linearly dependent, at no visible cost in accuracy)
+
+    The working rows that are bounds (M's identity rows) are not added: their variables
+    are fixed at the limit and eliminated, their columns moved to the right-hand side, and
+    each bound's multiplier is the residual of its variable's row (on the lebanon13 day
+    a third of the variables sit at a bound, so the factored matrix is a third smaller).
     """
 
     def __init__(self, h: sp.spmatrix, a: sp.spmatrix, j_eq: sp.spmatrix,
@@ -286,41 +291,71 @@ class _Kkt:
         self.vals = np.concatenate([hc.data, ac.data, ac.data, ec.data, ec.data,
                                     np.r_[-1.0 / mu, np.full(ne, -1e-12)]])
         self.n, self.nc, self.base = n, nc, n + nc + ne
+        self.n_ineq = m_rows.shape[0] - n  # M's rows before its identity rows
         self.m = m_rows
 
     def solve(self, act: np.ndarray, rhs: np.ndarray) -> np.ndarray:
         """Solve with the rows ``act`` of M as working rows; regularize (delta I on H,
-        -1e-10 I on C) if the matrix is singular."""
+        -1e-10 I on C) if the matrix is singular. ``rhs`` and the solution are laid out as
+        the whole KKT system's: [dy, consensus, J_eq multipliers, act's multipliers]."""
         m, n, base = self.m, self.n, self.base
-        start = m.indptr[act]
-        count = m.indptr[act + 1] - start
-        at = base + np.repeat(np.arange(act.size), count)
+        bound = act >= self.n_ineq
+        act_g, pos_g, pos_b = act[~bound], np.flatnonzero(~bound), np.flatnonzero(bound)
+        fix = act[bound] - self.n_ineq
+        start = m.indptr[act_g]
+        count = m.indptr[act_g + 1] - start
+        at = base + np.repeat(np.arange(act_g.size), count)
         idx = np.repeat(start - np.cumsum(count) + count, count) + np.arange(count.sum())
         cols, vals = m.indices[idx], m.data[idx]
-        w = base + np.arange(act.size)
-        dim = base + act.size
-        kkt0 = sp.csc_matrix(
-            (np.concatenate([self.vals, vals, vals, np.full(act.size, -1e-12)]),
-             (np.concatenate([self.rows, at, cols, w]), np.concatenate([self.cols, cols, at, w]))),
-            shape=(dim, dim))
+        w = base + np.arange(act_g.size)
+        rows_all = np.concatenate([self.rows, at, cols, w])
+        cols_all = np.concatenate([self.cols, cols, at, w])
+        vals_all = np.concatenate([self.vals, vals, vals, np.full(act_g.size, -1e-12)])
+        # The full system's unknowns without the fixed variables, renumbered.
+        keep = np.ones(base + act_g.size, dtype=bool)
+        keep[fix] = False
+        new = np.cumsum(keep) - 1
+        x_full = np.zeros(base + act_g.size)
+        x_full[fix] = rhs[base + pos_b]
+        kr, kc = keep[rows_all], keep[cols_all]
+        b = np.r_[rhs[:base], rhs[base + pos_g]]
+        moved = kr & ~kc
+        b = b - np.bincount(rows_all[moved], vals_all[moved] * x_full[cols_all[moved]],
+                            minlength=b.size)
+        b = b[keep]
+        inner = kr & kc
+        dim, n_free = int(keep.sum()), n - fix.size
+        kkt0 = sp.csc_matrix((vals_all[inner], (new[rows_all[inner]], new[cols_all[inner]])),
+                             shape=(dim, dim))
         delta = 0.0
         for _attempt in range(8):
             if delta:
-                reg = np.r_[np.full(n, delta), np.zeros(self.nc),
-                            np.full(dim - n - self.nc, -1e-10)]
+                reg = np.r_[np.full(n_free, delta), np.zeros(self.nc),
+                            np.full(dim - n_free - self.nc, -1e-10)]
                 kkt = (kkt0 + sp.diags(reg, format="csc")).tocsc()
             else:
                 kkt = kkt0
             with warnings.catch_warnings():
                 warnings.simplefilter("error", spla.MatrixRankWarning)
                 try:
-                    sol = spla.spsolve(kkt, rhs)
+                    sol = spla.spsolve(kkt, b)
                     if np.all(np.isfinite(sol)):
-                        return sol
+                        break
                 except (RuntimeError, spla.MatrixRankWarning):
                     pass
             delta = 1e-8 if delta == 0 else delta * 100
-        raise RuntimeError("the coordination QP's KKT system is singular")
+        else:
+            raise RuntimeError("the coordination QP's KKT system is singular")
+        x_full[keep] = sol
+        out = np.empty(base + act.size)
+        out[:base] = x_full[:base]
+        out[base + pos_g] = x_full[base:]
+        # A bound's multiplier closes its variable's row: K_j x + kappa_j = rhs_j.
+        fixed_row = ~kr
+        k_x = np.bincount(rows_all[fixed_row], vals_all[fixed_row] * x_full[cols_all[fixed_row]],
+                          minlength=base + act_g.size)
+        out[base + pos_b] = rhs[fix] - k_x[fix]
+        return out
 
 
 class _Qp(NamedTuple):
@@ -505,8 +540,11 @@ class AladinSolver(DistributedSolver):
             self.settings = s = replace(
                 s, coordinator="interior" if n_vars >= s.interior_from else "full")
         self.mu_weight = admittance_weight(self.part, s.slack_admittance_power)
-        # The coordination QP's last working set (lower, upper), the next QP's first guess.
+        # The coordination QP's last working set (lower, upper), the next QP's first guess,
+        # and the inequality rows of g it was over (the rows of M before the bounds).
         self._last_work: tuple[np.ndarray, np.ndarray] | None = None
+        self._last_ineq: np.ndarray | None = None
+        self._shift_work = False  # a warm MPC step: shift the working set one interval
 
     # ------------------------------------------------------------------------------
     def solve(self, inp: EmpcInputs, warm: AladinWarm | EmpcResult | None = None) -> EmpcResult:
@@ -515,6 +553,7 @@ class AladinSolver(DistributedSolver):
             warm = warm.warm
         t_start = time.perf_counter()
         starts = self._begin(inp, warm is not None)
+        self._shift_work = warm is not None
         if warm is not None:
             z = [zi.copy() for zi in warm.z]
             lam = warm.lam * (warm.cost_scale / self.cost_scale)  # same prices, new scale
@@ -647,6 +686,10 @@ class AladinSolver(DistributedSolver):
         m_hi = np.r_[ubg[ineq] - gv[ineq], hi - y]
         fixed = m_lo == m_hi
         base = n + nc + eq.size  # where the working rows' multipliers start in sol
+        if self._shift_work:
+            self._shift_work = False
+            self._last_work = self._shifted_work(ineq, gv.size)
+        self._last_ineq = ineq
         # Near convergence the active set settles, so the last one is usually right.
         qp = _Qp(m_rows, j_eq, h, a, grad, y, lam, mu, lbg[eq] - gv[eq], m_lo, m_hi, fixed, base,
                  _Kkt(h, a, j_eq, m_rows, mu))
@@ -836,6 +879,32 @@ class AladinSolver(DistributedSolver):
             work_lo = (work_lo & ~drop) | add_lo
             work_hi = (work_hi & ~drop) | add_hi
         return None
+
+    def _shifted_work(
+        self, ineq: np.ndarray, n_g: int
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """The last MPC step's final working set moved one interval earlier, as its
+        variables and multipliers are, over this step's inequality rows ``ineq``: the
+        limits held at interval k + 1 are held at k now. Unshifted, the first QP of every
+        step missed (on the lebanon13 day: 4 wasted rounds and a PIQP solve each)."""
+        last, old = self._last_work, self._last_ineq
+        if last is None or old is None or last[0].size != old.size + self._lo.size:
+            return None
+        models = self.part.models
+        gsz = np.cumsum([0] + [m.rows.n for m in models])
+        ysz = np.cumsum([0] + [m.layout.n for m in models])
+        if gsz[-1] != n_g:
+            return None
+        out = []
+        for mask in last:
+            g = np.zeros(n_g, dtype=bool)
+            g[old] = mask[: old.size]
+            y = mask[old.size :]
+            g = np.concatenate([m.shift_rows(g[gsz[i] : gsz[i + 1]])
+                                for i, m in enumerate(models)])
+            y = np.concatenate([m.shift(y[ysz[i] : ysz[i + 1]]) for i, m in enumerate(models)])
+            out.append(np.r_[g[ineq], y])
+        return out[0], out[1] & ~out[0]
 
     def _near_limits(self, qp: _Qp) -> tuple[np.ndarray, np.ndarray]:
         """The rows within ``active_tol`` of a limit at the local solutions (and the fixed)."""
