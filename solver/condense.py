@@ -51,16 +51,22 @@ def flip(h: sp.spmatrix, floor: float) -> sp.csc_matrix:
     rows.append(single)
     cols.append(single)
     vals.append(np.maximum(np.abs(diag[single]), floor))
-    # Small matrices whole as dense (one conversion instead of one slice per block).
+    # Small matrices whole as dense (one conversion instead of one slice per block), and
+    # the blocks of one size decomposed together (the horizon's intervals are alike).
     dense = h.toarray() if n <= DENSE_FLIP else None
-    for b in np.flatnonzero(size > 1):
-        idx = np.flatnonzero(label == b)
-        w, v = sla.eigh(dense[np.ix_(idx, idx)] if dense is not None
-                        else h[idx][:, idx].toarray())
-        block = (v * np.maximum(np.abs(w), floor)) @ v.T
-        rows.append(np.repeat(idx, idx.size))
-        cols.append(np.tile(idx, idx.size))
-        vals.append(block.ravel())
+    multi = np.flatnonzero(size > 1)
+    members = np.argsort(label, kind="stable")
+    first = np.r_[0, np.cumsum(size)]
+    for k in np.unique(size[multi]):
+        blocks = multi[size[multi] == k]
+        idx = np.stack([members[first[b] : first[b] + k] for b in blocks])  # (blocks, k)
+        sub = (dense[idx[:, :, None], idx[:, None, :]] if dense is not None
+               else np.stack([h[i][:, i].toarray() for i in idx]))
+        w, v = np.linalg.eigh(sub)
+        mats = (v * np.maximum(np.abs(w), floor)[:, None, :]) @ np.swapaxes(v, 1, 2)
+        rows.append(np.repeat(idx, k, axis=1).ravel())
+        cols.append(np.tile(idx, (1, k)).ravel())
+        vals.append(mats.ravel())
     return sp.csc_matrix(
         (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)
     )
