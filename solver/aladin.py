@@ -267,6 +267,9 @@ def _block_diag(mats: list[sp.spmatrix]) -> sp.coo_matrix:
                          shape=(r0, c0))
 
 
+EPS_ROW = 1e-12  # -eps I on the KKT matrix's working rows
+
+
 class _Kkt:
     """One coordination QP's KKT matrix, assembled once; each active-set round adds its
     working rows of M (taken straight from M's CSR arrays) and solves.
@@ -275,11 +278,18 @@ class _Kkt:
     [A  -I/mu  0 ]   C = [J_eq; M_W], -eps I on C's block (keeps the matrix regular when
     [C  0      0 ]   working rows are linearly dependent, at no visible cost in accuracy)
 
-    The working rows that are bounds (M's identity rows) are not added: their variables
-    are fixed at the limit and eliminated, their columns moved to the right-hand side, and
-    each bound's multiplier is the residual of its variable's row (on the lebanon13 day
-    a third of the variables sit at a bound, so the factored matrix is a third smaller).
+    The working rows that are bounds (M's identity rows) are first not added: their
+    variables are fixed at the limit and eliminated, their columns moved to the right-hand
+    side, and each bound's multiplier is the residual of its variable's row (on the
+    lebanon13 day a third of the variables sit at a bound, so the factored matrix is a
+    third smaller). A working set that holds more than it can (dependent or inconsistent
+    rows, met in the guessing rounds) shows as multipliers past ``KAPPA_WHOLE`` (1e17 on
+    case1354pegase's first QPs, 2e14 in 4 of the lebanon13 day's first 1,205 solves); it
+    is solved again with the bounds as rows, whose -eps I then spreads the conflict over
+    them too, as before the elimination.
     """
+
+    KAPPA_WHOLE = 1e8  # -eps kappa then moves a row by 1e-4
 
     def __init__(self, h: sp.spmatrix, a: sp.spmatrix, j_eq: sp.spmatrix,
                  m_rows: sp.csr_matrix, mu: np.ndarray) -> None:
@@ -289,7 +299,7 @@ class _Kkt:
         self.rows = np.concatenate([hc.row, n + ac.row, ac.col, n + nc + ec.row, ec.col, diag])
         self.cols = np.concatenate([hc.col, ac.col, n + ac.row, ec.col, n + nc + ec.row, diag])
         self.vals = np.concatenate([hc.data, ac.data, ac.data, ec.data, ec.data,
-                                    np.r_[-1.0 / mu, np.full(ne, -1e-12)]])
+                                    np.r_[-1.0 / mu, np.full(ne, -EPS_ROW)]])
         self.n, self.nc, self.base = n, nc, n + nc + ne
         self.n_ineq = m_rows.shape[0] - n  # M's rows before its identity rows
         self.m = m_rows
@@ -298,35 +308,62 @@ class _Kkt:
         """Solve with the rows ``act`` of M as working rows; regularize (delta I on H,
         -1e-10 I on C) if the matrix is singular. ``rhs`` and the solution are laid out as
         the whole KKT system's: [dy, consensus, J_eq multipliers, act's multipliers]."""
-        m, n, base = self.m, self.n, self.base
-        bound = act >= self.n_ineq
-        act_g, pos_g, pos_b = act[~bound], np.flatnonzero(~bound), np.flatnonzero(bound)
-        fix = act[bound] - self.n_ineq
-        start = m.indptr[act_g]
-        count = m.indptr[act_g + 1] - start
-        at = base + np.repeat(np.arange(act_g.size), count)
+        sol = self._reduced(act, rhs)
+        if np.max(np.abs(sol[self.n + self.nc :]), initial=0.0) <= self.KAPPA_WHOLE:
+            return sol
+        rows, cols, vals = self._with_rows(act)
+        dim = self.base + act.size
+        kkt0 = sp.csc_matrix((vals, (rows, cols)), shape=(dim, dim))
+        return self._factored(kkt0, rhs, self.n)
+
+    def _with_rows(self, act: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The matrix's entries with the rows ``act`` of M added (both triangles, -eps I)."""
+        m, base = self.m, self.base
+        start = m.indptr[act]
+        count = m.indptr[act + 1] - start
+        at = base + np.repeat(np.arange(act.size), count)
         idx = np.repeat(start - np.cumsum(count) + count, count) + np.arange(count.sum())
         cols, vals = m.indices[idx], m.data[idx]
-        w = base + np.arange(act_g.size)
-        rows_all = np.concatenate([self.rows, at, cols, w])
-        cols_all = np.concatenate([self.cols, cols, at, w])
-        vals_all = np.concatenate([self.vals, vals, vals, np.full(act_g.size, -1e-12)])
-        # The full system's unknowns without the fixed variables, renumbered.
-        keep = np.ones(base + act_g.size, dtype=bool)
+        w = base + np.arange(act.size)
+        return (np.concatenate([self.rows, at, cols, w]),
+                np.concatenate([self.cols, cols, at, w]),
+                np.concatenate([self.vals, vals, vals, np.full(act.size, -EPS_ROW)]))
+
+    def _reduced(self, act: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        """The solve with the working bounds' variables fixed and eliminated."""
+        n, base = self.n, self.base
+        bound = act >= self.n_ineq
+        pos_g, pos_b = np.flatnonzero(~bound), np.flatnonzero(bound)
+        fix = act[bound] - self.n_ineq
+        rows, cols, vals = self._with_rows(act[~bound])
+        # The unknowns without the fixed variables, renumbered.
+        keep = np.ones(base + pos_g.size, dtype=bool)
         keep[fix] = False
         new = np.cumsum(keep) - 1
-        x_full = np.zeros(base + act_g.size)
-        x_full[fix] = rhs[base + pos_b]
-        kr, kc = keep[rows_all], keep[cols_all]
+        x = np.zeros(keep.size)
+        x[fix] = rhs[base + pos_b]
+        kr, kc = keep[rows], keep[cols]
         b = np.r_[rhs[:base], rhs[base + pos_g]]
         moved = kr & ~kc
-        b = b - np.bincount(rows_all[moved], vals_all[moved] * x_full[cols_all[moved]],
-                            minlength=b.size)
-        b = b[keep]
+        b = b - np.bincount(rows[moved], vals[moved] * x[cols[moved]], minlength=b.size)
         inner = kr & kc
-        dim, n_free = int(keep.sum()), n - fix.size
-        kkt0 = sp.csc_matrix((vals_all[inner], (new[rows_all[inner]], new[cols_all[inner]])),
+        dim = int(keep.sum())
+        kkt0 = sp.csc_matrix((vals[inner], (new[rows[inner]], new[cols[inner]])),
                              shape=(dim, dim))
+        x[keep] = self._factored(kkt0, b[keep], n - fix.size)
+        out = np.empty(base + act.size)
+        out[:base] = x[:base]
+        out[base + pos_g] = x[base:]
+        # A bound's multiplier closes its variable's row: K_j x + kappa_j = rhs_j.
+        row = ~kr
+        k_x = np.bincount(rows[row], vals[row] * x[cols[row]], minlength=keep.size)
+        out[base + pos_b] = rhs[fix] - k_x[fix]
+        return out
+
+    def _factored(self, kkt0: sp.csc_matrix, b: np.ndarray, n_free: int) -> np.ndarray:
+        """The sparse solve, regularized (delta on the n_free variables' diagonal, -1e-10
+        on the rows) while the matrix is singular."""
+        dim = kkt0.shape[0]
         delta = 0.0
         for _attempt in range(8):
             if delta:
@@ -340,22 +377,11 @@ class _Kkt:
                 try:
                     sol = spla.spsolve(kkt, b)
                     if np.all(np.isfinite(sol)):
-                        break
+                        return sol
                 except (RuntimeError, spla.MatrixRankWarning):
                     pass
             delta = 1e-8 if delta == 0 else delta * 100
-        else:
-            raise RuntimeError("the coordination QP's KKT system is singular")
-        x_full[keep] = sol
-        out = np.empty(base + act.size)
-        out[:base] = x_full[:base]
-        out[base + pos_g] = x_full[base:]
-        # A bound's multiplier closes its variable's row: K_j x + kappa_j = rhs_j.
-        fixed_row = ~kr
-        k_x = np.bincount(rows_all[fixed_row], vals_all[fixed_row] * x_full[cols_all[fixed_row]],
-                          minlength=base + act_g.size)
-        out[base + pos_b] = rhs[fix] - k_x[fix]
-        return out
+        raise RuntimeError("the coordination QP's KKT system is singular")
 
 
 class _Qp(NamedTuple):
