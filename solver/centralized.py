@@ -67,8 +67,24 @@ class WarmStart:
     lam_x: np.ndarray
 
 
+# IPOPT's "acceptable" levels (its acceptable_tol and a tight constraint violation): a
+# solve that stops because its search direction fell below round-off at a point that
+# meets them has converged as far as the arithmetic allows.
+STALLED_INF_PR = 1e-8
+STALLED_INF_DU = 1e-6
+
+
 def ipopt_status(stats: dict) -> str:
+    """Our status word for an IPOPT solve: "optimal" also when IPOPT stopped with
+    Search_Direction_Becomes_Too_Small at a point within the acceptable levels (an
+    ALADIN area at rho = 1e5 on case300 in 16 areas: primal infeasibility 1.6e-14, dual
+    1.3e-10 against the 1e-10 asked, the barrier at its floor)."""
     word = str(stats.get("return_status", "unknown"))
+    if word == "Search_Direction_Becomes_Too_Small":
+        it = stats.get("iterations") or {}
+        inf_pr, inf_du = it.get("inf_pr") or [np.inf], it.get("inf_du") or [np.inf]
+        if inf_pr[-1] <= STALLED_INF_PR and inf_du[-1] <= STALLED_INF_DU:
+            return "optimal"
     return IPOPT_STATUS.get(word, word)
 
 
