@@ -95,11 +95,16 @@ class AladinSettings:
     # parallel, ``solver.condense``), the coordinator solves the coupled system of those
     # rows only, by a primal-dual interior-point method; "condensed": the same condensing
     # with the active-set working set found by primal-dual rounds (the full QP if they do
-    # not settle); "auto": "full" below ``interior_from`` variables, "interior" above
-    # (measured: the full QP is quicker on small cases, and has not finished its first QP
-    # in 25 minutes on the 1,000-bus feeder).
+    # not settle); "auto": "full" below ``interior_from`` variables, "interior" above.
+    # Measured at T = 5 since the full QP's KKT solve eliminates the working bounds: the
+    # 300-bus feeder (5,165 variables) 19 iterations and 46 s full, about 300 s interior;
+    # case300 in 8 areas (5,880) 21 and 38 s full, interior not done in 50 minutes; the
+    # 1,000-bus feeder (17,205) about 20 s an iteration full, 84 s interior. (Before the
+    # elimination, the full QP had not finished its first QP there in 25 minutes, and the
+    # threshold was 5,000.) Above 20,000 (case1354pegase at T = 5: 24,410) nothing is
+    # measured to have finished either way.
     coordinator: str = "auto"
-    interior_from: int = 5000
+    interior_from: int = 20000
     condensed_rounds: int = 30
     # How the coordinators make the areas' Hessians positive definite while consensus is
     # above flip_until: "flip" (eigenvalues mirrored: exact, but each block of the sparsity
