@@ -280,9 +280,10 @@ def test_centralized_mpc_step_of_1000_buses_10_areas_within_60_s():
 
 @pytest.mark.slow
 def test_aladin_step_of_100_buses_4_areas_matches_centralized():
-    """Measured: 19 iterations, about 20 s serial, 85 % of it in the coordination QP; the
-    consensus stalls at 2.5e-3 for iterations 2-10 (the substation's area exports at the
-    import's lower limit through the stiff trunk tie line) until rho and mu have grown."""
+    """Measured with the admittance weights (2026-12-17): 7-9 iterations, about 5 s serial.
+    Before them it took 19, 85 % of its 20 s in the coordination QP: the consensus stalled
+    at 2.5e-3 for iterations 2-10 (the substation's area exported at the import's lower
+    limit through the stiff trunk tie line) until rho and mu had grown."""
     net, prof = _feeder(100, 4)
     inp = window(net, prof, peak_index(prof), 5)
     ref = make_solver("centralized", net, 5, inp.dt_h).solve(inp)
@@ -291,3 +292,19 @@ def test_aladin_step_of_100_buses_4_areas_matches_centralized():
     assert res.status == "optimal", res.message
     assert abs(res.objective - ref.objective) / abs(ref.objective) <= 1e-6
     assert np.max(np.abs(res.lmp_usd_per_mwh - ref.lmp_usd_per_mwh)) <= 0.01
+
+
+@pytest.mark.slow
+def test_aladin_step_of_1000_buses_10_areas_matches_centralized():
+    """The 1,000-bus, 10-area feeder's T = 5 peak step (17,205 variables) with the defaults (the
+    full QP, flipped Hessians). Measured 2026-12-17: 20 iterations, 288 s serial (259 s in
+    the coordination QP), gap 3.2e-9, consensus 3.5e-8. The issue's 60 s is not met; this
+    checks the agreement. Before the full QP eliminated its working bounds it reached an
+    export corner at iteration 2 and diverged (interior-point and dominant coordinators)."""
+    net, prof = _feeder(1000, 10, 1)  # synthetic:1000:10:1, benchmarks/scale.py's
+    inp = window(net, prof, peak_index(prof), 5)
+    ref = make_solver("centralized", net, 5, inp.dt_h).solve(inp)
+    assert ref.ok
+    with AladinSolver(net, 5, inp.dt_h) as solver:
+        res = solver.solve(inp)
+    assert_matches_centralized(res, ref, max_iterations=30)
