@@ -6,7 +6,7 @@
 2. The same steps with the NLP rebuilt every step (a fresh solver from ``make_solver``,
    solved cold): seconds per step, and the ratio rebuild / reuse per method.
 
-    .venv/bin/python benchmarks/simulation.py [--steps 288] [--rebuild-steps 24]
+    .venv/bin/python benchmarks/simulation.py [--steps 288] [--rebuild-steps 24] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -53,6 +53,10 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=DAY, help="MPC steps of the day run")
     ap.add_argument("--rebuild-steps", type=int, default=24,
                     help="steps of the rebuild-every-step loop (extrapolated per step)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="run the day this many times, the methods alternating; the ratio "
+                         "is of each method's quickest loop (a shared machine's noise is "
+                         "one-sided: it only adds time)")
     args = ap.parse_args()
     net = load_case("lebanon13")
     prof = read_profiles(case_profiles_path("lebanon13"), net)
@@ -60,6 +64,11 @@ def main() -> None:
     cores = os.cpu_count()
 
     sim = simulate(net, prof, METHODS, settings, executor="serial")
+    loops = {m: [sim.runs[m].seconds] for m in METHODS}
+    for _ in range(args.repeat - 1):
+        again = simulate(net, prof, METHODS, settings, executor="serial")
+        for m in METHODS:
+            loops[m].append(again.runs[m].seconds)
     summary = summarize(sim)
     scale = DAY / args.steps
     print(f"lebanon13 T=5, {args.steps} MPC steps from interval 0, serial executor, "
@@ -79,8 +88,14 @@ def main() -> None:
               f"{summary['max_relative_cost_deviation']:.1e}, mean "
               f"{summary['mean_relative_cost_deviation']:.1e}, max consensus violation "
               f"{summary['max_consensus_violation']:.1e}")
-    a, c = sim.runs["aladin"].seconds, sim.runs["centralized"].seconds
-    print(f"  ALADIN/centralized day: {a / c:.1f}x")
+    a, c = min(loops["aladin"]), min(loops["centralized"])
+    if args.repeat > 1:
+        for m in METHODS:
+            print(f"  {m:<12} loops  " + ", ".join(f"{x:.2f}" for x in loops[m]) + " s")
+        print(f"  ALADIN/centralized day, quickest loops: {a / c:.1f}x "
+              f"(each pair: {', '.join(f'{x / y:.1f}x' for x, y in zip(loops['aladin'], loops['centralized'], strict=True))})")
+    else:
+        print(f"  ALADIN/centralized day: {a / c:.1f}x")
 
     n = args.rebuild_steps
     if n <= 0:
