@@ -92,8 +92,9 @@ def main() -> None:
     if args.repeat > 1:
         for m in METHODS:
             print(f"  {m:<12} loops  " + ", ".join(f"{x:.2f}" for x in loops[m]) + " s")
-        print(f"  ALADIN/centralized day, quickest loops: {a / c:.1f}x "
-              f"(each pair: {', '.join(f'{x / y:.1f}x' for x, y in zip(loops['aladin'], loops['centralized'], strict=True))})")
+        pairs = zip(loops["aladin"], loops["centralized"], strict=True)
+        each = ", ".join(f"{x / y:.1f}x" for x, y in pairs)
+        print(f"  ALADIN/centralized day, quickest loops: {a / c:.1f}x (each pair: {each})")
     else:
         print(f"  ALADIN/centralized day: {a / c:.1f}x")
 

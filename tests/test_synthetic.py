@@ -256,14 +256,19 @@ def test_centralized_mpc_step_of_100_buses_4_areas():
     assert res.pvg_mw.sum() > 0  # 18:00: the participants give up demand
 
 
-def test_aladin_step_of_40_buses_3_areas_matches_centralized():
-    net, prof = _feeder(40, 3)
+def _aladin_peak_step_matches_centralized(n: int, k: int, seed: int = 0) -> None:
+    """ALADIN's T = 5 step at the feeder's peak meets the centralized solve within 30."""
+    net, prof = _feeder(n, k, seed)
     inp = window(net, prof, peak_index(prof), 5)
     ref = make_solver("centralized", net, 5, inp.dt_h).solve(inp)
     assert ref.ok
     with AladinSolver(net, 5, inp.dt_h) as solver:
         res = solver.solve(inp)
     assert_matches_centralized(res, ref, max_iterations=30)
+
+
+def test_aladin_step_of_40_buses_3_areas_matches_centralized():
+    _aladin_peak_step_matches_centralized(40, 3)
 
 
 @pytest.mark.slow
@@ -301,10 +306,4 @@ def test_aladin_step_of_1000_buses_10_areas_matches_centralized():
     the coordination QP), gap 3.2e-9, consensus 3.5e-8. The issue's 60 s is not met; this
     checks the agreement. Before the full QP eliminated its working bounds it reached an
     export corner at iteration 2 and diverged (interior-point and dominant coordinators)."""
-    net, prof = _feeder(1000, 10, 1)  # synthetic:1000:10:1, benchmarks/scale.py's
-    inp = window(net, prof, peak_index(prof), 5)
-    ref = make_solver("centralized", net, 5, inp.dt_h).solve(inp)
-    assert ref.ok
-    with AladinSolver(net, 5, inp.dt_h) as solver:
-        res = solver.solve(inp)
-    assert_matches_centralized(res, ref, max_iterations=30)
+    _aladin_peak_step_matches_centralized(1000, 10, 1)  # benchmarks/scale.py's feeder
