@@ -68,8 +68,11 @@ class AladinSettings:
     step_eps: float = 1e-7  # ... or the QP step ||dy||_inf <= step_eps
     # The dual residual alone can be small while the coordinator still moves (the local
     # steps agree with z, but z is not yet the coupled problem's KKT point): it counts only
-    # with the QP step also <= step_accept.
-    step_accept: float = 1e-6
+    # with the QP step also <= step_accept. That was 1e-6 until case69 in 2 graph areas
+    # stopped at a step of 9.8e-7 with its objective 2.4e-6 off (a step of 1e-6 p.u. is
+    # 5e-4 $/h there, against 80 $/h); at 1e-7, the step_eps test's own level, the dual
+    # residual adds nothing, and the run takes one more iteration (gap 1.3e-10).
+    step_accept: float = 1e-7
     # ... or a plateau: consensus <= eps over the last ``plateau`` iterations with the
     # objective within ``plateau_rel`` (relative) over them. case1354pegase in 8 graph
     # areas reached consensus 1e-7 and a gap of 6e-10 to the centralized solve by iteration
@@ -313,9 +316,12 @@ class _Kkt:
         """Solve with the rows ``act`` of M as working rows; regularize (delta I on H,
         -1e-10 I on C) if the matrix is singular. ``rhs`` and the solution are laid out as
         the whole KKT system's: [dy, consensus, J_eq multipliers, act's multipliers]."""
-        sol = self._reduced(act, rhs)
-        if np.max(np.abs(sol[self.n + self.nc :]), initial=0.0) <= self.KAPPA_WHOLE:
-            return sol
+        try:
+            sol = self._reduced(act, rhs)
+            if np.max(np.abs(sol[self.n + self.nc :]), initial=0.0) <= self.KAPPA_WHOLE:
+                return sol
+        except RuntimeError:  # singular even regularized: the whole system's -eps may hold
+            pass
         rows, cols, vals = self._with_rows(act)
         dim = self.base + act.size
         kkt0 = sp.csc_matrix((vals, (rows, cols)), shape=(dim, dim))
