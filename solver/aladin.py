@@ -581,7 +581,6 @@ class AladinSolver(DistributedSolver):
         # and the inequality rows of g it was over (the rows of M before the bounds).
         self._last_work: tuple[np.ndarray, np.ndarray] | None = None
         self._last_ineq: np.ndarray | None = None
-        self._shift_work = False  # a warm MPC step: shift the working set one interval
 
     # ------------------------------------------------------------------------------
     def solve(self, inp: EmpcInputs, warm: AladinWarm | EmpcResult | None = None) -> EmpcResult:
@@ -590,8 +589,9 @@ class AladinSolver(DistributedSolver):
             warm = warm.warm
         t_start = time.perf_counter()
         starts = self._begin(inp, warm is not None)
-        self._shift_work = warm is not None
         if warm is not None:
+            # The next MPC step: the first QP's guess moves one interval with it.
+            self._last_work = self._shifted_work(np.flatnonzero(self._lbg != self._ubg))
             z = [zi.copy() for zi in warm.z]
             lam = warm.lam * (warm.cost_scale / self.cost_scale)  # same prices, new scale
             rho, mu = (warm.rho, warm.mu) if s.warm_penalties == "keep" else (s.rho0, s.mu0)
@@ -723,9 +723,6 @@ class AladinSolver(DistributedSolver):
         m_hi = np.r_[ubg[ineq] - gv[ineq], hi - y]
         fixed = m_lo == m_hi
         base = n + nc + eq.size  # where the working rows' multipliers start in sol
-        if self._shift_work:
-            self._shift_work = False
-            self._last_work = self._shifted_work(ineq, gv.size)
         self._last_ineq = ineq
         # Near convergence the active set settles, so the last one is usually right.
         qp = _Qp(m_rows, j_eq, h, a, grad, y, lam, mu, lbg[eq] - gv[eq], m_lo, m_hi, fixed, base,
@@ -917,9 +914,7 @@ class AladinSolver(DistributedSolver):
             work_hi = (work_hi & ~drop) | add_hi
         return None
 
-    def _shifted_work(
-        self, ineq: np.ndarray, n_g: int
-    ) -> tuple[np.ndarray, np.ndarray] | None:
+    def _shifted_work(self, ineq: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """The last MPC step's final working set moved one interval earlier, as its
         variables and multipliers are, over this step's inequality rows ``ineq``: the
         limits held at interval k + 1 are held at k now. Unshifted, the first QP of every
@@ -927,11 +922,9 @@ class AladinSolver(DistributedSolver):
         last, old = self._last_work, self._last_ineq
         if last is None or old is None or last[0].size != old.size + self._lo.size:
             return None
-        models = self.part.models
+        models, n_g = self.part.models, self._lbg.size
         gsz = np.cumsum([0] + [m.rows.n for m in models])
         ysz = np.cumsum([0] + [m.layout.n for m in models])
-        if gsz[-1] != n_g:
-            return None
         out = []
         for mask in last:
             g = np.zeros(n_g, dtype=bool)
@@ -941,7 +934,7 @@ class AladinSolver(DistributedSolver):
                                 for i, m in enumerate(models)])
             y = np.concatenate([m.shift(y[ysz[i] : ysz[i + 1]]) for i, m in enumerate(models)])
             out.append(np.r_[g[ineq], y])
-        return out[0], out[1] & ~out[0]
+        return out[0], out[1]  # one shift of both: still disjoint
 
     def _near_limits(self, qp: _Qp) -> tuple[np.ndarray, np.ndarray]:
         """The rows within ``active_tol`` of a limit at the local solutions (and the fixed)."""

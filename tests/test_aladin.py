@@ -234,7 +234,7 @@ def test_the_coordination_qps_working_set_moves_one_interval_with_an_mpc_step():
             ineq = solver._last_ineq
             if shift:  # the shift itself, checked on the bounds of area 0's energy states
                 solver._begin(second, True)
-                moved_lo, moved_hi = solver._shifted_work(ineq, solver._lbg.size)
+                moved_lo, moved_hi = solver._shifted_work(ineq)
                 x = solver.part.models[0].layout.x
                 nb = ineq.size
                 np.testing.assert_array_equal(moved_lo[nb + x[:-1]], lo[nb + x[1:]])
@@ -245,7 +245,7 @@ def test_the_coordination_qps_working_set_moves_one_interval_with_an_mpc_step():
             aladin_module._Kkt.solve = counted
             original = solver._shifted_work
             if not shift:
-                solver._shifted_work = lambda ineq, n_g: solver._last_work
+                solver._shifted_work = lambda ineq: solver._last_work
             try:
                 history: list[int] = []
                 real_coordinate = solver._coordinate
