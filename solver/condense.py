@@ -109,7 +109,8 @@ CONVEXIFIERS = {"flip": flip, "shift": shift, "dominant": dominant}
 def check_convexify(how: str) -> None:
     """ValueError unless ``how`` names one of :data:`CONVEXIFIERS`."""
     if how not in CONVEXIFIERS:
-        raise ValueError(f"convexify {how!r}: 'flip', 'shift' or 'dominant'")
+        *rest, last = (repr(name) for name in CONVEXIFIERS)
+        raise ValueError(f"convexify {how!r}: {', '.join(rest)} or {last}")
 
 
 def convexified(h: sp.spmatrix, how: str | None, floor: float) -> sp.spmatrix:

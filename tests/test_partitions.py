@@ -124,7 +124,8 @@ def test_random_partitions_of_case300_over_five_intervals_with_sparse_convexific
     """case300 at T = 5 (5,350 variables in 2 areas): the full QP with the areas' Hessians
     made diagonally dominant (``convexify="dominant"``, sparse). Measured: 23 and 26
     iterations, about 2 minutes each. Flipped (dense blocks of up to 498 variables), the
-    full QP took 20 iterations and 621 s on the first draw, and the default coordinator
+    full QP took 20 iterations and 621 s on the first draw (373 s since it eliminates its
+    working bounds; it is now the default there), and the then default coordinator
     (interior-point) had not finished it in 25 minutes; with "shift" the full QP diverged
     on it (a local NLP failed at iteration 9)."""
     _check("case300", 5, k, seed,

@@ -285,10 +285,10 @@ def test_centralized_mpc_step_of_1000_buses_10_areas_within_60_s():
 
 @pytest.mark.slow
 def test_aladin_step_of_100_buses_4_areas_matches_centralized():
-    """Measured with the admittance weights (2026-12-17): 7-9 iterations, about 5 s serial.
-    Before them it took 19, 85 % of its 20 s in the coordination QP: the consensus stalled
-    at 2.5e-3 for iterations 2-10 (the substation's area exported at the import's lower
-    limit through the stiff trunk tie line) until rho and mu had grown."""
+    """Measured with the admittance weights: 4.2 s serial (the 2026-12-17 slow run).
+    Before them it took 19 iterations, 85 % of its 20 s in the coordination QP: the
+    consensus stalled at 2.5e-3 for iterations 2-10 (the substation's area exported at the
+    import's lower limit through the stiff trunk tie line) until rho and mu had grown."""
     net, prof = _feeder(100, 4)
     inp = window(net, prof, peak_index(prof), 5)
     ref = make_solver("centralized", net, 5, inp.dt_h).solve(inp)
