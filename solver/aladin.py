@@ -282,9 +282,15 @@ class _Kkt:
     """One coordination QP's KKT matrix, assembled once; each active-set round adds its
     working rows of M (taken straight from M's CSR arrays) and solves.
 
-    [H  A'     C']
-    [A  -I/mu  0 ]   C = [J_eq; M_W], -eps I on C's block (keeps the matrix regular when
-    [C  0      0 ]   working rows are linearly dependent, at no visible cost in accuracy)
+    [H   A'     C'  U ]
+    [A   -I/mu  0   0 ]   C = [J_eq; M_W], -eps I on C's block (keeps the matrix regular
+    [C   0      0   0 ]   when working rows are linearly dependent, at no visible cost in
+    [U'  0      0   -I]   accuracy)
+
+    The flipped Hessian comes as H + U U' (``solver.condense.flip_split``: its blocks'
+    own entries and a low-rank correction), carried by the extra unknowns w = U' dy of
+    the last rows: eliminating w gives back H + U U' exactly, without its dense blocks
+    (on the 1,000-bus feeder ... ). Callers see the solution without w.
 
     The working rows that are bounds (M's identity rows) are first not added: their
     variables are fixed at the limit and eliminated, their columns moved to the right-hand
@@ -298,17 +304,25 @@ class _Kkt:
     """
 
     KAPPA_WHOLE = 1e8  # -eps kappa then moves a row by 1e-4
+    # SuperLU's column ordering: minimum degree on A'A. With the low-rank columns, the
+    # 1,000-bus feeder's first KKT matrix (23,566 rows) factors in 0.57 s with 5.6 M
+    # entries in L + U; COLAMD, the default, took 1.5 s and 14 M (MMD on A' + A: 128 s).
+    ORDERING = "MMD_ATA"
 
-    def __init__(self, h: sp.spmatrix, a: sp.spmatrix, j_eq: sp.spmatrix,
+    def __init__(self, h: sp.spmatrix, u: sp.spmatrix, a: sp.spmatrix, j_eq: sp.spmatrix,
                  m_rows: sp.csr_matrix, mu: np.ndarray) -> None:
-        n, nc, ne = h.shape[0], a.shape[0], j_eq.shape[0]
-        hc, ac, ec = h.tocoo(), a.tocoo(), j_eq.tocoo()
-        diag = np.arange(n, n + nc + ne)
-        self.rows = np.concatenate([hc.row, n + ac.row, ac.col, n + nc + ec.row, ec.col, diag])
-        self.cols = np.concatenate([hc.col, ac.col, n + ac.row, ec.col, n + nc + ec.row, diag])
-        self.vals = np.concatenate([hc.data, ac.data, ac.data, ec.data, ec.data,
-                                    np.r_[-1.0 / mu, np.full(ne, -EPS_ROW)]])
-        self.n, self.nc, self.base = n, nc, n + nc + ne
+        n, nc, ne, r = h.shape[0], a.shape[0], j_eq.shape[0], u.shape[1]
+        hc, ac, ec, uc = h.tocoo(), a.tocoo(), j_eq.tocoo(), u.tocoo()
+        ext = n + nc + ne
+        diag = np.arange(n, ext + r)
+        self.rows = np.concatenate([hc.row, n + ac.row, ac.col, n + nc + ec.row, ec.col,
+                                    uc.row, ext + uc.col, diag])
+        self.cols = np.concatenate([hc.col, ac.col, n + ac.row, ec.col, n + nc + ec.row,
+                                    ext + uc.col, uc.row, diag])
+        self.vals = np.concatenate([hc.data, ac.data, ac.data, ec.data, ec.data, uc.data,
+                                    uc.data, np.r_[-1.0 / mu, np.full(ne, -EPS_ROW),
+                                                   -np.ones(r)]])
+        self.n, self.nc, self.ext, self.base = n, nc, ext, ext + r
         self.n_ineq = m_rows.shape[0] - n  # M's rows before its identity rows
         self.m = m_rows
 
@@ -316,16 +330,19 @@ class _Kkt:
         """Solve with the rows ``act`` of M as working rows; regularize (delta I on H,
         -1e-10 I on C) if the matrix is singular. ``rhs`` and the solution are laid out as
         the whole KKT system's: [dy, consensus, J_eq multipliers, act's multipliers]."""
+        ext, base = self.ext, self.base
+        rhs = np.r_[rhs[:ext], np.zeros(base - ext), rhs[ext:]]  # w's rows: w - u' dy = 0
         try:
-            sol = self._reduced(act, rhs)
+            sol = np.r_[(got := self._reduced(act, rhs))[:ext], got[base:]]
             if np.max(np.abs(sol[self.n + self.nc :]), initial=0.0) <= self.KAPPA_WHOLE:
                 return sol
         except RuntimeError:  # singular even regularized: the whole system's -eps may hold
             pass
         rows, cols, vals = self._with_rows(act)
-        dim = self.base + act.size
+        dim = base + act.size
         kkt0 = sp.csc_matrix((vals, (rows, cols)), shape=(dim, dim))
-        return self._factored(kkt0, rhs, self.n)
+        sol = self._factored(kkt0, rhs, self.n)
+        return np.r_[sol[:ext], sol[base:]]
 
     def _with_rows(self, act: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The matrix's entries with the rows ``act`` of M added (both triangles, -eps I)."""
@@ -386,7 +403,7 @@ class _Kkt:
             with warnings.catch_warnings():
                 warnings.simplefilter("error", spla.MatrixRankWarning)
                 try:
-                    sol = spla.spsolve(kkt, b)
+                    sol = spla.spsolve(kkt, b, permc_spec=self.ORDERING)
                     if np.all(np.isfinite(sol)):
                         return sol
                 except (RuntimeError, spla.MatrixRankWarning):
@@ -401,6 +418,7 @@ class _Qp(NamedTuple):
     m_rows: sp.csr_matrix  # [J_ineq; I]
     j_eq: sp.csr_matrix
     h: sp.csc_matrix
+    u: sp.csc_matrix  # the Hessian is h + u u' (see _Kkt)
     a: sp.csc_matrix
     grad: np.ndarray
     y: np.ndarray
@@ -703,11 +721,18 @@ class AladinSolver(DistributedSolver):
                 return got
             steps = self.pool.call("full_step", [() for _ in steps])
 
-        def hessian(how: str | None) -> sp.csc_matrix:
-            return _block_diag([condense.convexified(st.hess, how, s.hess_floor)
-                                for st in steps]).tocsc()
+        def hessian(how: str | None) -> tuple[sp.csc_matrix, sp.csc_matrix]:
+            """The areas' Hessians convexified by ``how``, as H + U U' (U of 0 columns
+            but for "flip", whose dense blocks come as sparse plus low rank)."""
+            if how == "flip":
+                parts = [condense.flip_split(st.hess, s.hess_floor) for st in steps]
+                return (_block_diag([p[0] for p in parts]).tocsc(),
+                        _block_diag([p[1] for p in parts]).tocsc())
+            h = _block_diag([condense.convexified(st.hess, how, s.hess_floor)
+                             for st in steps]).tocsc()
+            return h, sp.csc_matrix((h.shape[0], 0))
 
-        h = hessian(s.convexify if flip else None)
+        h, u = hessian(s.convexify if flip else None)
         a = self.consensus
         jac = _block_diag([st.jac for st in steps]).tocsr()
         grad = np.concatenate([st.grad for st in steps])
@@ -725,15 +750,17 @@ class AladinSolver(DistributedSolver):
         base = n + nc + eq.size  # where the working rows' multipliers start in sol
         self._last_ineq = ineq
         # Near convergence the active set settles, so the last one is usually right.
-        qp = _Qp(m_rows, j_eq, h, a, grad, y, lam, mu, lbg[eq] - gv[eq], m_lo, m_hi, fixed, base,
-                 _Kkt(h, a, j_eq, m_rows, mu))
+        qp = _Qp(m_rows, j_eq, h, u, a, grad, y, lam, mu, lbg[eq] - gv[eq], m_lo, m_hi, fixed,
+                 base, _Kkt(h, u, a, j_eq, m_rows, mu))
         guess = self._qp_guess(qp)
         if guess is None:
             # An interior-point solve of the convex QP (flipped Hessians) finds its active set
             # in one go, which the exact KKT solve of the guess then confirms and polishes.
             # Once the Hessians are no longer flipped, the flipped QP's active set is still
             # a guess worth one PIQP solve before the primal active-set method's rounds.
-            convex = qp if flip else qp._replace(h=hessian(s.convexify))
+            if not flip:
+                h_c, u_c = hessian(s.convexify)
+            convex = qp if flip else qp._replace(h=h_c, u=u_c)
             start = self._qp_interior(convex, ineq.size)
             if start is not None:
                 self._last_work = start
@@ -967,23 +994,32 @@ class AladinSolver(DistributedSolver):
         solver), as (lower, upper) masks over the rows of M; None if PIQP fails."""
         import piqp
 
-        m_rows, j_eq, h, a, grad, y, lam, mu, r_eq, m_lo, m_hi, fixed, _, _ = qp
-        p_mat = sp.csc_matrix(sp.triu(h + a.T @ sp.diags(mu) @ a))
-        c = grad + a.T @ (lam + mu * (a @ y))
+        m_rows, j_eq, h, u, a, grad, y, lam, mu, r_eq, m_lo, m_hi, fixed, _, _ = qp
+        n, r = h.shape[0], u.shape[1]
+        # With the Hessian's low-rank part as unknowns w = u' dy (cost 1/2 |w|^2).
+        p_mat = sp.block_diag([sp.triu(h + a.T @ sp.diags(mu) @ a), sp.identity(r)],
+                              format="csc")
+        c = np.r_[grad + a.T @ (lam + mu * (a @ y)), np.zeros(r)]
         lim = np.flatnonzero(np.isfinite(m_lo[:n_ineq]) | np.isfinite(m_hi[:n_ineq]))
+        a_eq = sp.bmat([[j_eq, None], [u.T, -sp.identity(r)]], format="csc") if r else j_eq
+        g_mat = sp.hstack([m_rows[lim], sp.csr_matrix((lim.size, r))], format="csc")
+        free = np.full(r, np.inf)
         solver = piqp.SparseSolver()
         solver.settings.verbose = False
         solver.settings.eps_abs = solver.settings.eps_rel = 1e-9
         solver.settings.max_iter = 100
-        solver.setup(p_mat, c, sp.csc_matrix(j_eq), r_eq, sp.csc_matrix(m_rows[lim]),
-                     m_lo[lim], m_hi[lim], m_lo[n_ineq:], m_hi[n_ineq:])
-        if solver.solve() != piqp.PIQP_SOLVED:
+        solver.setup(p_mat, c, sp.csc_matrix(a_eq), np.r_[r_eq, np.zeros(r)], g_mat,
+                     m_lo[lim], m_hi[lim], np.r_[m_lo[n_ineq:], -free],
+                     np.r_[m_hi[n_ineq:], free])
+        status = solver.solve()
+        log.debug("PIQP: %s in %d iterations", status, solver.result.info.iter)
+        if status != piqp.PIQP_SOLVED:
             return None
         res = solver.result
-        v = m_rows @ res.x
+        v = m_rows @ res.x[:n]
         z_lo, z_hi = np.zeros(m_lo.size), np.zeros(m_lo.size)
         z_lo[lim], z_hi[lim] = res.z_l, res.z_u
-        z_lo[n_ineq:], z_hi[n_ineq:] = res.z_bl, res.z_bu
+        z_lo[n_ineq:], z_hi[n_ineq:] = res.z_bl[:n], res.z_bu[:n]
         # Complementarity: at each limit either the slack or the multiplier is ~0.
         act_lo = fixed | (z_lo > v - m_lo)
         act_hi = ~act_lo & (z_hi > m_hi - v)

@@ -40,12 +40,34 @@ def flip(h: sp.spmatrix, floor: float) -> sp.csc_matrix:
     """Eigenvalues of a symmetric matrix mirrored and floored: a positive definite copy.
 
     Done per block of the matrix's sparsity graph (the intervals of the horizon and the
-    decoupled variables are separate blocks): exact, and cheaper than one decomposition."""
+    decoupled variables are separate blocks): exact, and cheaper than one decomposition.
+    A flipped block is dense; :func:`flip_split` gives it as sparse plus low rank."""
+    s, u = flip_split(h, floor)
+    return sp.csc_matrix(s + u @ u.T)
+
+
+LIFT_SHARE = 1 / 3  # a block is split while its correction's rank is at most this share
+
+
+def flip_split(h: sp.spmatrix, floor: float) -> tuple[sp.csc_matrix, sp.csc_matrix]:
+    """:func:`flip` as a sparse part and a low-rank part, ``flip(h) = s + u u'``.
+
+    A block whose eigenvalues are mostly of one sign is flipped by a correction of low
+    rank: with h = V diag(w) V' and the floored magnitudes f = max(|w|, floor),
+    V diag(f) V' = h + V diag(f - w) V' (nonzero where w < floor)
+                 = -h + V diag(f + w) V' (nonzero where w > -floor),
+    so s takes the block's own entries (or their negatives) and u the few columns
+    V sqrt(f -+ w), whichever side is smaller. On the 1,000-bus feeder 90 % of a block's
+    eigenvalues are negative: its 214 x 214 flipped block is -h plus a rank-30 term, and
+    a KKT matrix that carries u in extra columns (``solver.aladin._Kkt``) stays sparse.
+    A block whose correction has more than ``LIFT_SHARE`` of its order is flipped dense
+    into s, as :func:`flip` does."""
     h = sp.csr_matrix((h + h.T) / 2)
     n = h.shape[0]
     n_blocks, label = connected_components(h != 0, directed=False)
     size = np.bincount(label, minlength=n_blocks)
     rows, cols, vals = [], [], []
+    u_rows, u_cols, u_vals, rank = [], [], [], 0
     single = np.flatnonzero(size[label] == 1)
     diag = h.diagonal()
     rows.append(single)
@@ -63,13 +85,32 @@ def flip(h: sp.spmatrix, floor: float) -> sp.csc_matrix:
         sub = (dense[idx[:, :, None], idx[:, None, :]] if dense is not None
                else np.stack([h[i][:, i].toarray() for i in idx]))
         w, v = np.linalg.eigh(sub)
-        mats = (v * np.maximum(np.abs(w), floor)[:, None, :]) @ np.swapaxes(v, 1, 2)
-        rows.append(np.repeat(idx, k, axis=1).ravel())
-        cols.append(np.tile(idx, (1, k)).ravel())
-        vals.append(mats.ravel())
-    return sp.csc_matrix(
+        f = np.maximum(np.abs(w), floor)
+        for j, i in enumerate(idx):
+            up, down = w[j] < floor, w[j] > -floor  # the two sides' correction columns
+            side, sign = (up, 1.0) if up.sum() <= down.sum() else (down, -1.0)
+            r = int(side.sum())
+            if r > LIFT_SHARE * k:
+                mat = (v[j] * f[j]) @ v[j].T
+            else:
+                mat = sign * sub[j]
+                col = v[j][:, side] * np.sqrt(f[j][side] - sign * w[j][side])
+                u_rows.append(np.repeat(i, r))
+                u_cols.append(np.tile(rank + np.arange(r), k))
+                u_vals.append(col.ravel())
+                rank += r
+            nz = mat != 0
+            rows.append(np.broadcast_to(i[:, None], (k, k))[nz])
+            cols.append(np.broadcast_to(i[None, :], (k, k))[nz])
+            vals.append(mat[nz])
+    s = sp.csc_matrix(
         (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)
     )
+    if not u_vals:
+        return s, sp.csc_matrix((n, 0))
+    u = sp.csc_matrix((np.concatenate(u_vals), (np.concatenate(u_rows), np.concatenate(u_cols))),
+                      shape=(n, rank))
+    return s, u
 
 
 def shift(h: sp.spmatrix, floor: float) -> sp.csc_matrix:

@@ -286,7 +286,8 @@ def test_the_kkt_solve_with_bounds_eliminated_is_the_whole_systems():
     j_in = sp.random(ni, n, density=0.15, random_state=7)
     m_rows = sp.vstack([j_in, sp.identity(n)], format="csr")
     mu = np.full(nc, 1e3)
-    kkt = _Kkt(h, a, j_eq, m_rows, mu)
+    none = sp.csc_matrix((n, 0))  # no low-rank part
+    kkt = _Kkt(h, none, a, j_eq, m_rows, mu)
     act = np.r_[1, 4, 7, ni + np.array([2, 3, 11, 20, 33])]
     base = n + nc + ne
     rhs = rng.normal(size=base + act.size)
@@ -302,12 +303,39 @@ def test_the_kkt_solve_with_bounds_eliminated_is_the_whole_systems():
     # An inequality row that is the unit row of a bound held too, at another value.
     eye = sp.identity(n, format="csr")
     m2 = sp.vstack([j_in, eye[[5]], eye], format="csr")
-    kkt = _Kkt(h, a, j_eq, m2, mu)
+    kkt = _Kkt(h, none, a, j_eq, m2, mu)
     act2 = np.r_[ni, ni + 1 + 5]
     rhs2 = rng.normal(size=base + 2)
     rhs2[base:] = [0.1, 0.2]
     assert np.max(np.abs(kkt._reduced(act2, rhs2)[n + nc :])) > _Kkt.KAPPA_WHOLE
     np.testing.assert_allclose(kkt.solve(act2, rhs2), whole(act2, rhs2), rtol=1e-12)
+
+
+def test_the_kkt_solve_with_a_low_rank_hessian_part_is_the_dense_ones():
+    """A Hessian given as s + u u' (a flipped block's own entries and its low-rank
+    correction, carried in extra unknowns w = u' dy) solves the KKT system of the dense
+    s + u u': the same steps and multipliers, with bounds eliminated and without."""
+    import scipy.sparse as sp
+
+    from solver.aladin import _Kkt
+
+    rng = np.random.default_rng(8)
+    n, nc, ne, ni, r = 30, 4, 6, 8, 5
+    s = sp.random(n, n, density=0.1, random_state=9)
+    s = (-(s + s.T) + 0.1 * sp.identity(n)).tocsc()  # indefinite, as a -h part is
+    u = sp.csc_matrix(rng.normal(size=(n, r)) * (rng.random((n, r)) < 0.5) * 3.0)
+    a = sp.random(nc, n, density=0.15, random_state=10, data_rvs=lambda k: rng.choice([-1.0, 1.0], k))
+    j_eq = sp.random(ne, n, density=0.2, random_state=11)
+    m_rows = sp.vstack([sp.random(ni, n, density=0.2, random_state=12), sp.identity(n)],
+                       format="csr")
+    mu = np.full(nc, 1e2)
+    lifted = _Kkt(s, u, a, j_eq, m_rows, mu)
+    dense = _Kkt(sp.csc_matrix(s + u @ u.T), sp.csc_matrix((n, 0)), a, j_eq, m_rows, mu)
+    for act in (np.r_[0, 3], np.r_[2, ni + np.array([1, 7, 19])]):
+        rhs = rng.normal(size=n + nc + ne + act.size)
+        got, want = lifted.solve(act, rhs), dense.solve(act, rhs)
+        assert got.shape == want.shape == rhs.shape
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
 
 
 def test_a_stalled_ipopt_solve_at_the_acceptable_level_counts_as_optimal():

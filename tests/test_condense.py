@@ -178,6 +178,38 @@ def test_dominant_convexification_is_positive_definite_and_keeps_the_sparsity():
         assert condense.flip(h, floor).nnz > 3 * d.nnz
 
 
+def test_flip_split_is_the_flip_as_sparse_plus_low_rank():
+    """``flip_split``: s + u u' is the eigenvalue flip of the whole matrix (|w| floored,
+    by one dense decomposition here). A block of mostly negative eigenvalues keeps -h's
+    entries in s, one of mostly positive ones h's, each with a correction of the minority's
+    rank (and the near-zero eigenvalues'); a block of half and half is flipped dense into s,
+    and the single variables take max(|h_jj|, floor)."""
+    rng = np.random.default_rng(2)
+    floor = 1e-4
+
+    def block(k: int, n_neg: int) -> np.ndarray:  # a dense block with n_neg eigenvalues < 0
+        q, _ = np.linalg.qr(rng.normal(size=(k, k)))
+        w = np.r_[-rng.uniform(1, 5, n_neg), rng.uniform(1, 5, k - n_neg)]
+        return (q * w) @ q.T
+
+    blocks = [block(12, 10), block(12, 1), block(10, 5)]
+    h = sp.block_diag([*blocks, np.diag([-3.0, 0.0, 2e-5])]).toarray()
+    perm = rng.permutation(h.shape[0])  # the blocks interleaved, as in a real layout
+    h = h[perm][:, perm]
+    s, u = condense.flip_split(sp.csc_matrix(h), floor)
+    w, v = np.linalg.eigh(h)
+    np.testing.assert_allclose((s + u @ u.T).toarray(), (v * np.maximum(np.abs(w), floor)) @ v.T,
+                               atol=1e-12)
+    np.testing.assert_allclose(condense.flip(sp.csc_matrix(h), floor).toarray(),
+                               (s + u @ u.T).toarray(), atol=1e-12)
+    assert u.shape[1] == 2 + 1  # the two lifted blocks' minorities; the half-half is dense
+    where = np.argsort(perm)  # each original index's place in h
+    first, second = where[:12], where[12:24]
+    np.testing.assert_allclose(s.toarray()[np.ix_(first, first)], -h[np.ix_(first, first)])
+    np.testing.assert_allclose(s.toarray()[np.ix_(second, second)], h[np.ix_(second, second)])
+    np.testing.assert_allclose(s.diagonal()[where[34:]], [3.0, floor, floor])
+
+
 @pytest.mark.parametrize("make", [_lebanon13, _case118], ids=["lebanon13 T=5", "case118 4 areas"])
 def test_aladin_with_dominant_convexification_matches_centralized(make):
     """The full QP with the areas' Hessians made dominant instead of flipped: measured 8
