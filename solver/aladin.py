@@ -80,6 +80,17 @@ class AladinSettings:
     # rho (y - z) at 0.1 and the QP step above 1e-7: the local solves' accuracy.
     plateau: int = 5
     plateau_rel: float = 1e-8
+    # ... or the coordination QP's model of the objective, |grad' dy + 1/2 dy' H dy| with
+    # the areas' exact Hessians, changing by at most model_eps (relative) along its step:
+    # consistent local solutions that the coupled problem's model cannot improve. On a
+    # nearly flat optimal face neither the QP step nor the dual residual goes to 0:
+    # case1354pegase in 8 graph areas traded 0.2 p.u. of reactive power between two
+    # generators of equal linear cost every other iteration from iteration 20 on (the
+    # model's change 2e-8 relative) and stopped on the plateau rule at 40; with this test
+    # at 24, gap 1.8e-8. The lebanon13 day: 3.8 iterations a step instead of 4.0, the same
+    # cost deviation (3.5e-8). None: off (the condensed and interior coordinators' steps
+    # do not bring the Hessians here, so it is off for them).
+    model_eps: float | None = 1e-8
     max_iter: int = 50
     alpha: tuple[float, float, float] = (1.0, 1.0, 1.0)  # a1 (y - z), a2 dy, a3 lambda
     # Step-size rule for hard cases: "full" (the paper's full steps, alpha as given) or
@@ -644,11 +655,18 @@ class AladinSolver(DistributedSolver):
             dy, lam_qp, kappa = self._coordinate(steps, ys, lam, mu, cons_viol)
             t_qp = time.perf_counter() - t1 - self._area_wall
             obj = sum(st.f for st in steps)
+            # (the condensed and interior coordinators' light steps leave the Hessians with
+            # the areas: None there)
+            model = None if light else self.cost_scale * abs(sum(
+                float(st.grad @ d + 0.5 * d @ (st.hess @ d))
+                for st, d in zip(steps, dy, strict=True)
+            )) / max(abs(obj), 1.0)
             history.append(
                 dict(
                     iteration=it, objective=obj, consensus_violation=cons_viol,
                     dual_residual=dual, rho=rho, mu=mu,
                     step_norm=float(max(np.max(np.abs(d)) for d in dy)), step_size=damp,
+                    model_change=model,
                     local_seconds=t_local + self._area_wall, qp_seconds=t_qp,
                     local_max_seconds=max(st.seconds for st in steps) + self._area_seconds,
                     qp_rounds=self._rounds,
@@ -666,7 +684,8 @@ class AladinSolver(DistributedSolver):
             plateau = (len(last) == s.plateau
                        and all(h["consensus_violation"] <= s.eps for h in last)
                        and max(objs) - min(objs) <= s.plateau_rel * max(abs(obj), 1.0))
-            if cons_viol <= s.eps and (small_dual or step_norm <= s.step_eps or plateau):
+            flat = s.model_eps is not None and model is not None and model <= s.model_eps
+            if cons_viol <= s.eps and (small_dual or step_norm <= s.step_eps or plateau or flat):
                 status = "optimal"
                 break
             if s.step_rule == "damped":
