@@ -302,8 +302,10 @@ def test_aladin_step_of_100_buses_4_areas_matches_centralized():
 @pytest.mark.slow
 def test_aladin_step_of_1000_buses_10_areas_matches_centralized():
     """The 1,000-bus, 10-area feeder's T = 5 peak step (17,205 variables) with the defaults (the
-    full QP, flipped Hessians). Measured 2026-12-17: 20 iterations, 288 s serial (259 s in
-    the coordination QP), gap 3.2e-9, consensus 3.5e-8. The issue's 60 s is not met; this
-    checks the agreement. Before the full QP eliminated its working bounds it reached an
-    export corner at iteration 2 and diverged (interior-point and dominant coordinators)."""
+    full QP, flipped Hessians as sparse plus low rank). Measured 2026-12-18: 22 iterations,
+    48.5 s serial (30 s in the coordination QP; the agents' build 13.5 s besides), gap
+    9.1e-9; 72 s for the whole test. With the flipped blocks dense it took 288 s (20
+    iterations); before the full QP eliminated its working bounds it reached an export
+    corner at iteration 2 and diverged (interior-point and dominant coordinators). The
+    time is the benchmark's (``benchmarks/scale.py``); this checks the agreement."""
     _aladin_peak_step_matches_centralized(1000, 10, 1)  # benchmarks/scale.py's feeder
