@@ -36,6 +36,7 @@ class AgentSpec:
     T: int
     dt_h: float
     ipopt: IpoptSettings
+    loose_tol: float | None = None  # IPOPT's tol of the warm solves asked to be loose
 
 
 @dataclass(frozen=True)
@@ -96,6 +97,9 @@ class AreaAgent:
         ip = spec.ipopt
         self._cold = ca.nlpsol(f"area{spec.area}", "ipopt", nlp, ip.options(warm=False))
         self._warm = ca.nlpsol(f"area{spec.area}w", "ipopt", nlp, ip.options(warm=True))
+        self._loose = None if spec.loose_tol is None else ca.nlpsol(
+            f"area{spec.area}l", "ipopt", nlp, ip.options(warm=True) | {"ipopt.tol": spec.loose_tol}
+        )
         kappa = ca.SX.sym("kappa", m.g.numel())
         hess, _ = ca.hessian(f_scaled + ca.dot(kappa, m.g), m.y)
         self._sens = ca.Function(
@@ -143,11 +147,12 @@ class AreaAgent:
     # -- per iteration --------------------------------------------------------------
     def step(
         self, lam: np.ndarray, z: np.ndarray, rho: float, sensitivities: bool = True,
-        light: bool = False,
+        light: bool = False, loose: bool = False,
     ) -> LocalStep:
         """The local NLP at (lam, z, rho); ``sensitivities=False`` (ADMM) skips the Jacobian
         and Hessian, leaving them empty; ``light`` keeps them here (the condensed
-        coordinator's areas use them themselves) and returns the step without them."""
+        coordinator's areas use them themselves) and returns the step without them;
+        ``loose``: a warm solve to the spec's ``loose_tol`` (where it has one)."""
         lbx, ubx, lbg, ubg = self._bounds
         args: dict[str, Any] = dict(
             p=np.r_[self._p, lam, z, rho], lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg
@@ -155,7 +160,7 @@ class AreaAgent:
         t0 = time.perf_counter()
         if self._last is not None:
             y0, lg0, lx0 = self._last
-            solver = self._warm
+            solver = self._loose if loose and self._loose is not None else self._warm
             args |= dict(x0=np.clip(y0, lbx, ubx), lam_g0=lg0, lam_x0=lx0)
         else:
             solver = self._cold

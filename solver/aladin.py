@@ -91,6 +91,14 @@ class AladinSettings:
     # cost deviation (3.5e-8). None: off (the condensed and interior coordinators' steps
     # do not bring the Hessians here, so it is off for them).
     model_eps: float | None = 1e-8
+    # Inexact local solves: while the consensus violation is above loose_above (and at a
+    # warm MPC step's first iteration), the areas' warm IPOPT solves stop at tol loose_tol
+    # instead of the ipopt settings' 1e-10, and no stopping test counts on such an
+    # iteration. Measured on the lebanon13 day (96 steps): IPOPT iterations per ALADIN
+    # iteration (both areas) 17.1 -> 13.8, the same 3.78 ALADIN iterations a step and cost
+    # deviation (3.5e-8). None: every solve to the ipopt settings' tol.
+    loose_tol: float | None = 1e-5
+    loose_above: float = 1e-5
     max_iter: int = 50
     alpha: tuple[float, float, float] = (1.0, 1.0, 1.0)  # a1 (y - z), a2 dy, a3 lambda
     # Step-size rule for hard cases: "full" (the paper's full steps, alpha as given) or
@@ -461,11 +469,13 @@ class DistributedSolver:
         cost_scale: float | None = None,
         sigma_uncoupled: float = 1.0,
         prox_admittance_power: float = 0.0,
+        loose_tol: float | None = None,
     ) -> None:
         """``sigma_uncoupled``: weight of the proximal term on the variables no consensus row
         touches (ALADIN keeps 1; ADMM drops it, as consensus ADMM has none);
         ``prox_admittance_power``: the consensus variables' weight is
-        :func:`admittance_weight` of their rows (ADMM keeps 0: weight 1)."""
+        :func:`admittance_weight` of their rows (ADMM keeps 0: weight 1); ``loose_tol``:
+        the agents' IPOPT tol for the warm solves asked to be loose (None: none are)."""
         self.net, self.T, self.dt_h = net, T, dt_h
         check_area_map(net)
         self.fixed_scale = cost_scale
@@ -483,7 +493,7 @@ class DistributedSolver:
             np.maximum.at(sig, coo.col, weight[coo.row])
         builders = [
             (
-                AgentSpec(area, net, buses, T, dt_h, ipopt),
+                AgentSpec(area, net, buses, T, dt_h, ipopt, loose_tol),
                 p.consensus[i][self.rows_of[i]],
                 sigma[i],
             )
@@ -601,7 +611,8 @@ class AladinSolver(DistributedSolver):
                 f"coordinator {s.coordinator!r}: 'auto', 'full', 'condensed' or 'interior'")
         condense.check_convexify(s.convexify)
         super().__init__(net, T, dt_h, s.ipopt, executor, ray_address, cost_scale or s.cost_scale,
-                         prox_admittance_power=s.prox_admittance_power)
+                         prox_admittance_power=s.prox_admittance_power,
+                         loose_tol=s.loose_tol)
         if s.coordinator == "auto":
             n_vars = sum(m.layout.n for m in self.part.models)
             self.settings = s = replace(
@@ -639,7 +650,11 @@ class AladinSolver(DistributedSolver):
         for it in range(1, s.max_iter + 1):
             t0 = time.perf_counter()
             light = s.coordinator != "full"
-            args = [(lam[self.rows_of[i]], z[i], rho, True, light) for i in range(len(p.areas))]
+            # Far from consensus (and at a warm step's first iteration, before it is known)
+            # the local solves need not be exact: the coordinator's step corrects them.
+            loose = s.loose_tol is not None and (it == 1 or cons_viol > s.loose_above)
+            args = [(lam[self.rows_of[i]], z[i], rho, True, light, loose)
+                    for i in range(len(p.areas))]
             steps = self.pool.call("step", args)
             t_local = time.perf_counter() - t0
             if any(st.status != "optimal" for st in steps):
@@ -668,6 +683,8 @@ class AladinSolver(DistributedSolver):
                     dual_residual=dual, rho=rho, mu=mu,
                     step_norm=float(max(np.max(np.abs(d)) for d in dy)), step_size=damp,
                     model_change=model,
+                    local_tol=s.loose_tol if loose else s.ipopt.tol,
+                    ipopt_iterations=float(sum(st.iterations for st in steps)),
                     local_seconds=t_local + self._area_wall, qp_seconds=t_qp,
                     local_max_seconds=max(st.seconds for st in steps) + self._area_seconds,
                     qp_rounds=self._rounds,
@@ -686,7 +703,8 @@ class AladinSolver(DistributedSolver):
                        and all(h["consensus_violation"] <= s.eps for h in last)
                        and max(objs) - min(objs) <= s.plateau_rel * max(abs(obj), 1.0))
             flat = s.model_eps is not None and model is not None and model <= s.model_eps
-            if cons_viol <= s.eps and (small_dual or step_norm <= s.step_eps or plateau or flat):
+            if (cons_viol <= s.eps and not loose
+                    and (small_dual or step_norm <= s.step_eps or plateau or flat)):
                 status = "optimal"
                 break
             if s.step_rule == "damped":

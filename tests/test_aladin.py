@@ -209,6 +209,40 @@ def test_an_mpc_steps_first_local_solves_start_from_the_last_step_shifted():
     assert nxt.iterations < res.iterations  # warm: 4 against 13 from a cold start
 
 
+def test_local_solves_are_loose_only_far_from_consensus_and_never_at_the_stop():
+    """Over a few lebanon13 MPC steps (warm): a step's first iteration and those after a
+    consensus violation above ``loose_above`` solve the areas to ``loose_tol``, the others
+    (the last, where it stops, among them) to the ipopt settings' tol. The loose solves
+    take fewer IPOPT iterations, and each step meets the centralized solve, and the
+    all-exact run's objective, as closely as with every solve exact."""
+    net = load_case("lebanon13")
+    prof = read_profiles(case_profiles_path("lebanon13"), net)
+    inps = [window(net, prof, k, 5) for k in range(96, 100)]
+    runs = {}
+    for name, conf in (("loose", AladinSettings()), ("exact", AladinSettings(loose_tol=None))):
+        with AladinSolver(net, 5, inps[0].dt_h, conf) as solver:
+            res, runs[name] = None, []
+            for inp in inps:
+                res = solver.solve(inp, None if res is None else solver.shifted(res))
+                runs[name].append(res)
+    s = AladinSettings()
+    for res, inp in zip(runs["loose"], inps, strict=True):
+        tols = [h["local_tol"] for h in res.history]
+        viol = [h["consensus_violation"] for h in res.history]
+        assert tols == [s.loose_tol if i == 0 or viol[i - 1] > s.loose_above else s.ipopt.tol
+                        for i in range(len(tols))]
+        assert tols[-1] == s.ipopt.tol
+        assert_matches_centralized(res, CentralizedSolver(net, 5, inp.dt_h).solve(inp))
+    for a, b in zip(runs["loose"], runs["exact"], strict=True):
+        assert abs(a.objective - b.objective) <= 1e-7 * abs(b.objective)
+        assert all(h["local_tol"] == s.ipopt.tol for h in b.history)
+
+    def ipopt_iterations(name: str) -> float:
+        return sum(h["ipopt_iterations"] for r in runs[name][1:] for h in r.history)
+
+    assert ipopt_iterations("loose") < 0.9 * ipopt_iterations("exact")
+
+
 def test_the_coordination_qps_working_set_moves_one_interval_with_an_mpc_step():
     """The last step's final working set, shifted like the variables: a bound held at
     interval k + 1 is held at k in the next step's first QP (the last interval kept), and
