@@ -790,7 +790,12 @@ class AladinSolver(DistributedSolver):
         # Near convergence the active set settles, so the last one is usually right.
         qp = _Qp(m_rows, j_eq, h, u, a, grad, y, lam, mu, lbg[eq] - gv[eq], m_lo, m_hi, fixed,
                  base, _Kkt(h, u, a, j_eq, m_rows, mu))
-        guess = self._qp_guess(qp)
+        # Without a last working set (a cold solve's first QP) the rows near their limits
+        # are a poor guess: a convex QP goes to PIQP at once (on the 1,000-bus feeder the
+        # guessing rounds took 3 KKT solves, 2 of them singular and solved again whole).
+        last = self._last_work
+        fresh = last is None or last[0].size != m_lo.size
+        guess = None if fresh and flip else self._qp_guess(qp)
         if guess is None:
             # An interior-point solve of the convex QP (flipped Hessians) finds its active set
             # in one go, which the exact KKT solve of the guess then confirms and polishes.
