@@ -93,12 +93,16 @@ class AladinSettings:
     model_eps: float | None = 1e-8
     # Inexact local solves: while the consensus violation is above loose_above (and at a
     # warm MPC step's first iteration), the areas' warm IPOPT solves stop at tol loose_tol
-    # instead of the ipopt settings' 1e-10, and no stopping test counts on such an
-    # iteration. Measured on the lebanon13 day (96 steps): IPOPT iterations per ALADIN
-    # iteration (both areas) 17.1 -> 13.8, the same 3.78 ALADIN iterations a step and cost
-    # deviation (3.5e-8). None: every solve to the ipopt settings' tol.
+    # instead of the ipopt settings' 1e-10; such an iteration's QP is the convexified one
+    # (its rows near their limits are known only to loose_tol: case300 in 8 areas ran the
+    # exact QP's primal active-set method 500 rounds unsettled from such a guess), and no
+    # stopping test counts on it. Measured on the lebanon13 day (96 steps): IPOPT
+    # iterations per local solve 8.6 -> 7.5, the same 3.8 ALADIN iterations a step and
+    # cost deviation (3.5e-8); case300 in 8 areas (T = 1) 19 iterations either way. With
+    # loose_above 1e-5 / 1e-4: 6.7 / 7.0 IPOPT iterations, but 4.1 / 4.0 ALADIN iterations
+    # a step, and 24 / 21 on case300. None: every solve to the ipopt settings' tol.
     loose_tol: float | None = 1e-5
-    loose_above: float = 1e-5
+    loose_above: float = 1e-3
     max_iter: int = 50
     alpha: tuple[float, float, float] = (1.0, 1.0, 1.0)  # a1 (y - z), a2 dy, a3 lambda
     # Step-size rule for hard cases: "full" (the paper's full steps, alpha as given) or
@@ -324,10 +328,13 @@ class _Kkt:
     """
 
     KAPPA_WHOLE = 1e8  # -eps kappa then moves a row by 1e-4
-    # SuperLU's column ordering: minimum degree on A'A. With the low-rank columns, the
-    # 1,000-bus feeder's first KKT matrix (23,566 rows) factors in 0.57 s with 5.6 M
-    # entries in L + U; COLAMD, the default, took 1.5 s and 14 M (MMD on A' + A: 128 s).
-    ORDERING = "MMD_ATA"
+    # SuperLU's column ordering: COLAMD (its default), and from ORDERING_FROM rows minimum
+    # degree on A'A. With the low-rank columns, the 1,000-bus feeder's first KKT matrix
+    # (23,566 rows) factors in 0.57 s with 5.6 M entries in L + U by MMD_ATA; COLAMD took
+    # 1.5 s and 14 M (MMD on A' + A: 128 s). Below, MMD_ATA's own cost shows: case300 in 8
+    # areas at T = 1 (1,609 rows) 27 ms against 13 ms, case1354pegase (6,775) 0.70 s
+    # against 0.53 s; the 300-bus feeder at T = 5 (6,484) the same.
+    ORDERING_FROM = 15000
 
     def __init__(self, h: sp.spmatrix, u: sp.spmatrix, a: sp.spmatrix, j_eq: sp.spmatrix,
                  m_rows: sp.csr_matrix, mu: np.ndarray) -> None:
@@ -423,7 +430,8 @@ class _Kkt:
             with warnings.catch_warnings():
                 warnings.simplefilter("error", spla.MatrixRankWarning)
                 try:
-                    sol = spla.spsolve(kkt, b, permc_spec=self.ORDERING)
+                    sol = spla.spsolve(kkt, b, permc_spec="MMD_ATA" if dim >= self.ORDERING_FROM
+                                       else "COLAMD")
                     if np.all(np.isfinite(sol)):
                         return sol
                 except (RuntimeError, spla.MatrixRankWarning):
@@ -668,7 +676,7 @@ class AladinSolver(DistributedSolver):
             dual = rho * max(float(np.max(np.abs(sig * (y - zi))))
                              for y, zi, sig in zip(ys, z, self.sigma, strict=True))
             t1 = time.perf_counter()
-            dy, lam_qp, kappa = self._coordinate(steps, ys, lam, mu, cons_viol)
+            dy, lam_qp, kappa = self._coordinate(steps, ys, lam, mu, cons_viol, loose)
             t_qp = time.perf_counter() - t1 - self._area_wall
             obj = sum(st.f for st in steps)
             # (the condensed and interior coordinators' light steps leave the Hessians with
@@ -727,7 +735,7 @@ class AladinSolver(DistributedSolver):
     # ------------------------------------------------------------------------------
     def _coordinate(
         self, steps: list[LocalStep], ys: list[np.ndarray], lam: np.ndarray, mu: float,
-        cons_viol: float,
+        cons_viol: float, loose: bool = False,
     ) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray]]:
         """The coordination QP, with its limits handled by active sets over sparse KKT solves.
 
@@ -748,7 +756,10 @@ class AladinSolver(DistributedSolver):
         problem decides, not in the local steps.
         """
         s = self.settings
-        flip = cons_viol > s.flip_until
+        # Loose local solutions (``AladinSettings.loose_tol``) keep the convexified QP: its
+        # rows near their limits are only known to the loose tol, and the exact QP's primal
+        # active-set method ran 500 rounds unsettled from such a guess (case300, 8 areas).
+        flip = cons_viol > s.flip_until or loose
         mu = mu * self.mu_weight
         self._area_wall, self._area_seconds, self._rounds = 0.0, 0.0, 0
         if s.coordinator in ("condensed", "interior"):
