@@ -331,10 +331,11 @@ class _Kkt:
     # SuperLU's column ordering: COLAMD (its default), and from ORDERING_FROM rows minimum
     # degree on A'A. With the low-rank columns, the 1,000-bus feeder's first KKT matrix
     # (23,566 rows) factors in 0.57 s with 5.6 M entries in L + U by MMD_ATA; COLAMD took
-    # 1.5 s and 14 M (MMD on A' + A: 128 s). Below, MMD_ATA's own cost shows: case300 in 8
-    # areas at T = 1 (1,609 rows) 27 ms against 13 ms, case1354pegase (6,775) 0.70 s
-    # against 0.53 s; the 300-bus feeder at T = 5 (6,484) the same.
-    ORDERING_FROM = 15000
+    # 1.5 s and 14 M (MMD on A' + A: 128 s). case1354pegase's (6,775 rows): the first
+    # alone 0.70 s against 0.53 s, but its first 6 QPs 22.9 s against 28.8 s with COLAMD.
+    # Below, MMD_ATA's own cost shows: case300 in 8 areas at T = 1 (1,609 rows) 27 ms
+    # against 13 ms.
+    ORDERING_FROM = 5000
 
     def __init__(self, h: sp.spmatrix, u: sp.spmatrix, a: sp.spmatrix, j_eq: sp.spmatrix,
                  m_rows: sp.csr_matrix, mu: np.ndarray) -> None:
@@ -1050,7 +1051,10 @@ class AladinSolver(DistributedSolver):
 
         m_rows, j_eq, h, u, a, grad, y, lam, mu, r_eq, m_lo, m_hi, fixed, _, _ = qp
         n, r = h.shape[0], u.shape[1]
-        # With the Hessian's low-rank part as unknowns w = u' dy (cost 1/2 |w|^2).
+        # With the Hessian's low-rank part as unknowns w = u' dy (cost 1/2 |w|^2). P is then
+        # indefinite in (dy, w) where h is -h_i's part, but the QP is convex on the rows
+        # w = u' dy, and PIQP's regularized KKT steps solve it (the 1,000-bus feeder's and
+        # case1354pegase's flipped QPs in 22-28 iterations, as with the dense flip).
         p_mat = sp.block_diag([sp.triu(h + a.T @ sp.diags(mu) @ a), sp.identity(r)],
                               format="csc")
         c = np.r_[grad + a.T @ (lam + mu * (a @ y)), np.zeros(r)]
