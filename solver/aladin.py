@@ -360,8 +360,11 @@ class _Kkt:
         the whole KKT system's: [dy, consensus, J_eq multipliers, act's multipliers]."""
         ext, base = self.ext, self.base
         rhs = np.r_[rhs[:ext], np.zeros(base - ext), rhs[ext:]]  # w's rows: w - u' dy = 0
+        def without_w(sol: np.ndarray) -> np.ndarray:
+            return np.r_[sol[:ext], sol[base:]]
+
         try:
-            sol = np.r_[(got := self._reduced(act, rhs))[:ext], got[base:]]
+            sol = without_w(self._reduced(act, rhs))
             if np.max(np.abs(sol[self.n + self.nc :]), initial=0.0) <= self.KAPPA_WHOLE:
                 return sol
         except RuntimeError:  # singular even regularized: the whole system's -eps may hold
@@ -369,8 +372,7 @@ class _Kkt:
         rows, cols, vals = self._with_rows(act)
         dim = base + act.size
         kkt0 = sp.csc_matrix((vals, (rows, cols)), shape=(dim, dim))
-        sol = self._factored(kkt0, rhs, self.n)
-        return np.r_[sol[:ext], sol[base:]]
+        return without_w(self._factored(kkt0, rhs, self.n))
 
     def _with_rows(self, act: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The matrix's entries with the rows ``act`` of M added (both triangles, -eps I)."""
@@ -805,17 +807,16 @@ class AladinSolver(DistributedSolver):
         # Without a last working set (a cold solve's first QP) the rows near their limits
         # are a poor guess: a convex QP goes to PIQP at once (on the 1,000-bus feeder the
         # guessing rounds took 3 KKT solves, 2 of them singular and solved again whole).
-        last = self._last_work
-        fresh = last is None or last[0].size != m_lo.size
-        guess = None if fresh and flip else self._qp_guess(qp)
+        guess = self._qp_guess(qp, from_limits=not flip)
         if guess is None:
             # An interior-point solve of the convex QP (flipped Hessians) finds its active set
             # in one go, which the exact KKT solve of the guess then confirms and polishes.
             # Once the Hessians are no longer flipped, the flipped QP's active set is still
             # a guess worth one PIQP solve before the primal active-set method's rounds.
+            convex = qp
             if not flip:
                 h_c, u_c = hessian(s.convexify)
-            convex = qp if flip else qp._replace(h=h_c, u=u_c)
+                convex = qp._replace(h=h_c, u=u_c)
             start = self._qp_interior(convex, ineq.size)
             if start is not None:
                 self._last_work = start
@@ -971,14 +972,19 @@ class AladinSolver(DistributedSolver):
             return exact
         return [o[0] for o in out], lam_qp, [o[1] for o in out]
 
-    def _qp_guess(self, qp: _Qp) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    def _qp_guess(
+        self, qp: _Qp, from_limits: bool = True
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """A few primal-dual active-set rounds (add the violated rows, drop the wrong-sign
-        ones) from the last QP's final working set. The first working set whose solution
+        ones) from the last QP's final working set, or without one from the rows near their
+        limits (None at once unless ``from_limits``). The first working set whose solution
         meets the KKT conditions (feasible, multipliers of the right sign) is the QP's
         solution; None if none is found quickly (the primal method then takes over)."""
         m_rows, m_lo, m_hi, fixed = qp.m_rows, qp.m_lo, qp.m_hi, qp.fixed
         last = self._last_work
         if last is None or last[0].size != m_lo.size:
+            if not from_limits:
+                return None
             last = self._near_limits(qp)
         work_lo, work_hi = last[0] | fixed, last[1] & ~fixed & ~last[0]
         for _round in range(self.settings.qp_guess_rounds):
