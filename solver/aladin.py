@@ -1056,23 +1056,30 @@ class AladinSolver(DistributedSolver):
         import piqp
 
         m_rows, j_eq, h, u, a, grad, y, lam, mu, r_eq, m_lo, m_hi, fixed, _, _ = qp
-        n, r = h.shape[0], u.shape[1]
-        # With the Hessian's low-rank part as unknowns w = u' dy (cost 1/2 |w|^2). P is then
-        # indefinite in (dy, w) where h is -h_i's part, but the QP is convex on the rows
+        n, r, nc = h.shape[0], u.shape[1], a.shape[0]
+        # Unknowns (dy, w, s). With the Hessian's low-rank part as w = u' dy (cost 1/2 |w|^2)
+        # P is indefinite in (dy, w) where h is -h_i's part, but the QP is convex on the rows
         # w = u' dy, and PIQP's regularized KKT steps solve it (the 1,000-bus feeder's and
-        # case1354pegase's flipped QPs in 22-28 iterations, as with the dense flip).
-        p_mat = sp.block_diag([sp.triu(h + a.T @ sp.diags(mu) @ a), sp.identity(r)],
-                              format="csc")
-        c = np.r_[grad + a.T @ (lam + mu * (a @ y)), np.zeros(r)]
+        # case1354pegase's flipped QPs in 22-28 iterations, as with the dense flip). The
+        # consensus slack s = A (y + dy) is an unknown of its own, with mu on P's diagonal:
+        # substituted (mu A'A added to h) it made P's entries 1e9 once mu reached 1e6, and
+        # PIQP stopped at its iteration limit with a dual residual of 50-1,300
+        # (case1354pegase from ALADIN's iteration 11 on; each failure then cost the primal
+        # active-set method 26-200 rounds, up to 75 s); with s, the same QPs in 27-30.
+        p_mat = sp.block_diag([sp.triu(h), sp.identity(r), sp.diags(mu)], format="csc")
+        c = np.r_[grad, np.zeros(r), lam]
         lim = np.flatnonzero(np.isfinite(m_lo[:n_ineq]) | np.isfinite(m_hi[:n_ineq]))
-        a_eq = sp.bmat([[j_eq, None], [u.T, -sp.identity(r)]], format="csc") if r else j_eq
-        g_mat = sp.hstack([m_rows[lim], sp.csr_matrix((lim.size, r))], format="csc")
-        free = np.full(r, np.inf)
+        zero = sp.csr_matrix
+        a_eq = sp.vstack([sp.hstack([j_eq, zero((j_eq.shape[0], r + nc))]),
+                          sp.hstack([u.T, -sp.identity(r), zero((r, nc))]),
+                          sp.hstack([a, zero((nc, r)), -sp.identity(nc)])], format="csc")
+        g_mat = sp.hstack([m_rows[lim], sp.csr_matrix((lim.size, r + nc))], format="csc")
+        free = np.full(r + nc, np.inf)
         solver = piqp.SparseSolver()
         solver.settings.verbose = False
         solver.settings.eps_abs = solver.settings.eps_rel = 1e-9
         solver.settings.max_iter = 100
-        solver.setup(p_mat, c, sp.csc_matrix(a_eq), np.r_[r_eq, np.zeros(r)], g_mat,
+        solver.setup(p_mat, c, a_eq, np.r_[r_eq, np.zeros(r), -(a @ y)], g_mat,
                      m_lo[lim], m_hi[lim], np.r_[m_lo[n_ineq:], -free],
                      np.r_[m_hi[n_ineq:], free])
         status = solver.solve()
