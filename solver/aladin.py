@@ -662,8 +662,10 @@ class AladinSolver(DistributedSolver):
             t0 = time.perf_counter()
             light = s.coordinator != "full"
             # Far from consensus (and at a warm step's first iteration, before it is known)
-            # the local solves need not be exact: the coordinator's step corrects them.
-            loose = s.loose_tol is not None and (it == 1 or cons_viol > s.loose_above)
+            # the local solves need not be exact: the coordinator's step corrects them. A
+            # cold solve's first local solves start cold, to the ipopt settings' tol.
+            loose = (s.loose_tol is not None and (it > 1 or warm is not None)
+                     and cons_viol > s.loose_above)
             args = [(lam[self.rows_of[i]], z[i], rho, True, light, loose)
                     for i in range(len(p.areas))]
             steps = self.pool.call("step", args)
@@ -778,11 +780,13 @@ class AladinSolver(DistributedSolver):
             but for "flip", whose dense blocks come as sparse plus low rank)."""
             if how == "flip":
                 parts = [condense.flip_split(st.hess, s.hess_floor) for st in steps]
-                return (_block_diag([p[0] for p in parts]).tocsc(),
-                        _block_diag([p[1] for p in parts]).tocsc())
-            h = _block_diag([condense.convexified(st.hess, how, s.hess_floor)
-                             for st in steps]).tocsc()
-            return h, sp.csc_matrix((h.shape[0], 0))
+                h = _block_diag([p[0] for p in parts]).tocsc()
+                u = _block_diag([p[1] for p in parts]).tocsc()
+            else:
+                h = _block_diag([condense.convexified(st.hess, how, s.hess_floor)
+                                 for st in steps]).tocsc()
+                u = sp.csc_matrix((h.shape[0], 0))
+            return h, u
 
         h, u = hessian(s.convexify if flip else None)
         a = self.consensus
@@ -813,19 +817,19 @@ class AladinSolver(DistributedSolver):
             # in one go, which the exact KKT solve of the guess then confirms and polishes.
             # Once the Hessians are no longer flipped, the flipped QP's active set is still
             # a guess worth one PIQP solve before the primal active-set method's rounds.
-            convex = qp
+            convex, interior = qp, None
             if not flip:
                 h_c, u_c = hessian(s.convexify)
                 convex = qp._replace(h=h_c, u=u_c)
-            start = self._qp_interior(convex, ineq.size)
-            if start is not None:
-                self._last_work = start
+            interior = self._qp_interior(convex, ineq.size)
+            if interior is not None:
+                self._last_work = interior[:2]
                 guess = self._qp_guess(qp)
         if guess is not None:
             dy, sol, used = guess
             rounds = 0
         else:
-            dy, sol, used, rounds = self._qp_active_set(qp)
+            dy, sol, used, rounds = self._qp_active_set(qp, interior)
         log.debug("coordination QP: %d active-set rounds", rounds)
         lam_qp = lam + mu * (a @ (y + dy))  # the QP multipliers of the consensus rows
         kappa_g = np.zeros(n_g)
@@ -1050,9 +1054,12 @@ class AladinSolver(DistributedSolver):
         k_m[act] = sol[qp.base :]
         return np.where(work_lo & ~qp.fixed, k_m, 0.0) - np.where(work_hi, k_m, 0.0)
 
-    def _qp_interior(self, qp: _Qp, n_ineq: int) -> tuple[np.ndarray, np.ndarray] | None:
+    def _qp_interior(
+        self, qp: _Qp, n_ineq: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """The active set of the convex coordination QP from PIQP (an interior-point QP
-        solver), as (lower, upper) masks over the rows of M; None if PIQP fails."""
+        solver), as (lower, upper) masks over the rows of M, and its solution dy; None if
+        PIQP fails."""
         import piqp
 
         m_rows, j_eq, h, u, a, grad, y, lam, mu, r_eq, m_lo, m_hi, fixed, _, _ = qp
@@ -1078,7 +1085,13 @@ class AladinSolver(DistributedSolver):
         solver = piqp.SparseSolver()
         solver.settings.verbose = False
         solver.settings.eps_abs = solver.settings.eps_rel = 1e-9
-        solver.settings.max_iter = 100
+        # The cost scaled too, and more equilibration rounds than PIQP's 10: with the slack
+        # unknowns case2869pegase's second QP (mu 2e3, 10,269 variables) stopped at 100
+        # iterations (dual residual 18) without the cost's scaling and took 24 with it;
+        # its third took 121 with 10 rounds, 58 with 30.
+        solver.settings.preconditioner_scale_cost = True
+        solver.settings.preconditioner_iter = 30
+        solver.settings.max_iter = 300
         solver.setup(p_mat, c, a_eq, np.r_[r_eq, np.zeros(r), -(a @ y)], g_mat,
                      m_lo[lim], m_hi[lim], np.r_[m_lo[n_ineq:], -free],
                      np.r_[m_hi[n_ineq:], free])
@@ -1094,15 +1107,26 @@ class AladinSolver(DistributedSolver):
         # Complementarity: at each limit either the slack or the multiplier is ~0.
         act_lo = fixed | (z_lo > v - m_lo)
         act_hi = ~act_lo & (z_hi > m_hi - v)
-        return act_lo, act_hi
+        return act_lo, act_hi, res.x[:n].copy()
 
-    def _qp_active_set(self, qp: _Qp) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-        """The primal active-set method from the rows within ``active_tol`` of a limit."""
+    def _qp_active_set(
+        self, qp: _Qp, start: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """The primal active-set method from ``start`` (a working set's lower and upper
+        masks and a point of the QP's feasible set on them: PIQP's solution of the QP, or
+        of its convexified copy, which has the same rows), else from dy = 0 with the rows
+        within ``active_tol`` of a limit. From PIQP's solution of the convexified QP:
+        case1354pegase's first exact QP (ALADIN's iteration 14) 132 rounds instead of 140,
+        case2869pegase's (16 areas, iteration 17) 293 rounds in 22 s; before the PIQP
+        fixes it had run 7.4 minutes from the limits and thrown consensus back to 2e-3."""
         m_rows, m_lo, m_hi = qp.m_rows, qp.m_lo, qp.m_hi
         s = self.settings
         n = qp.h.shape[0]
-        work_lo, work_hi = self._near_limits(qp)
-        dy = np.zeros(n)
+        if start is None:
+            (work_lo, work_hi), dy = self._near_limits(qp), np.zeros(n)
+        else:
+            work_lo, work_hi, dy = start[0] | qp.fixed, start[1] & ~qp.fixed, start[2]
+            work_hi &= ~work_lo
         sol = np.zeros(0)
         used = np.zeros(0, dtype=int)
         for _round in range(s.qp_max_rounds):

@@ -210,7 +210,7 @@ def test_an_mpc_steps_first_local_solves_start_from_the_last_step_shifted():
 
 
 def test_local_solves_are_loose_only_far_from_consensus_and_never_at_the_stop():
-    """Over a few lebanon13 MPC steps (warm): a step's first iteration and those after a
+    """Over a few lebanon13 MPC steps: a warm step's first iteration and those after a
     consensus violation above ``loose_above`` solve the areas to ``loose_tol``, the others
     (the last, where it stops, among them) to the ipopt settings' tol. The loose solves
     take fewer IPOPT iterations, and each step meets the centralized solve, and the
@@ -226,11 +226,13 @@ def test_local_solves_are_loose_only_far_from_consensus_and_never_at_the_stop():
                 res = solver.solve(inp, None if res is None else solver.shifted(res))
                 runs[name].append(res)
     s = AladinSettings()
-    for res, inp in zip(runs["loose"], inps, strict=True):
+    for j, (res, inp) in enumerate(zip(runs["loose"], inps, strict=True)):
         tols = [h["local_tol"] for h in res.history]
         viol = [h["consensus_violation"] for h in res.history]
-        assert tols == [s.loose_tol if i == 0 or viol[i - 1] > s.loose_above else s.ipopt.tol
-                        for i in range(len(tols))]
+        # (the first step is solved cold: its areas' first solves too, to the exact tol)
+        first = s.loose_tol if j > 0 else s.ipopt.tol
+        assert tols == [first if i == 0 else s.loose_tol if viol[i - 1] > s.loose_above
+                        else s.ipopt.tol for i in range(len(tols))]
         assert tols[-1] == s.ipopt.tol
         assert_matches_centralized(res, CentralizedSolver(net, 5, inp.dt_h).solve(inp))
     for a, b in zip(runs["loose"], runs["exact"], strict=True):
