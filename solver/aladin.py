@@ -1001,9 +1001,12 @@ class AladinSolver(DistributedSolver):
             drop = self._wrong_sign(qp, sol, act, work_lo, work_hi) > 1e-12
             if not (add_lo.any() or add_hi.any() or drop.any()):
                 self._last_work = (work_lo, work_hi)
+                log.debug("coordination QP: working set confirmed in %d rounds", _round + 1)
                 return dy, sol, act
             work_lo = (work_lo & ~drop) | add_lo
             work_hi = (work_hi & ~drop) | add_hi
+            log.debug("coordination QP: guess round %d: %d rows added, %d dropped", _round + 1,
+                      int(add_lo.sum() + add_hi.sum()), int(drop.sum()))
         return None
 
     def _shifted_work(self, ineq: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -1054,50 +1057,66 @@ class AladinSolver(DistributedSolver):
         k_m[act] = sol[qp.base :]
         return np.where(work_lo & ~qp.fixed, k_m, 0.0) - np.where(work_hi, k_m, 0.0)
 
+    # PIQP's ways to the convex coordination QP, tried in turn (``_qp_interior``): the
+    # consensus slack as unknowns with the cost scaled too, then substituted (mu A'A added
+    # to the Hessian) with PIQP's default scaling. Neither solves every QP: substituted,
+    # P's entries reach 1e9 once mu is 1e6, and case1354pegase's QPs from ALADIN's
+    # iteration 11 stopped at the iteration limit (dual residual 50-4,300), which cost the
+    # primal active-set method 26-200 rounds each (up to 94 s); with the slack unknowns
+    # they take 27-30 iterations, but case2869pegase's third QP (mu 4e3) took 121, which
+    # the substituted form solves in 28. Solved ones take 22-58 iterations.
+    PIQP_FORMS = (("slack", True), ("substituted", False))
+    PIQP_MAX_ITER = 60
+
     def _qp_interior(
         self, qp: _Qp, n_ineq: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """The active set of the convex coordination QP from PIQP (an interior-point QP
         solver), as (lower, upper) masks over the rows of M, and its solution dy; None if
-        PIQP fails."""
+        PIQP fails in each of ``PIQP_FORMS``."""
         import piqp
 
         m_rows, j_eq, h, u, a, grad, y, lam, mu, r_eq, m_lo, m_hi, fixed, _, _ = qp
         n, r, nc = h.shape[0], u.shape[1], a.shape[0]
-        # Unknowns (dy, w, s). With the Hessian's low-rank part as w = u' dy (cost 1/2 |w|^2)
-        # P is indefinite in (dy, w) where h is -h_i's part, but the QP is convex on the rows
+        # With the Hessian's low-rank part as unknowns w = u' dy (cost 1/2 |w|^2), P is
+        # indefinite in (dy, w) where h is -h_i's part, but the QP is convex on the rows
         # w = u' dy, and PIQP's regularized KKT steps solve it (the 1,000-bus feeder's and
-        # case1354pegase's flipped QPs in 22-28 iterations, as with the dense flip). The
-        # consensus slack s = A (y + dy) is an unknown of its own, with mu on P's diagonal:
-        # substituted (mu A'A added to h) it made P's entries 1e9 once mu reached 1e6, and
-        # PIQP stopped at its iteration limit with a dual residual of 50-1,300
-        # (case1354pegase from ALADIN's iteration 11 on; each failure then cost the primal
-        # active-set method 26-200 rounds, up to 75 s); with s, the same QPs in 27-30.
-        p_mat = sp.block_diag([sp.triu(h), sp.identity(r), sp.diags(mu)], format="csc")
-        c = np.r_[grad, np.zeros(r), lam]
+        # case1354pegase's flipped QPs in 22-28 iterations, as with the dense flip).
         lim = np.flatnonzero(np.isfinite(m_lo[:n_ineq]) | np.isfinite(m_hi[:n_ineq]))
         zero = sp.csr_matrix
-        a_eq = sp.vstack([sp.hstack([j_eq, zero((j_eq.shape[0], r + nc))]),
-                          sp.hstack([u.T, -sp.identity(r), zero((r, nc))]),
-                          sp.hstack([a, zero((nc, r)), -sp.identity(nc)])], format="csc")
-        g_mat = sp.hstack([m_rows[lim], sp.csr_matrix((lim.size, r + nc))], format="csc")
-        free = np.full(r + nc, np.inf)
-        solver = piqp.SparseSolver()
-        solver.settings.verbose = False
-        solver.settings.eps_abs = solver.settings.eps_rel = 1e-9
-        # The cost scaled too, and more equilibration rounds than PIQP's 10: with the slack
-        # unknowns case2869pegase's second QP (mu 2e3, 10,269 variables) stopped at 100
-        # iterations (dual residual 18) without the cost's scaling and took 24 with it;
-        # its third took 121 with 10 rounds, 58 with 30.
-        solver.settings.preconditioner_scale_cost = True
-        solver.settings.preconditioner_iter = 30
-        solver.settings.max_iter = 300
-        solver.setup(p_mat, c, a_eq, np.r_[r_eq, np.zeros(r), -(a @ y)], g_mat,
-                     m_lo[lim], m_hi[lim], np.r_[m_lo[n_ineq:], -free],
-                     np.r_[m_hi[n_ineq:], free])
-        status = solver.solve()
-        log.debug("PIQP: %s in %d iterations", status, solver.result.info.iter)
-        if status != piqp.PIQP_SOLVED:
+        x_lo, x_hi = m_lo[n_ineq:], m_hi[n_ineq:]
+        for form, scale_cost in self.PIQP_FORMS:
+            if form == "slack":  # unknowns (dy, w, s), s = A (y + dy)
+                extra = r + nc
+                p_mat = sp.block_diag([sp.triu(h), sp.identity(r), sp.diags(mu)], format="csc")
+                c = np.r_[grad, np.zeros(r), lam]
+                a_eq = sp.vstack([sp.hstack([j_eq, zero((j_eq.shape[0], extra))]),
+                                  sp.hstack([u.T, -sp.identity(r), zero((r, nc))]),
+                                  sp.hstack([a, zero((nc, r)), -sp.identity(nc)])],
+                                 format="csc")
+                b_eq = np.r_[r_eq, np.zeros(r), -(a @ y)]
+            else:  # unknowns (dy, w)
+                extra = r
+                p_mat = sp.block_diag([sp.triu(h + a.T @ sp.diags(mu) @ a), sp.identity(r)],
+                                      format="csc")
+                c = np.r_[grad + a.T @ (lam + mu * (a @ y)), np.zeros(r)]
+                a_eq = sp.vstack([sp.hstack([j_eq, zero((j_eq.shape[0], r))]),
+                                  sp.hstack([u.T, -sp.identity(r)])], format="csc")
+                b_eq = np.r_[r_eq, np.zeros(r)]
+            g_mat = sp.hstack([m_rows[lim], zero((lim.size, extra))], format="csc")
+            free = np.full(extra, np.inf)
+            solver = piqp.SparseSolver()
+            solver.settings.verbose = False
+            solver.settings.eps_abs = solver.settings.eps_rel = 1e-9
+            solver.settings.preconditioner_scale_cost = scale_cost
+            solver.settings.max_iter = self.PIQP_MAX_ITER
+            solver.setup(p_mat, c, a_eq, b_eq, g_mat, m_lo[lim], m_hi[lim],
+                         np.r_[x_lo, -free], np.r_[x_hi, free])
+            status = solver.solve()
+            log.debug("PIQP (%s): %s in %d iterations", form, status, solver.result.info.iter)
+            if status == piqp.PIQP_SOLVED:
+                break
+        else:
             return None
         res = solver.result
         v = m_rows @ res.x[:n]
