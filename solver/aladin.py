@@ -1128,6 +1128,8 @@ class AladinSolver(DistributedSolver):
         act_hi = ~act_lo & (z_hi > m_hi - v)
         return act_lo, act_hi, res.x[:n].copy()
 
+    DROP_SHARE = 0.5
+
     def _qp_active_set(
         self, qp: _Qp, start: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
@@ -1168,10 +1170,15 @@ class AladinSolver(DistributedSolver):
                 continue
             dy = dy + p
             wrong = self._wrong_sign(qp, sol, used, work_lo, work_hi)
-            j = int(np.argmax(wrong))
-            if wrong[j] <= 1e-12:
+            worst = float(np.max(wrong, initial=0.0))
+            if worst <= 1e-12:
                 break
-            work_lo[j] = work_hi[j] = False
+            # Every row whose multiplier is within DROP_SHARE of the most wrong one goes:
+            # the horizon's intervals and the areas are alike, and their rows' multipliers
+            # with them (case1354pegase at T = 5 from PIQP's point: one row a round was
+            # not settled in 500 rounds, 132 at T = 1).
+            drop = wrong >= self.DROP_SHARE * worst
+            work_lo[drop] = work_hi[drop] = False
         if _round == s.qp_max_rounds - 1:
             log.warning("coordination QP: active set not settled in %d rounds", s.qp_max_rounds)
         self._last_work = (work_lo.copy(), work_hi.copy())
