@@ -127,10 +127,14 @@ class AladinSettings:
     # case300 in 8 areas (5,880) 21 and 38 s full, interior not done in 50 minutes; the
     # 1,000-bus feeder (17,205) about 20 s an iteration full, 84 s interior. (Before the
     # elimination, the full QP had not finished its first QP there in 25 minutes, and the
-    # threshold was 5,000.) Above 20,000 (case1354pegase at T = 5: 24,410) nothing is
-    # measured to have finished either way.
+    # threshold was 5,000.) case1354pegase at T = 5 in 8 areas (24,410 variables), since
+    # the PIQP forms and the active-set changes of 2026-12-18: full, 24 iterations and
+    # 663 s (beside another benchmark), gap 1.8e-8; interior, 40 s an interior-point
+    # iteration at step lengths of 1e-3 in its first QP, stopped after 3 (the threshold
+    # was 20,000 until then). The interior coordinator has not finished a case above
+    # 5,000 variables quicker than the full one.
     coordinator: str = "auto"
-    interior_from: int = 20000
+    interior_from: int = 200000
     condensed_rounds: int = 30
     # How the coordinators make the areas' Hessians positive definite while consensus is
     # above flip_until: "flip" (eigenvalues mirrored: exact, but each block of the sparsity
