@@ -784,13 +784,11 @@ class AladinSolver(DistributedSolver):
             but for "flip", whose dense blocks come as sparse plus low rank)."""
             if how == "flip":
                 parts = [condense.flip_split(st.hess, s.hess_floor) for st in steps]
-                h = _block_diag([p[0] for p in parts]).tocsc()
-                u = _block_diag([p[1] for p in parts]).tocsc()
-            else:
-                h = _block_diag([condense.convexified(st.hess, how, s.hess_floor)
-                                 for st in steps]).tocsc()
-                u = sp.csc_matrix((h.shape[0], 0))
-            return h, u
+                return (_block_diag([p[0] for p in parts]).tocsc(),
+                        _block_diag([p[1] for p in parts]).tocsc())
+            h = _block_diag([condense.convexified(st.hess, how, s.hess_floor)
+                             for st in steps]).tocsc()
+            return h, sp.csc_matrix((h.shape[0], 0))
 
         h, u = hessian(s.convexify if flip else None)
         a = self.consensus
@@ -816,12 +814,13 @@ class AladinSolver(DistributedSolver):
         # are a poor guess: a convex QP goes to PIQP at once (on the 1,000-bus feeder the
         # guessing rounds took 3 KKT solves, 2 of them singular and solved again whole).
         guess = self._qp_guess(qp, from_limits=not flip)
+        interior = None  # PIQP's working set and point, the active-set method's start
         if guess is None:
             # An interior-point solve of the convex QP (flipped Hessians) finds its active set
             # in one go, which the exact KKT solve of the guess then confirms and polishes.
             # Once the Hessians are no longer flipped, the flipped QP's active set is still
             # a guess worth one PIQP solve before the primal active-set method's rounds.
-            convex, interior = qp, None
+            convex = qp
             if not flip:
                 h_c, u_c = hessian(s.convexify)
                 convex = qp._replace(h=h_c, u=u_c)
@@ -1140,10 +1139,12 @@ class AladinSolver(DistributedSolver):
         """The primal active-set method from ``start`` (a working set's lower and upper
         masks and a point of the QP's feasible set on them: PIQP's solution of the QP, or
         of its convexified copy, which has the same rows), else from dy = 0 with the rows
-        within ``active_tol`` of a limit. From PIQP's solution of the convexified QP:
-        case1354pegase's first exact QP (ALADIN's iteration 14) 132 rounds instead of 140,
-        case2869pegase's (16 areas, iteration 17) 293 rounds in 22 s; before the PIQP
-        fixes it had run 7.4 minutes from the limits and thrown consensus back to 2e-3."""
+        within ``active_tol`` of a limit. From PIQP's solution of the convexified QP (and
+        dropping several rows a round, below): case1354pegase's first exact QP (ALADIN's
+        iteration 14) 89 rounds at T = 1 instead of 140, 281 at T = 5 instead of 500
+        unsettled; case2869pegase's (16 areas, iteration 17), still one row a round, 293
+        rounds in 22 s, where it had run 7.4 minutes from the limits and thrown consensus
+        back to 2e-3."""
         m_rows, m_lo, m_hi = qp.m_rows, qp.m_lo, qp.m_hi
         s = self.settings
         n = qp.h.shape[0]
