@@ -97,8 +97,14 @@ class AreaAgent:
         ip = spec.ipopt
         self._cold = ca.nlpsol(f"area{spec.area}", "ipopt", nlp, ip.options(warm=False))
         self._warm = ca.nlpsol(f"area{spec.area}w", "ipopt", nlp, ip.options(warm=True))
+        # A loose solve starts from a point off the new problem's optimum (the shifted last
+        # MPC step, or a local solution before the coordinator's step): pushed 1e-9 into
+        # the bounds' interior, IPOPT's first steps were cut to 1e-3 by the fraction to
+        # the boundary. At 0.1 loose_tol, the lebanon13 day's first local solves of a step
+        # took 8.5 IPOPT iterations instead of 12.2 (96 steps).
         self._loose = None if spec.loose_tol is None else ca.nlpsol(
-            f"area{spec.area}l", "ipopt", nlp, ip.options(warm=True) | {"ipopt.tol": spec.loose_tol}
+            f"area{spec.area}l", "ipopt", nlp,
+            ip.options(warm=True, push=0.1 * spec.loose_tol) | {"ipopt.tol": spec.loose_tol},
         )
         kappa = ca.SX.sym("kappa", m.g.numel())
         hess, _ = ca.hessian(f_scaled + ca.dot(kappa, m.g), m.y)
@@ -148,20 +154,30 @@ class AreaAgent:
     def step(
         self, lam: np.ndarray, z: np.ndarray, rho: float, sensitivities: bool = True,
         light: bool = False, loose: bool = False,
+        duals: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> LocalStep:
         """The local NLP at (lam, z, rho); ``sensitivities=False`` (ADMM) skips the Jacobian
         and Hessian, leaving them empty; ``light`` keeps them here (the condensed
         coordinator's areas use them themselves) and returns the step without them;
-        ``loose``: a warm solve to the spec's ``loose_tol`` (where it has one)."""
+        ``loose``: a warm solve to the spec's ``loose_tol`` (where it has one).
+
+        ``duals``: the coordination QP's multipliers of the area's rows g and of its
+        variable bounds. A warm solve then starts from the QP's primal-dual point, z with
+        those multipliers (the QP is a Newton step of the coupled problem), instead of
+        the last local solution's. Measured on the lebanon13 day (96 steps): IPOPT
+        iterations per local solve 6.3 -> 4.4 (from z with the last local multipliers: 7.1;
+        with only the QP's multipliers of g: 6.1)."""
         lbx, ubx, lbg, ubg = self._bounds
         args: dict[str, Any] = dict(
             p=np.r_[self._p, lam, z, rho], lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg
         )
         t0 = time.perf_counter()
         if self._last is not None:
-            y0, lg0, lx0 = self._last
+            _, lg0, lx0 = self._last
             solver = self._loose if loose and self._loose is not None else self._warm
-            args |= dict(x0=np.clip(y0, lbx, ubx), lam_g0=lg0, lam_x0=lx0)
+            if duals is not None:
+                lg0, lx0 = duals
+            args |= dict(x0=np.clip(z, lbx, ubx), lam_g0=lg0, lam_x0=lx0)
         else:
             solver = self._cold
             args |= dict(x0=np.clip(z, lbx, ubx))

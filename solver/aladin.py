@@ -660,6 +660,7 @@ class AladinSolver(DistributedSolver):
         steps: list[LocalStep] = []
         cons_viol = np.inf
         dual_eps = s.dual_eps
+        duals: list[tuple[np.ndarray, np.ndarray] | None] = [None] * len(p.areas)
         damp, prev_viol = 1.0, np.inf
         it = 0
         for it in range(1, s.max_iter + 1):
@@ -670,7 +671,7 @@ class AladinSolver(DistributedSolver):
             # cold solve's first local solves start cold, to the ipopt settings' tol.
             loose = (s.loose_tol is not None and (it > 1 or warm is not None)
                      and cons_viol > s.loose_above)
-            args = [(lam[self.rows_of[i]], z[i], rho, True, light, loose)
+            args = [(lam[self.rows_of[i]], z[i], rho, True, light, loose, duals[i])
                     for i in range(len(p.areas))]
             steps = self.pool.call("step", args)
             t_local = time.perf_counter() - t0
@@ -685,7 +686,11 @@ class AladinSolver(DistributedSolver):
             dual = rho * max(float(np.max(np.abs(sig * (y - zi))))
                              for y, zi, sig in zip(ys, z, self.sigma, strict=True))
             t1 = time.perf_counter()
-            dy, lam_qp, kappa = self._coordinate(steps, ys, lam, mu, cons_viol, loose)
+            dy, lam_qp, kappa, kappa_x = self._coordinate(steps, ys, lam, mu, cons_viol, loose)
+            # The next local solves start from the QP's primal-dual point (where the
+            # coordinator has the bounds' multipliers: the full QP).
+            duals = ([None] * len(p.areas) if kappa_x is None
+                     else list(zip(kappa, kappa_x, strict=True)))
             t_qp = time.perf_counter() - t1 - self._area_wall
             obj = sum(st.f for st in steps)
             # (the condensed and interior coordinators' light steps leave the Hessians with
@@ -745,8 +750,11 @@ class AladinSolver(DistributedSolver):
     def _coordinate(
         self, steps: list[LocalStep], ys: list[np.ndarray], lam: np.ndarray, mu: float,
         cons_viol: float, loose: bool = False,
-    ) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray]]:
+    ) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray], list[np.ndarray] | None]:
         """The coordination QP, with its limits handled by active sets over sparse KKT solves.
+        Returns per area dy and the multipliers of g, the consensus rows' multipliers, and
+        per area the multipliers of the variable bounds (None from the condensed and
+        interior coordinators, whose areas keep theirs).
 
         min sum 1/2 dy' H dy + g' dy + lam' s + 1/2 s' diag(mu w) s   (w: admittance weights)
         s.t. sum A (y + dy) = s                    (consensus, slack s)
@@ -776,7 +784,7 @@ class AladinSolver(DistributedSolver):
                    else self._coordinate_interior)
             got = run(lam, mu, flip)
             if got is not None:
-                return got
+                return (*got, None)
             steps = self.pool.call("full_step", [() for _ in steps])
 
         def hessian(how: str | None) -> tuple[sp.csc_matrix, sp.csc_matrix]:
@@ -844,7 +852,10 @@ class AladinSolver(DistributedSolver):
         gsz = np.cumsum([0] + [st.g.size for st in steps])
         dys = [dy[sizes[i] : sizes[i + 1]] for i in range(len(steps))]
         kappa = [kappa_g[gsz[i] : gsz[i + 1]] for i in range(len(steps))]
-        return dys, lam_qp, kappa
+        kappa_x = np.zeros(n)  # the working bounds' multipliers (rows of M's identity)
+        kappa_x[used[~in_g] - ineq.size] = k_act[~in_g]
+        kappa_xs = [kappa_x[sizes[i] : sizes[i + 1]] for i in range(len(steps))]
+        return dys, lam_qp, kappa, kappa_xs
 
     def _coordinate_condensed(
         self, lam: np.ndarray, mu: np.ndarray, flip: bool, rounds: int | None = None

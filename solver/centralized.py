@@ -35,7 +35,9 @@ class IpoptSettings:
     scaling: str = "gradient-based"  # IPOPT nlp_scaling_method
     bound_relax: float = 0.0  # IPOPT bound_relax_factor: 0 keeps bounds exact (x limits are ~1e-4)
 
-    def options(self, warm: bool) -> dict:
+    def options(self, warm: bool, push: float = 1e-9) -> dict:
+        """IPOPT's options through CasADi; ``warm``: start from the given primal-dual
+        point, moved at most ``push`` (absolute and relative) into the bounds' interior."""
         opts = {
             "ipopt.tol": self.tol,
             "ipopt.max_iter": self.max_iter,
@@ -50,11 +52,11 @@ class IpoptSettings:
         if warm:
             opts |= {
                 "ipopt.warm_start_init_point": "yes",
-                "ipopt.warm_start_bound_push": 1e-9,
-                "ipopt.warm_start_bound_frac": 1e-9,
-                "ipopt.warm_start_slack_bound_frac": 1e-9,
-                "ipopt.warm_start_slack_bound_push": 1e-9,
-                "ipopt.warm_start_mult_bound_push": 1e-9,
+                "ipopt.warm_start_bound_push": push,
+                "ipopt.warm_start_bound_frac": push,
+                "ipopt.warm_start_slack_bound_frac": push,
+                "ipopt.warm_start_slack_bound_push": push,
+                "ipopt.warm_start_mult_bound_push": push,
                 "ipopt.mu_init": 1e-6,
             }
         return opts

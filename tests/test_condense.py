@@ -107,14 +107,14 @@ def test_interior_point_coordinator_solves_the_same_qp_as_the_active_set_one():
     net, inp = _case30()
     full, steps, lam = _first_steps(net, inp)
     mu = 1e3
-    dy_full, lam_full, _ = full._coordinate(steps, [st.y for st in steps], lam, mu, 1.0)
+    dy_full, lam_full, _, _ = full._coordinate(steps, [st.y for st in steps], lam, mu, 1.0)
     settings = AladinSettings(coordinator="interior", convexify="flip")
     interior = AladinSolver(net, inp.T, inp.dt_h, settings)
     interior._begin(inp)
     for mine, theirs, st in zip(interior.pool.agents, full.pool.agents, steps, strict=True):
         mine._full, mine._last = st, theirs._last  # the same local solutions
     full.close()
-    dy_int, lam_int, _ = interior._coordinate(steps, [st.y for st in steps], lam, mu, 1.0)
+    dy_int, lam_int, _, _ = interior._coordinate(steps, [st.y for st in steps], lam, mu, 1.0)
     assert interior._rounds < settings.interior_iter  # converged, no fall-back
     interior.close()
     for a, b in zip(dy_full, dy_int, strict=True):
