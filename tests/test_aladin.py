@@ -246,6 +246,37 @@ def test_local_solves_are_loose_only_far_from_consensus_and_never_at_the_stop():
     assert ipopt_iterations("loose") < 0.9 * ipopt_iterations("exact")
 
 
+def test_local_solves_start_from_the_coordination_qps_primal_dual_point(monkeypatch):
+    """Over a few lebanon13 MPC steps the areas' solves after a step's first iteration
+    start from the QP's point z with its multipliers of the rows and bounds: they take
+    far fewer IPOPT iterations than when started with the last local multipliers (65
+    against 176 over the 16 iterations after the steps' first, measured), and each step
+    still meets the centralized solve."""
+    from solver import agents
+
+    net = load_case("lebanon13")
+    prof = read_profiles(case_profiles_path("lebanon13"), net)
+    inps = [window(net, prof, k, 5) for k in range(96, 100)]
+    real_step = agents.AreaAgent.step
+    counts: dict[str, list[int]] = {}
+
+    def run(name: str) -> None:
+        counts[name] = []
+        with AladinSolver(net, 5, inps[0].dt_h) as solver:
+            res = None
+            for inp in inps:
+                res = solver.solve(inp, None if res is None else solver.shifted(res))
+                assert_matches_centralized(res, CentralizedSolver(net, 5, inp.dt_h).solve(inp))
+                counts[name] += [int(h["ipopt_iterations"]) for h in res.history[1:]]
+
+    run("qp point")
+    monkeypatch.setattr(agents.AreaAgent, "step",
+                        lambda self, *a: real_step(self, *a[:6], duals=None))
+    run("last local")
+    assert len(counts["qp point"]) >= 8
+    assert sum(counts["qp point"]) < 0.7 * sum(counts["last local"])
+
+
 def test_the_coordination_qps_working_set_moves_one_interval_with_an_mpc_step():
     """The last step's final working set, shifted like the variables: a bound held at
     interval k + 1 is held at k in the next step's first QP (the last interval kept), and
