@@ -16,6 +16,7 @@ import logging
 import time
 import warnings
 from dataclasses import dataclass, field, replace
+from types import SimpleNamespace
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -823,12 +824,12 @@ class AladinSolver(DistributedSolver):
         # guessing rounds took 3 KKT solves, 2 of them singular and solved again whole).
         guess = self._qp_guess(qp, from_limits=not flip)
         interior = None  # PIQP's working set and point, the active-set method's start
+        convex = qp
         if guess is None:
             # An interior-point solve of the convex QP (flipped Hessians) finds its active set
             # in one go, which the exact KKT solve of the guess then confirms and polishes.
             # Once the Hessians are no longer flipped, the flipped QP's active set is still
             # a guess worth one PIQP solve before the primal active-set method's rounds.
-            convex = qp
             if not flip:
                 h_c, u_c = hessian(s.convexify)
                 convex = qp._replace(h=h_c, u=u_c)
@@ -840,7 +841,21 @@ class AladinSolver(DistributedSolver):
             dy, sol, used = guess
             rounds = 0
         else:
-            dy, sol, used, rounds = self._qp_active_set(qp, interior)
+            dy, sol, used, rounds, settled = self._qp_active_set(qp, interior)
+            if not settled and convex is not qp and interior is not None:
+                # The exact QP's rounds did not settle (its Hessian is indefinite: they can
+                # cycle, and their last point is no step at all; case2869pegase's at
+                # ALADIN's iteration 17 threw consensus from 9e-6 back to 1.5e-3). The
+                # convexified QP's solution is a step ALADIN can take.
+                log.info("coordination QP: the exact QP did not settle; the convexified "
+                         "QP's step instead")
+                convex = convex._replace(kkt=_Kkt(convex.h, convex.u, a, j_eq, m_rows, mu))
+                self._last_work = interior[:2]
+                got = self._qp_guess(convex)
+                if got is None:  # PIQP's point, with its working set held exactly
+                    sol, used = self._solve_on(convex, *interior[:2])
+                    got = sol[:n], sol, used
+                dy, sol, used = got
         log.debug("coordination QP: %d active-set rounds", rounds)
         lam_qp = lam + mu * (a @ (y + dy))  # the QP multipliers of the consensus rows
         kappa_g = np.zeros(n_g)
@@ -1078,16 +1093,24 @@ class AladinSolver(DistributedSolver):
     # iteration 11 stopped at the iteration limit (dual residual 50-4,300), which cost the
     # primal active-set method 26-200 rounds each (up to 94 s); with the slack unknowns
     # they take 27-30 iterations, but case2869pegase's third QP (mu 4e3) took 121, which
-    # the substituted form solves in 28. Solved ones take 22-58 iterations.
-    PIQP_FORMS = (("slack", True), ("substituted", False))
+    # the substituted form solves in 28. Solved ones take 22-58 iterations. Third, the
+    # slack form with PIQP's default scaling: case2869pegase's QP at ALADIN's iteration 8
+    # (16 graph areas, mu 1.6e6-1.3e8; piqp 0.7.0) took 64 iterations cost-scaled and was
+    # not solved substituted in 200; default, 26.
+    PIQP_FORMS = (("slack", True), ("substituted", False), ("slack", False))
     PIQP_MAX_ITER = 60
+    # Where no form solves the QP, the attempt with the least dual residual among those
+    # feasible to this still starts the active-set method (from dy = 0 and the limits,
+    # case2869pegase's QP above ran its primal rounds for minutes).
+    PIQP_FEASIBLE = 1e-8
 
     def _qp_interior(
         self, qp: _Qp, n_ineq: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """The active set of the convex coordination QP from PIQP (an interior-point QP
-        solver), as (lower, upper) masks over the rows of M, and its solution dy; None if
-        PIQP fails in each of ``PIQP_FORMS``."""
+        solver), as (lower, upper) masks over the rows of M, and its solution dy; where
+        each of ``PIQP_FORMS`` stops unsolved, its best feasible point's (None if none is
+        within ``PIQP_FEASIBLE``)."""
         import piqp
 
         m_rows, j_eq, h, u, a, grad, y, lam, mu, r_eq, m_lo, m_hi, fixed, _, _ = qp
@@ -1099,6 +1122,7 @@ class AladinSolver(DistributedSolver):
         lim = np.flatnonzero(np.isfinite(m_lo[:n_ineq]) | np.isfinite(m_hi[:n_ineq]))
         zero = sp.csr_matrix
         x_lo, x_hi = m_lo[n_ineq:], m_hi[n_ineq:]
+        best, best_dual = None, np.inf
         for form, scale_cost in self.PIQP_FORMS:
             if form == "slack":  # unknowns (dy, w, s), s = A (y + dy)
                 extra = r + nc
@@ -1127,12 +1151,21 @@ class AladinSolver(DistributedSolver):
             solver.setup(p_mat, c, a_eq, b_eq, g_mat, m_lo[lim], m_hi[lim],
                          np.r_[x_lo, -free], np.r_[x_hi, free])
             status = solver.solve()
-            log.debug("PIQP (%s): %s in %d iterations", form, status, solver.result.info.iter)
+            info = solver.result.info
+            log.debug("PIQP (%s): %s in %d iterations", form, status, info.iter)
             if status == piqp.PIQP_SOLVED:
+                res = solver.result
                 break
+            if info.primal_res <= self.PIQP_FEASIBLE and info.dual_res < best_dual:
+                r_ = solver.result  # copied: the solver goes with the next form
+                best = SimpleNamespace(**{k: getattr(r_, k).copy()
+                                          for k in ("x", "z_l", "z_u", "z_bl", "z_bu")})
+                best_dual = info.dual_res
         else:
-            return None
-        res = solver.result
+            if best is None:
+                return None
+            log.debug("PIQP not solved: its best point (dual residual %.1e) goes on", best_dual)
+            res = best
         v = m_rows @ res.x[:n]
         z_lo, z_hi = np.zeros(m_lo.size), np.zeros(m_lo.size)
         z_lo[lim], z_hi[lim] = res.z_l, res.z_u
@@ -1146,7 +1179,7 @@ class AladinSolver(DistributedSolver):
 
     def _qp_active_set(
         self, qp: _Qp, start: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, bool]:
         """The primal active-set method from ``start`` (a working set's lower and upper
         masks and a point of the QP's feasible set on them: PIQP's solution of the QP, or
         of its convexified copy, which has the same rows), else from dy = 0 with the rows
@@ -1166,6 +1199,7 @@ class AladinSolver(DistributedSolver):
             work_hi &= ~work_lo
         sol = np.zeros(0)
         used = np.zeros(0, dtype=int)
+        settled = False
         for _round in range(s.qp_max_rounds):
             sol, used = self._solve_on(qp, work_lo, work_hi)
             p = sol[:n] - dy
@@ -1188,6 +1222,7 @@ class AladinSolver(DistributedSolver):
             wrong = self._wrong_sign(qp, sol, used, work_lo, work_hi)
             worst = float(np.max(wrong, initial=0.0))
             if worst <= 1e-12:
+                settled = True
                 break
             # Every row whose multiplier is within DROP_SHARE of the most wrong one goes:
             # the horizon's intervals and the areas are alike, and their rows' multipliers
@@ -1195,7 +1230,7 @@ class AladinSolver(DistributedSolver):
             # not settled in 500 rounds, 132 at T = 1).
             drop = wrong >= self.DROP_SHARE * worst
             work_lo[drop] = work_hi[drop] = False
-        if _round == s.qp_max_rounds - 1:
+        if not settled:
             log.warning("coordination QP: active set not settled in %d rounds", s.qp_max_rounds)
         self._last_work = (work_lo.copy(), work_hi.copy())
-        return dy, sol, used, _round + 1
+        return dy, sol, used, _round + 1, settled

@@ -122,6 +122,42 @@ def test_interior_point_coordinator_solves_the_same_qp_as_the_active_set_one():
     assert np.max(np.abs(lam_full - lam_int)) <= 1e-5 * max(1.0, np.max(np.abs(lam_full)))
 
 
+def test_an_exact_qp_that_does_not_settle_takes_the_convexified_qps_step(caplog):
+    """Once consensus is below ``flip_until`` the QP has the exact Hessians; if its primal
+    active-set rounds do not settle (cut to one here), the step is the convexified QP's:
+    the same as the coordinator's answer to that QP (flipped Hessians) from the same point,
+    with the multipliers of that QP."""
+    net, inp = _case118()
+    full, steps, lam = _first_steps(net, inp)
+    mu, ys = 1e3, [st.y for st in steps]
+    flipped = full._coordinate(steps, ys, lam, mu, 1.0)
+    full._last_work = None
+    full.settings = replace(full.settings, qp_max_rounds=1, qp_guess_rounds=1)
+    with caplog.at_level("INFO", logger="dempc.aladin"):
+        exact = full._coordinate(steps, ys, lam, mu, 0.1 * full.settings.flip_until)
+    full.close()
+    assert "the exact QP did not settle" in caplog.text
+    for a, b in zip(flipped[0], exact[0], strict=True):
+        assert np.max(np.abs(a - b)) <= 1e-6 * max(1.0, np.max(np.abs(a)))
+    assert np.max(np.abs(flipped[1] - exact[1])) <= 1e-6 * max(1.0, np.max(np.abs(flipped[1])))
+
+
+def test_piqp_stopped_short_still_starts_the_active_set_method(monkeypatch, caplog):
+    """Where no PIQP form solves the QP in ``PIQP_MAX_ITER`` (cut to 10 here), its best
+    feasible point still gives the working set, and ALADIN meets the centralized solve in
+    as many iterations (case118 in 4 areas: 13, measured)."""
+    net, inp = _case118()
+    ref = CentralizedSolver(net, 1, inp.dt_h).solve(inp)
+    with AladinSolver(net, 1, inp.dt_h) as solver:
+        whole = solver.solve(inp)
+    monkeypatch.setattr(AladinSolver, "PIQP_MAX_ITER", 10)
+    with caplog.at_level("DEBUG", logger="dempc.aladin"), AladinSolver(net, 1, inp.dt_h) as solver:
+        short = solver.solve(inp)
+    assert "PIQP not solved: its best point" in caplog.text
+    assert_matches_centralized(short, ref)
+    assert short.iterations <= whole.iterations + 2
+
+
 SLOW = pytest.mark.slow  # 13-21 s each: pytest -m slow
 
 
