@@ -161,12 +161,13 @@ class AreaAgent:
         coordinator's areas use them themselves) and returns the step without them;
         ``loose``: a warm solve to the spec's ``loose_tol`` (where it has one).
 
-        ``duals``: the coordination QP's multipliers of the area's rows g and of its
-        variable bounds. A warm solve then starts from the QP's primal-dual point, z with
-        those multipliers (the QP is a Newton step of the coupled problem), instead of
-        the last local solution's. Measured on the lebanon13 day (96 steps): IPOPT
-        iterations per local solve 6.3 -> 4.4 (from z with the last local multipliers: 7.1;
-        with only the QP's multipliers of g: 6.1)."""
+        A warm solve starts at z, the coordinator's point (y + dy after a full step), with
+        the last local solution's multipliers, or with ``duals``: the coordination QP's
+        multipliers of the area's rows g and of its variable bounds. From the QP's
+        primal-dual point (a Newton step of the coupled problem) the lebanon13 day (96
+        steps) took 4.3 IPOPT iterations per local solve instead of 6.3 (with only the
+        QP's multipliers of g, 6.1; from the last local solution and its multipliers, 7.1
+        before the loose solves' larger push)."""
         lbx, ubx, lbg, ubg = self._bounds
         args: dict[str, Any] = dict(
             p=np.r_[self._p, lam, z, rho], lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg
