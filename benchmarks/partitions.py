@@ -5,16 +5,19 @@ partitions from ``solver.network.random_areas`` (2-16 areas, seeds 0, 1, ...; th
 is 2 + seed mod 15), one EMPC solve each on the case's own loads, against the centralized
 solve: how many met ALADIN's stopping test, met the issue's bar (consensus <= 1e-6,
 objective within 1e-6, <= 30 iterations), the iterations (min / median / max), the worst
-gap, consensus and LMP deviation, and the seconds. One line per draw as it finishes.
+gap, consensus and LMP deviation, and the seconds. One line per draw as it starts and
+as it finishes, and ALADIN's line per iteration on stderr (a pegase draw runs for minutes;
+``--quiet``: without them).
 
     .venv/bin/python benchmarks/partitions.py [--cases case118,case300] [--horizons 1,5]
-        [--draws 20] [--json out.json]
+        [--draws 20] [--json out.json] [--quiet]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import time
 from pathlib import Path
 
@@ -36,6 +39,9 @@ def sweep(name: str, T: int, draws: int) -> dict:
     for seed in range(draws):
         k = 2 + seed % 15
         area = random_areas(net, k, seed)
+        sizes = np.bincount(area)[1:]
+        print(f"  {name} T={T} seed {seed:3d}: {k:2d} areas ({sizes.min()}-{sizes.max()} "
+              "buses) ...", flush=True)
         t0 = time.perf_counter()
         with AladinSolver(net.with_areas(area), T, inp.dt_h) as solver:
             res = solver.solve(inp)
@@ -44,7 +50,6 @@ def sweep(name: str, T: int, draws: int) -> dict:
         lmp = float(np.nanmax(np.abs(res.lmp_usd_per_mwh - ref.lmp_usd_per_mwh)))
         ok = (res.ok and res.iterations <= 30 and gap <= 1e-6
               and res.consensus_violation <= 1e-6)
-        sizes = np.bincount(area)[1:]
         rows.append(dict(seed=seed, areas=k, smallest=int(sizes.min()), largest=int(sizes.max()),
                          status=res.status, iterations=res.iterations, gap=gap,
                          consensus=res.consensus_violation, lmp_dev=lmp, seconds=secs,
@@ -72,7 +77,11 @@ def main() -> None:
     ap.add_argument("--horizons", default="1")
     ap.add_argument("--draws", type=int, default=20)
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--quiet", action="store_true", help="no per-iteration lines on stderr")
     a = ap.parse_args()
+    if not a.quiet:
+        logging.basicConfig(format="%(asctime)s %(name)s %(message)s")
+        logging.getLogger("dempc.aladin").setLevel(logging.INFO)
     out = []
     for name in a.cases.split(","):
         for T in (int(t) for t in a.horizons.split(",")):
