@@ -170,24 +170,22 @@ class AreaAgent:
         before the loose solves' larger push)."""
         lbx, ubx, lbg, ubg = self._bounds
         args: dict[str, Any] = dict(
-            p=np.r_[self._p, lam, z, rho], lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg
+            p=np.r_[self._p, lam, z, rho], x0=np.clip(z, lbx, ubx),
+            lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg,
         )
         t0 = time.perf_counter()
         if self._last is not None:
-            _, lg0, lx0 = self._last
+            lg0, lx0 = duals if duals is not None else self._last[1:]
             solver = self._loose if loose and self._loose is not None else self._warm
-            if duals is not None:
-                lg0, lx0 = duals
-            args |= dict(x0=np.clip(z, lbx, ubx), lam_g0=lg0, lam_x0=lx0)
+            args |= dict(lam_g0=lg0, lam_x0=lx0)
         else:
             solver = self._cold
-            args |= dict(x0=np.clip(z, lbx, ubx))
         sol = solver(**args)
         stats = solver.stats()
         status = ipopt_status(stats)
-        if status != "optimal" and self._last is not None:
+        if status != "optimal" and self._last is not None:  # again cold, from z
             solver = self._cold
-            sol = solver(**(args | dict(x0=np.clip(z, lbx, ubx))))
+            sol = solver(**args)
             stats = solver.stats()
             status = ipopt_status(stats)
         seconds = time.perf_counter() - t0
