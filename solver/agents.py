@@ -115,6 +115,7 @@ class AreaAgent:
         )
         self._jac_csc, self._hess_csc = (_ToScipy(self._sens.sparsity_out(i)) for i in (2, 3))
         self._objective = ca.Function("f", [m.y, ca.vertcat(m.p, w)], [m.f])
+        self._g = ca.Function("g", [m.y, ca.vertcat(m.p, w)], [m.g])
         self._p = np.zeros(m.n_p)
         self._bounds: tuple[np.ndarray, ...] = ()
         # The consensus variables: each area row's column and sign (rows in order).
@@ -215,6 +216,11 @@ class AreaAgent:
             return full
         empty = sp.csc_matrix((0, 0))
         return replace(full, hess=empty, jac=sp.csr_matrix(empty))
+
+    def constraints(self, y: np.ndarray) -> np.ndarray:
+        """The area's constraint values g(y) at a point (the coordinator's second-order
+        correction)."""
+        return np.asarray(self._g(y, self._p)).ravel()
 
     def full_step(self) -> LocalStep:
         """The last step with its Jacobian and Hessian (after a ``light`` one)."""

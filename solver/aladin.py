@@ -128,6 +128,22 @@ class AladinSettings:
     # random partitions 15 / 20 / 26 -> 14 / 19 / 25, case118's 12 / 14 / 20 -> 10 / 12 / 15;
     # case2869pegase in 16 areas 32 -> 34 (1e-4: 43; it swings along a flat face, below).
     flip_until: float = 1e-3
+    # The exact QP's step with a second-order correction (Nocedal & Wright, sec. 18.3): its
+    # working set solved again with the rows linearized at y + dy instead of y (the areas'
+    # constraint values there: one more call of the areas and one more KKT solve), so that
+    # z = y + dy meets the areas' constraints to second order. Without it, a step along a
+    # curved limit (the power balances, a line's |S|) left z off the areas' feasible sets,
+    # and the local solves moved their uncoupled variables to get back (P of a generator
+    # by 2e-2 p.u. under a reactive step of 0.4), which broke consensus: case2869pegase in
+    # 16 graph areas swung between consensus 1e-7 and 1e-3 every other iteration from its
+    # 18th to its 34th. On case118 in 4 areas the balances' residual at z fell from 8.7e-2
+    # to 4.2e-3 at the first exact QP and from 4.4e-4 to 8.8e-7 at the next. Iterations
+    # (T = 1 unless said), without -> with: case2869pegase 34 -> 22, case1354pegase 14 ->
+    # 12, case300 in 8 areas 19 -> 15 (T = 1 and 5), case118 in 4 12 -> 10, the 300-bus
+    # feeder (T = 5) 13 -> 11; lebanon13 at its peak, case69, case141 and the 100-bus
+    # feeder unchanged; the lebanon13 day 3.78 -> 3.20 a step. Only on the exact QP's own
+    # step (not on a convexified one, nor with the condensed and interior coordinators).
+    second_order: bool = True
     hess_floor: float = 1e-4
     active_tol: float = 1e-6
     qp_max_rounds: int = 500  # active-set changes in one coordination QP
@@ -633,8 +649,8 @@ class AladinSolver(DistributedSolver):
         cost_scale: float | None = None,
     ) -> None:
         self.settings = s = settings or AladinSettings()
-        if s.step_rule not in ("full", "damped"):
-            raise ValueError(f"step_rule {s.step_rule!r}: 'full' or 'damped'")
+        if s.step_rule not in ("full", "damped", "damped_exact"):
+            raise ValueError(f"step_rule {s.step_rule!r}: 'full', 'damped' or 'damped_exact'")
         if s.warm_penalties not in ("keep", "reset"):
             raise ValueError(f"warm_penalties {s.warm_penalties!r}: 'keep' or 'reset'")
         if s.coordinator not in ("auto", "full", "condensed", "interior"):
@@ -750,7 +766,9 @@ class AladinSolver(DistributedSolver):
                     and (small_dual or small_step or plateau or flat)):
                 status = "optimal"
                 break
-            if s.step_rule == "damped":
+            if s.step_rule == "damped_exact" and self._flipped:
+                damp, prev_viol = 1.0, cons_viol
+            elif s.step_rule != "full":
                 grew = cons_viol > prev_viol
                 damp = max(damp / 2, s.step_min) if grew else min(damp * 2, 1.0)
                 prev_viol = cons_viol
@@ -860,9 +878,10 @@ class AladinSolver(DistributedSolver):
                 guess = self._qp_guess(qp)
         if guess is not None:
             dy, sol, used = guess
-            rounds = 0
+            rounds, on_exact = 0, True
         else:
             dy, sol, used, rounds, settled = self._qp_active_set(qp, interior)
+            on_exact = settled  # (else the convexified QP's step, below)
             if not settled and convex is not qp and interior is not None:
                 # The exact QP's rounds did not settle (its Hessian is indefinite: they can
                 # cycle, and their last point is no step at all; case2869pegase's at
@@ -877,6 +896,8 @@ class AladinSolver(DistributedSolver):
                     sol, used = self._solve_on(convex, *interior[:2])
                     got = sol[:n], sol, used
                 dy, sol, used = got
+        if s.second_order and not flip and on_exact:
+            dy, sol, used = self._second_order(qp, steps, dy, jac, gv, eq, ineq)
         log.debug("coordination QP: %d active-set rounds", rounds)
         lam_qp = lam + mu * (a @ (y + dy))  # the QP multipliers of the consensus rows
         kappa_g = np.zeros(n_g)
@@ -892,6 +913,25 @@ class AladinSolver(DistributedSolver):
         kappa_x[used[~in_g] - ineq.size] = k_act[~in_g]
         kappa_xs = [kappa_x[sizes[i] : sizes[i + 1]] for i in range(len(steps))]
         return dys, lam_qp, kappa, kappa_xs
+
+    def _second_order(
+        self, qp: _Qp, steps: list[LocalStep], dy: np.ndarray, jac: sp.csr_matrix,
+        gv: np.ndarray, eq: np.ndarray, ineq: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The QP's step with a second-order correction: the same working set, its rows
+        linearized at y + dy instead of y (the constraints' values there from the areas)."""
+        t0 = time.perf_counter()
+        sizes = np.cumsum([0] + [st.y.size for st in steps])
+        g_new = np.concatenate(self.pool.call(
+            "constraints", [(st.y + dy[sizes[i]: sizes[i + 1]],) for i, st in enumerate(steps)]))
+        self._area_wall += time.perf_counter() - t0
+        e = g_new - gv - jac @ dy
+        shift = np.r_[e[ineq], np.zeros(qp.h.shape[0])]
+        qp2 = qp._replace(r_eq=qp.r_eq - e[eq], m_lo=qp.m_lo - shift, m_hi=qp.m_hi - shift)
+        sol, used = self._solve_on(qp2, *self._last_work)
+        log.info("second-order correction: |e| %.1e, |ddy| %.1e", float(np.max(np.abs(e))),
+                 float(np.max(np.abs(sol[: dy.size] - dy))))
+        return sol[: dy.size], sol, used
 
     def _coordinate_condensed(
         self, lam: np.ndarray, mu: np.ndarray, flip: bool, rounds: int | None = None
