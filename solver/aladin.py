@@ -144,6 +144,7 @@ class AladinSettings:
     # feeder unchanged; the lebanon13 day 3.78 -> 3.20 a step. Only on the exact QP's own
     # step (not on a convexified one, nor with the condensed and interior coordinators).
     second_order: bool = True
+    dominant_above: float | None = None
     hess_floor: float = 1e-4
     active_tol: float = 1e-6
     qp_max_rounds: int = 500  # active-set changes in one coordination QP
@@ -670,6 +671,9 @@ class AladinSolver(DistributedSolver):
         self._last_work: tuple[np.ndarray, np.ndarray] | None = None
         self._last_ineq: np.ndarray | None = None
         self._flipped = False  # whether the last coordination QP had convexified Hessians
+        # The last coordination QP's own step per area, before its second-order correction:
+        # what the model and step stopping tests measure.
+        self._qp_step: list[np.ndarray] = []
 
     # ------------------------------------------------------------------------------
     def solve(self, inp: EmpcInputs, warm: AladinWarm | EmpcResult | None = None) -> EmpcResult:
@@ -730,13 +734,14 @@ class AladinSolver(DistributedSolver):
             # the areas: None there)
             model = None if light else self.cost_scale * abs(sum(
                 float(st.grad @ d + 0.5 * d @ (st.hess @ d))
-                for st, d in zip(steps, dy, strict=True)
+                for st, d in zip(steps, self._qp_step, strict=True)
             )) / max(abs(obj), 1.0)
             history.append(
                 dict(
                     iteration=it, objective=obj, consensus_violation=cons_viol,
                     dual_residual=dual, rho=rho, mu=mu,
-                    step_norm=float(max(np.max(np.abs(d)) for d in dy)), step_size=damp,
+                    step_norm=float(max(np.max(np.abs(d)) for d in self._qp_step)),
+                    step_size=damp,
                     model_change=model, convexified=float(self._flipped),
                     local_tol=s.loose_tol if loose else s.ipopt.tol,
                     ipopt_iterations=float(sum(st.iterations for st in steps)),
@@ -824,6 +829,7 @@ class AladinSolver(DistributedSolver):
                    else self._coordinate_interior)
             got = run(lam, mu, flip)
             if got is not None:
+                self._qp_step = got[0]
                 return (*got, None)
             steps = self.pool.call("full_step", [() for _ in steps])
 
@@ -838,7 +844,9 @@ class AladinSolver(DistributedSolver):
                              for st in steps]).tocsc()
             return h, sp.csc_matrix((h.shape[0], 0))
 
-        h, u = hessian(s.convexify if flip else None)
+        how = ("dominant" if s.dominant_above is not None and cons_viol > s.dominant_above
+               else s.convexify)
+        h, u = hessian(how if flip else None)
         a = self.consensus
         jac = _block_diag([st.jac for st in steps]).tocsr()
         grad = np.concatenate([st.grad for st in steps])
@@ -896,6 +904,8 @@ class AladinSolver(DistributedSolver):
                     sol, used = self._solve_on(convex, *interior[:2])
                     got = sol[:n], sol, used
                 dy, sol, used = got
+        sizes = np.cumsum([0] + [st.y.size for st in steps])
+        self._qp_step = [dy[sizes[i] : sizes[i + 1]] for i in range(len(steps))]
         if s.second_order and not flip and on_exact:
             dy, sol, used = self._second_order(qp, steps, dy, jac, gv, eq, ineq)
         log.debug("coordination QP: %d active-set rounds", rounds)
@@ -905,7 +915,6 @@ class AladinSolver(DistributedSolver):
         k_act = sol[base:]
         in_g = used < ineq.size
         kappa_g[ineq[used[in_g]]] = k_act[in_g]
-        sizes = np.cumsum([0] + [st.y.size for st in steps])
         gsz = np.cumsum([0] + [st.g.size for st in steps])
         dys = [dy[sizes[i] : sizes[i + 1]] for i in range(len(steps))]
         kappa = [kappa_g[gsz[i] : gsz[i + 1]] for i in range(len(steps))]

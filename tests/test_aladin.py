@@ -483,9 +483,10 @@ def test_case1354pegase_in_eight_graph_areas_meets_the_centralized_solve():
     it at iteration 24 (gap 1.8e-8, measured); with the inexact local solves since, at 20
     (gap 6.2e-8, benchmarks/scale.py on 2026-12-18). With the exact QP from consensus 1e-3
     (``flip_until``, 2026-12-18), 14 (gap 3.4e-10): the flipped QPs had crept along from
-    iteration 3 to 13, and the first exact one reaches the optimum in two iterations."""
+    iteration 3 to 13, and the first exact one reaches the optimum in two iterations. With
+    the exact QP's second-order correction (``second_order``, 2026-12-18): 12 (gap 1.7e-9)."""
     ref, res, settings = _matpower_in_graph_areas("case1354pegase", 8)
-    assert res.iterations <= 20
+    assert res.iterations <= 16
     assert res.consensus_violation <= 1e-6
     assert abs(res.objective - ref.objective) <= 1e-6 * abs(ref.objective)
     np.testing.assert_allclose(res.lmp_usd_per_mwh, ref.lmp_usd_per_mwh, atol=0.01)
@@ -504,10 +505,12 @@ def test_case2869pegase_in_sixteen_graph_areas_meets_the_centralized_solve():
     ``_qp_active_set``): before them its coordination QP ran 7.4 minutes unsettled there and
     consensus went back to 2e-3. With the exact QP from consensus 1e-3 (``flip_until``,
     2026-12-18; 1e-5 before): 34, gap 4.9e-9, 226 s, its objective within 1e-5 by
-    iteration 14 and then swinging along a nearly flat face (README). This guards that it
-    converges and stays near 32."""
+    iteration 14 and then swinging along a nearly flat face (README). The swing was the
+    exact QP's steps leaving the areas' constraints behind (their curvature): with its
+    second-order correction (``second_order``, 2026-12-18), 22 iterations (gap 1.9e-7,
+    consensus 3.5e-8, 206 s beside another run), within the issue's 30."""
     ref, res, _ = _matpower_in_graph_areas("case2869pegase", 16)
-    assert res.iterations <= 36
+    assert res.iterations <= 30
     assert res.consensus_violation <= 1e-6
     assert abs(res.objective - ref.objective) <= 1e-6 * abs(ref.objective)
 
