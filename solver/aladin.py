@@ -144,7 +144,6 @@ class AladinSettings:
     # feeder unchanged; the lebanon13 day 3.78 -> 3.20 a step. Only on the exact QP's own
     # step (not on a convexified one, nor with the condensed and interior coordinators).
     second_order: bool = True
-    dominant_above: float | None = None
     hess_floor: float = 1e-4
     active_tol: float = 1e-6
     qp_max_rounds: int = 500  # active-set changes in one coordination QP
@@ -844,9 +843,7 @@ class AladinSolver(DistributedSolver):
                              for st in steps]).tocsc()
             return h, sp.csc_matrix((h.shape[0], 0))
 
-        how = ("dominant" if s.dominant_above is not None and cons_viol > s.dominant_above
-               else s.convexify)
-        h, u = hessian(how if flip else None)
+        h, u = hessian(s.convexify if flip else None)
         a = self.consensus
         jac = _block_diag([st.jac for st in steps]).tocsr()
         grad = np.concatenate([st.grad for st in steps])
