@@ -360,7 +360,10 @@ class _Kkt:
     rows, met in the guessing rounds) shows as multipliers past ``KAPPA_WHOLE`` (1e17 on
     case1354pegase's first QPs, 2e14 in 4 of the lebanon13 day's first 1,205 solves); it
     is solved again with the bounds as rows, whose -eps I then spreads the conflict over
-    them too, as before the elimination.
+    them too, as before the elimination. Not in the guessing rounds (``whole=False``):
+    there the whole solve's multipliers stayed at 1e10-1e14 too (14 of case1354pegase's
+    QP solves at T = 1), and at T = 5 those solves were 27 % of its run; without them the
+    iterates are the same (every case measured, the lebanon13 day, the random partitions).
     """
 
     KAPPA_WHOLE = 1e8  # -eps kappa then moves a row by 1e-4
@@ -390,9 +393,10 @@ class _Kkt:
         self.n_ineq = m_rows.shape[0] - n  # M's rows before its identity rows
         self.m = m_rows
 
-    def solve(self, act: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    def solve(self, act: np.ndarray, rhs: np.ndarray, whole: bool = True) -> np.ndarray:
         """Solve with the rows ``act`` of M as working rows; regularize (delta I on H,
-        -1e-10 I on C) if the matrix is singular. ``rhs`` and the solution are laid out as
+        -1e-10 I on C) if the matrix is singular; ``whole``: solve again with the bounds
+        as rows where the multipliers exceed KAPPA_WHOLE. ``rhs`` and the solution are laid out as
         the whole KKT system's: [dy, consensus, J_eq multipliers, act's multipliers]."""
         ext, base = self.ext, self.base
         rhs = np.r_[rhs[:ext], np.zeros(base - ext), rhs[ext:]]  # w's rows: w - u' dy = 0
@@ -401,7 +405,8 @@ class _Kkt:
 
         try:
             sol = without_w(self._reduced(act, rhs))
-            if np.max(np.abs(sol[self.n + self.nc :]), initial=0.0) <= self.KAPPA_WHOLE:
+            if not whole or np.max(np.abs(sol[self.n + self.nc :]),
+                                   initial=0.0) <= self.KAPPA_WHOLE:
                 return sol
         except RuntimeError:  # singular even regularized: the whole system's -eps may hold
             pass
@@ -1088,7 +1093,8 @@ class AladinSolver(DistributedSolver):
             last = self._near_limits(qp)
         work_lo, work_hi = last[0] | fixed, last[1] & ~fixed & ~last[0]
         for _round in range(self.settings.qp_guess_rounds):
-            sol, act = self._solve_on(qp, work_lo, work_hi)
+            # (a guess that holds more than it can is dropped from, not solved whole)
+            sol, act = self._solve_on(qp, work_lo, work_hi, whole=False)
             dy = sol[: qp.h.shape[0]]
             v = m_rows @ dy
             free = ~(work_lo | work_hi)
@@ -1134,14 +1140,14 @@ class AladinSolver(DistributedSolver):
         return work_lo, ~work_lo & (qp.m_hi <= tol)
 
     def _solve_on(
-        self, qp: _Qp, work_lo: np.ndarray, work_hi: np.ndarray
+        self, qp: _Qp, work_lo: np.ndarray, work_hi: np.ndarray, whole: bool = True
     ) -> tuple[np.ndarray, np.ndarray]:
         """The KKT solve with the working set's rows held at their limits; returns the
         solution and the working rows (in the order of their multipliers in it)."""
         act = np.flatnonzero(work_lo | work_hi)
         r = np.r_[qp.r_eq, np.where(work_lo[act], qp.m_lo[act], qp.m_hi[act])]
         rhs = np.r_[-qp.grad, -(qp.a @ qp.y) - qp.lam / qp.mu, r]
-        return qp.kkt.solve(act, rhs), act
+        return qp.kkt.solve(act, rhs, whole), act
 
     @staticmethod
     def _wrong_sign(

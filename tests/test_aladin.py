@@ -291,9 +291,9 @@ def test_the_coordination_qps_working_set_moves_one_interval_with_an_mpc_step():
     solves: list[int] = []
     real_solve = aladin_module._Kkt.solve
 
-    def counted(self, act, rhs):
+    def counted(self, act, rhs, whole=True):
         solves[-1] += 1
-        return real_solve(self, act, rhs)
+        return real_solve(self, act, rhs, whole)
 
     def first_qp_solves(shift: bool) -> int:
         with AladinSolver(net, 5, first.dt_h) as solver:
@@ -340,7 +340,8 @@ def test_the_kkt_solve_with_bounds_eliminated_is_the_whole_systems():
     """The coordination QP's KKT solve with the working bounds' variables eliminated gives
     the solution (steps and every multiplier, the bounds' included) of the whole system
     with the bounds as rows; a working set that holds one variable twice, inconsistently,
-    is solved as the whole system is (the -eps rows spread the conflict)."""
+    is solved as the whole system is (the -eps rows spread the conflict), except where
+    the caller asks for the reduced solve alone."""
     import scipy.sparse as sp
 
     from solver.aladin import _Kkt
@@ -377,6 +378,9 @@ def test_the_kkt_solve_with_bounds_eliminated_is_the_whole_systems():
     rhs2[base:] = [0.1, 0.2]
     assert np.max(np.abs(kkt._reduced(act2, rhs2)[n + nc :])) > _Kkt.KAPPA_WHOLE
     np.testing.assert_allclose(kkt.solve(act2, rhs2), whole(act2, rhs2), rtol=1e-12)
+    # ... but for the guessing rounds (``whole=False``), which take the reduced solve as is.
+    np.testing.assert_array_equal(kkt.solve(act2, rhs2, whole=False),
+                                  kkt._reduced(act2, rhs2))
 
 
 def test_the_kkt_solve_with_a_low_rank_hessian_part_is_the_dense_ones():
