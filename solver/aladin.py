@@ -678,6 +678,7 @@ class AladinSolver(DistributedSolver):
         # The last coordination QP's own step per area, before its second-order correction:
         # what the model and step stopping tests measure.
         self._qp_step: list[np.ndarray] = []
+        self._corrected = False  # whether the last QP's step had its second-order correction
 
     # ------------------------------------------------------------------------------
     def solve(self, inp: EmpcInputs, warm: AladinWarm | EmpcResult | None = None) -> EmpcResult:
@@ -747,6 +748,7 @@ class AladinSolver(DistributedSolver):
                     step_norm=float(max(np.max(np.abs(d)) for d in self._qp_step)),
                     step_size=damp,
                     model_change=model, convexified=float(self._flipped),
+                    corrected=float(self._corrected),
                     local_tol=s.loose_tol if loose else s.ipopt.tol,
                     ipopt_iterations=float(sum(st.iterations for st in steps)),
                     local_seconds=t_local + self._area_wall, qp_seconds=t_qp,
@@ -833,7 +835,7 @@ class AladinSolver(DistributedSolver):
                    else self._coordinate_interior)
             got = run(lam, mu, flip)
             if got is not None:
-                self._qp_step = got[0]
+                self._qp_step, self._corrected = got[0], False
                 return (*got, None)
             steps = self.pool.call("full_step", [() for _ in steps])
 
@@ -908,7 +910,8 @@ class AladinSolver(DistributedSolver):
                 dy, sol, used = got
         sizes = np.cumsum([0] + [st.y.size for st in steps])
         self._qp_step = [dy[sizes[i] : sizes[i + 1]] for i in range(len(steps))]
-        if s.second_order and not flip and on_exact:
+        self._corrected = s.second_order and not flip and on_exact
+        if self._corrected:
             dy, sol, used = self._second_order(qp, steps, dy, jac, gv, eq, ineq)
         log.debug("coordination QP: %d active-set rounds", rounds)
         lam_qp = lam + mu * (a @ (y + dy))  # the QP multipliers of the consensus rows

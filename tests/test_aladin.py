@@ -568,6 +568,10 @@ def test_the_exact_qps_step_meets_the_areas_constraints_to_second_order(monkeypa
                 (y + d[cut[i]: cut[i + 1]],) for i, y in enumerate(ys)]))
             return float(np.max(np.abs(g[eq] - solver._lbg[eq])))
 
+        # Each exact QP's step was corrected, no convexified one's (the history's flags).
+        flags = [(h["convexified"], h["corrected"]) for h in res.history]
+        assert flags.count((0.0, 1.0)) == len(corrected)
+        assert (1.0, 1.0) not in flags
         for ys, dy, dy_corrected in corrected:
             plain = balance_residual(ys, dy)
             if plain > 1e-8:
