@@ -512,7 +512,9 @@ def test_case2869pegase_in_sixteen_graph_areas_meets_the_centralized_solve():
     iteration 14 and then swinging along a nearly flat face (README). The swing was the
     exact QP's steps leaving the areas' constraints behind (their curvature): with its
     second-order correction (``second_order``, 2026-12-18), 22 iterations (gap 1.9e-7,
-    consensus 3.5e-8, 206 s beside another run), within the issue's 30."""
+    consensus 3.5e-8, 206 s beside another run), within the issue's 30. That is one
+    trajectory, not a margin: a process-executor solve parted from it at iteration 14
+    (round-off, presumably) and took 39 (README, the T = 1 scale figure)."""
     ref, res, _ = _matpower_in_graph_areas("case2869pegase", 16)
     assert res.iterations <= 30
     assert res.consensus_violation <= 1e-6
