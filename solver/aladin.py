@@ -654,8 +654,8 @@ class AladinSolver(DistributedSolver):
         cost_scale: float | None = None,
     ) -> None:
         self.settings = s = settings or AladinSettings()
-        if s.step_rule not in ("full", "damped", "damped_exact"):
-            raise ValueError(f"step_rule {s.step_rule!r}: 'full', 'damped' or 'damped_exact'")
+        if s.step_rule not in ("full", "damped"):
+            raise ValueError(f"step_rule {s.step_rule!r}: 'full' or 'damped'")
         if s.warm_penalties not in ("keep", "reset"):
             raise ValueError(f"warm_penalties {s.warm_penalties!r}: 'keep' or 'reset'")
         if s.coordinator not in ("auto", "full", "condensed", "interior"):
@@ -777,9 +777,7 @@ class AladinSolver(DistributedSolver):
                     and (small_dual or small_step or plateau or flat)):
                 status = "optimal"
                 break
-            if s.step_rule == "damped_exact" and self._flipped:
-                damp, prev_viol = 1.0, cons_viol
-            elif s.step_rule != "full":
+            if s.step_rule == "damped":
                 grew = cons_viol > prev_viol
                 damp = max(damp / 2, s.step_min) if grew else min(damp * 2, 1.0)
                 prev_viol = cons_viol
@@ -912,7 +910,7 @@ class AladinSolver(DistributedSolver):
         self._qp_step = [dy[sizes[i] : sizes[i + 1]] for i in range(len(steps))]
         self._corrected = s.second_order and not flip and on_exact
         if self._corrected:
-            dy, sol, used = self._second_order(qp, steps, dy, jac, gv, eq, ineq)
+            dy, sol, used = self._second_order(qp, steps, self._qp_step, jac, gv, eq, ineq)
         log.debug("coordination QP: %d active-set rounds", rounds)
         lam_qp = lam + mu * (a @ (y + dy))  # the QP multipliers of the consensus rows
         kappa_g = np.zeros(n_g)
@@ -929,16 +927,17 @@ class AladinSolver(DistributedSolver):
         return dys, lam_qp, kappa, kappa_xs
 
     def _second_order(
-        self, qp: _Qp, steps: list[LocalStep], dy: np.ndarray, jac: sp.csr_matrix,
+        self, qp: _Qp, steps: list[LocalStep], dys: list[np.ndarray], jac: sp.csr_matrix,
         gv: np.ndarray, eq: np.ndarray, ineq: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The QP's step with a second-order correction: the same working set, its rows
-        linearized at y + dy instead of y (the constraints' values there from the areas)."""
+        """The QP's step (``dys``, per area) with a second-order correction: the same working
+        set, its rows linearized at y + dy instead of y (the constraints' values there from
+        the areas)."""
         t0 = time.perf_counter()
-        sizes = np.cumsum([0] + [st.y.size for st in steps])
         g_new = np.concatenate(self.pool.call(
-            "constraints", [(st.y + dy[sizes[i]: sizes[i + 1]],) for i, st in enumerate(steps)]))
+            "constraints", [(st.y + d,) for st, d in zip(steps, dys, strict=True)]))
         self._area_wall += time.perf_counter() - t0
+        dy = np.concatenate(dys)
         e = g_new - gv - jac @ dy
         shift = np.r_[e[ineq], np.zeros(qp.h.shape[0])]
         qp2 = qp._replace(r_eq=qp.r_eq - e[eq], m_lo=qp.m_lo - shift, m_hi=qp.m_hi - shift)

@@ -552,9 +552,9 @@ def test_the_exact_qps_step_meets_the_areas_constraints_to_second_order(monkeypa
     corrected = []
     second_order = AladinSolver._second_order
 
-    def recorded(self, qp, steps, dy, *args):
-        out = second_order(self, qp, steps, dy, *args)
-        corrected.append(([st.y for st in steps], dy.copy(), out[0].copy()))
+    def recorded(self, qp, steps, dys, *args):
+        out = second_order(self, qp, steps, dys, *args)
+        corrected.append(([st.y for st in steps], np.concatenate(dys), out[0].copy()))
         return out
 
     monkeypatch.setattr(AladinSolver, "_second_order", recorded)
