@@ -400,7 +400,9 @@ def test_keyboard_alone_signs_in_and_reaches_buses_and_a_runs_convergence(
         tab: Page, live: Live) -> None:
     page = tab.page
     page.goto(live.url + "/login")
-    assert page.evaluate("document.activeElement.id") == "client_id"  # autofocus
+    # autofocus: Chromium focuses the candidate at its next rendering update, which
+    # can come after the load event goto waits for; without the attribute this times out
+    page.wait_for_function("() => document.activeElement.id === 'client_id'", timeout=5000)
     page.keyboard.type(OPERATOR_ID)
     page.keyboard.press("Tab")
     page.keyboard.type(OPERATOR_SECRET)
