@@ -306,7 +306,6 @@ class SerialExecutor:
 
 
 def _worker(conn: Any, builder: tuple) -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     agent = AreaAgent(*builder)
     conn.send("ready")
     while True:
@@ -327,12 +326,20 @@ class ProcessExecutor:
     def __init__(self, builders: list[tuple[AgentSpec, sp.csr_matrix, np.ndarray]]) -> None:
         ctx = mp.get_context("spawn")
         self.conns, self.procs = [], []
-        for b in builders:
-            parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(child, b), daemon=True)
-            proc.start()
-            self.conns.append(parent)
-            self.procs.append(proc)
+        # One thread per worker (one per area, already in parallel), set in the environment
+        # the workers start with: their BLAS reads it as numpy is imported, before _worker.
+        threads = os.environ.get("OMP_NUM_THREADS")
+        os.environ["OMP_NUM_THREADS"] = threads or "1"
+        try:
+            for b in builders:
+                parent, child = ctx.Pipe()
+                proc = ctx.Process(target=_worker, args=(child, b), daemon=True)
+                proc.start()
+                self.conns.append(parent)
+                self.procs.append(proc)
+        finally:
+            if threads is None:
+                del os.environ["OMP_NUM_THREADS"]
         for c in self.conns:
             c.recv()
 

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -111,6 +113,21 @@ def test_executors_give_the_same_iterates(peak, executor):
         assert ha["objective"] == pytest.approx(hb["objective"], rel=1e-12, abs=1e-12)
         assert ha["consensus_violation"] == pytest.approx(hb["consensus_violation"], rel=1e-9)
     np.testing.assert_allclose(a.vm_pu, b.vm_pu, rtol=0, atol=1e-12)
+
+
+@pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="reads /proc (Linux)")
+def test_process_workers_start_with_one_blas_thread(peak, monkeypatch):
+    """The workers' BLAS and MUMPS read OMP_NUM_THREADS as numpy is imported, before any
+    code of the worker runs: it has to be in the environment they start with. The
+    coordinator's own environment is left as it was."""
+    net, inp, _ = peak
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    with AladinSolver(net, 5, inp.dt_h, executor="process") as solver:
+        pool = solver.pool
+        envs = [Path(f"/proc/{p.pid}/environ").read_bytes().split(b"\0") for p in pool.procs]
+        assert len(envs) == len(solver.part.areas) == 2
+    assert all(b"OMP_NUM_THREADS=1" in env for env in envs)
+    assert "OMP_NUM_THREADS" not in os.environ
 
 
 def test_iteration_limit_is_reported(peak):
