@@ -222,6 +222,23 @@ class AreaAgent:
         correction)."""
         return np.asarray(self._g(y, self._p)).ravel()
 
+    def convexified_hessian(
+        self, how: str, floor: float
+    ) -> tuple[sp.csc_matrix, sp.csc_matrix, float]:
+        """The last step's Hessian made positive definite by ``how`` ("flip", "dominant",
+        "shift"), for the full coordination QP: (s, u, seconds) with s + u u' the
+        convexified Hessian (``condense.flip_split`` for "flip", else u of 0 columns).
+        Done here, in parallel with the other areas: the flips' eigendecompositions were
+        15 % of case1354pegase's run at T = 1 when the coordinator did them."""
+        t0 = time.perf_counter()
+        h = self._full.hess
+        if how == "flip":
+            s, u = condense.flip_split(h, floor)
+        else:
+            s = sp.csc_matrix(condense.convexified(h, how, floor))
+            u = sp.csc_matrix((h.shape[0], 0))
+        return s, u, time.perf_counter() - t0
+
     def full_step(self) -> LocalStep:
         """The last step with its Jacobian and Hessian (after a ``light`` one)."""
         return self._full

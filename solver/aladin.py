@@ -679,6 +679,7 @@ class AladinSolver(DistributedSolver):
         # what the model and step stopping tests measure.
         self._qp_step: list[np.ndarray] = []
         self._corrected = False  # whether the last QP's step had its second-order correction
+        self._prox = 0.0  # the last QP's proximal term (``_proximal``; 0: none)
 
     # ------------------------------------------------------------------------------
     def solve(self, inp: EmpcInputs, warm: AladinWarm | EmpcResult | None = None) -> EmpcResult:
@@ -748,7 +749,7 @@ class AladinSolver(DistributedSolver):
                     step_norm=float(max(np.max(np.abs(d)) for d in self._qp_step)),
                     step_size=damp,
                     model_change=model, convexified=float(self._flipped),
-                    corrected=float(self._corrected),
+                    corrected=float(self._corrected), qp_prox=self._prox,
                     local_tol=s.loose_tol if loose else s.ipopt.tol,
                     ipopt_iterations=float(sum(st.iterations for st in steps)),
                     local_seconds=t_local + self._area_wall, qp_seconds=t_qp,
@@ -828,6 +829,8 @@ class AladinSolver(DistributedSolver):
         self._flipped = flip
         mu = mu * self.mu_weight
         self._area_wall, self._area_seconds, self._rounds = 0.0, 0.0, 0
+        self._prox = 0.0
+        work0 = self._last_work  # the last QP's final working set, before this QP's guesses
         if s.coordinator in ("condensed", "interior"):
             run = (self._coordinate_condensed if s.coordinator == "condensed"
                    else self._coordinate_interior)
@@ -838,15 +841,18 @@ class AladinSolver(DistributedSolver):
             steps = self.pool.call("full_step", [() for _ in steps])
 
         def hessian(how: str | None) -> tuple[sp.csc_matrix, sp.csc_matrix]:
-            """The areas' Hessians convexified by ``how``, as H + U U' (U of 0 columns
-            but for "flip", whose dense blocks come as sparse plus low rank)."""
-            if how == "flip":
-                parts = [condense.flip_split(st.hess, s.hess_floor) for st in steps]
-                return (_block_diag([p[0] for p in parts]).tocsc(),
-                        _block_diag([p[1] for p in parts]).tocsc())
-            h = _block_diag([condense.convexified(st.hess, how, s.hess_floor)
-                             for st in steps]).tocsc()
-            return h, sp.csc_matrix((h.shape[0], 0))
+            """The areas' Hessians convexified by ``how`` (by the areas, in parallel), as
+            H + U U' (U of 0 columns but for "flip", whose dense blocks come as sparse
+            plus low rank); with None, the exact Hessians."""
+            if how is None:
+                h = _block_diag([st.hess for st in steps]).tocsc()
+                return h, sp.csc_matrix((h.shape[0], 0))
+            t0 = time.perf_counter()
+            parts = self.pool.call("convexified_hessian", [(how, s.hess_floor)] * len(steps))
+            self._area_wall += time.perf_counter() - t0
+            self._area_seconds += max(p[2] for p in parts)
+            return (_block_diag([p[0] for p in parts]).tocsc(),
+                    _block_diag([p[1] for p in parts]).tocsc())
 
         h, u = hessian(s.convexify if flip else None)
         a = self.consensus
@@ -891,8 +897,13 @@ class AladinSolver(DistributedSolver):
             rounds, on_exact = 0, True
         else:
             dy, sol, used, rounds, settled = self._qp_active_set(qp, interior)
-            on_exact = settled  # (else the convexified QP's step, below)
-            if not settled and convex is not qp and interior is not None:
+            on_exact = settled  # (else a proximal step or the convexified QP's, below)
+            if not settled and not flip:
+                got = self._proximal(qp, work0)
+                if got is not None:
+                    qp, (dy, sol, used) = got
+                    on_exact = True
+            if not on_exact and convex is not qp and interior is not None:
                 # The exact QP's rounds did not settle (its Hessian is indefinite: they can
                 # cycle, and their last point is no step at all; case2869pegase's at
                 # ALADIN's iteration 17 threw consensus from 9e-6 back to 1.5e-3). The
@@ -925,6 +936,39 @@ class AladinSolver(DistributedSolver):
         kappa_x[used[~in_g] - ineq.size] = k_act[~in_g]
         kappa_xs = [kappa_x[sizes[i] : sizes[i + 1]] for i in range(len(steps))]
         return dys, lam_qp, kappa, kappa_xs
+
+    # The exact QP's Hessian plus delta I, delta in turn (scaled cost units per (p.u.)^2).
+    PROX_DELTAS = (1e-2, 1e-1, 1.0)
+    PROX_ROUNDS = 10
+
+    def _proximal(
+        self, qp: _Qp, work0: tuple[np.ndarray, np.ndarray] | None
+    ) -> tuple[_Qp, tuple[np.ndarray, np.ndarray, np.ndarray]] | None:
+        """Where the exact QP's active-set methods do not settle, the same QP with a
+        proximal term 1/2 delta |dy|^2, from the last QP's working set: the QP, and its
+        solution as ``_qp_guess`` gives it (None if no delta of ``PROX_DELTAS`` settles).
+
+        The exact QP is flat or indefinite along some directions (reactive power traded
+        between generators of equal cost, the angles of an area against its neighbours).
+        There its KKT step runs along them for p.u. (case2869pegase in 16 graph areas, at
+        consensus 4e-6: 2.3-2.9 p.u.) until rows of M stop it, and which rows do swings
+        from round to round: the working sets cycled between two sets (the rounds from the
+        last QP's set) or filled with dependent rows (multipliers of 1e12-1e18). The
+        convexified QP's step taken instead threw consensus from 1.8e-7 back to 9.7e-2.
+        With delta = 0.1 each of the 6 unsettled QPs of that run settled in 3-7 rounds, its
+        step 0.02-0.2 p.u. At the coupled problem's solution dy = 0, so the term leaves the
+        fixed point as it is; on every QP it slowed ALADIN (case118 in 4 areas: 41
+        iterations at delta = 1e-2 instead of 10), so it is only the fallback."""
+        for delta in self.PROX_DELTAS:
+            h = (qp.h + delta * sp.identity(qp.h.shape[0], format="csc")).tocsc()
+            qp_d = qp._replace(h=h, kkt=_Kkt(h, qp.u, qp.a, qp.j_eq, qp.m_rows, qp.mu))
+            self._last_work = work0
+            got = self._qp_guess(qp_d, rounds=self.PROX_ROUNDS)
+            if got is not None:
+                log.info("coordination QP: settled with a proximal term of %.0e", delta)
+                self._prox = delta
+                return qp_d, got
+        return None
 
     def _second_order(
         self, qp: _Qp, steps: list[LocalStep], dys: list[np.ndarray], jac: sp.csr_matrix,
@@ -1080,7 +1124,7 @@ class AladinSolver(DistributedSolver):
         return [o[0] for o in out], lam_qp, [o[1] for o in out]
 
     def _qp_guess(
-        self, qp: _Qp, from_limits: bool = True
+        self, qp: _Qp, from_limits: bool = True, rounds: int | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """A few primal-dual active-set rounds (add the violated rows, drop the wrong-sign
         ones) from the last QP's final working set, or without one from the rows near their
@@ -1094,7 +1138,7 @@ class AladinSolver(DistributedSolver):
                 return None
             last = self._near_limits(qp)
         work_lo, work_hi = last[0] | fixed, last[1] & ~fixed & ~last[0]
-        for _round in range(self.settings.qp_guess_rounds):
+        for _round in range(rounds or self.settings.qp_guess_rounds):
             # (a guess that holds more than it can is dropped from, not solved whole)
             sol, act = self._solve_on(qp, work_lo, work_hi, whole=False)
             dy = sol[: qp.h.shape[0]]

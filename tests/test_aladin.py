@@ -480,6 +480,36 @@ def _graph_area_case(name: str, n_areas: int):
     return net, inp, ref
 
 
+def test_an_exact_qp_that_does_not_settle_takes_a_proximal_step(monkeypatch):
+    """Where the exact coordination QP's active-set methods do not settle (forced here on
+    every exact QP of case118 in 4 graph areas: no guess confirmed, the primal method
+    reported unsettled), its step is the same QP's with a proximal term 1/2 delta |dy|^2
+    (``AladinSolver._proximal``). At the solution dy = 0, so ALADIN still reaches the
+    centralized optimum, only more slowly than with the exact steps (measured: 43
+    iterations against 10). Measured where it matters: case2869pegase in 16 graph
+    areas, whose unsettled exact QPs had their working sets cycle or fill with dependent
+    rows, and whose convexified fallback threw consensus from 1.8e-7 back to 9.7e-2."""
+    net, inp, ref = _graph_area_case("case118", 4)
+    guess, active_set = AladinSolver._qp_guess, AladinSolver._qp_active_set
+
+    def no_guess(self, qp, from_limits=True, rounds=None):
+        return None if rounds is None else guess(self, qp, from_limits, rounds)
+
+    def unsettled(self, qp, start=None):
+        return (*active_set(self, qp, start)[:4], False)
+
+    monkeypatch.setattr(AladinSolver, "_qp_guess", no_guess)
+    monkeypatch.setattr(AladinSolver, "_qp_active_set", unsettled)
+    with AladinSolver(net, 1, inp.dt_h, AladinSettings(max_iter=80)) as solver:
+        res = solver.solve(inp)
+    assert_matches_centralized(res, ref, max_iterations=80)
+    exact = [h for h in res.history if not h["convexified"]]
+    assert exact and all(h["qp_prox"] in AladinSolver.PROX_DELTAS for h in exact)
+    assert all(h["qp_prox"] == 0.0 for h in res.history if h["convexified"])
+    assert all(h["corrected"] for h in exact)  # the proximal QP's step, corrected too
+    assert res.iterations > 10  # slower than the exact steps (10 iterations)
+
+
 def _matpower_in_graph_areas(
     name: str, n_areas: int
 ) -> tuple[EmpcResult, EmpcResult, AladinSettings]:
