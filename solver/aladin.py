@@ -1319,6 +1319,11 @@ class AladinSolver(DistributedSolver):
         sol = np.zeros(0)
         used = np.zeros(0, dtype=int)
         settled = False
+        # The working sets whose stationary point the method has reached. On a convex QP
+        # the objective falls from one to the next, so none comes again; on the exact
+        # QP's indefinite one a set coming again is a cycle, which no further round
+        # leaves (case2869pegase in 16 graph areas: at round 21 of 500, and at 211).
+        reached: set[bytes] = set()
         for _round in range(s.qp_max_rounds):
             sol, used = self._solve_on(qp, work_lo, work_hi)
             p = sol[:n] - dy
@@ -1343,13 +1348,19 @@ class AladinSolver(DistributedSolver):
             if worst <= 1e-12:
                 settled = True
                 break
+            key = np.packbits(work_lo).tobytes() + np.packbits(work_hi).tobytes()
+            if key in reached:
+                log.warning("coordination QP: the active-set method cycles (round %d)",
+                            _round + 1)
+                break
+            reached.add(key)
             # Every row whose multiplier is within DROP_SHARE of the most wrong one goes:
             # the horizon's intervals and the areas are alike, and their rows' multipliers
             # with them (case1354pegase at T = 5 from PIQP's point: one row a round was
             # not settled in 500 rounds, 132 at T = 1).
             drop = wrong >= self.DROP_SHARE * worst
             work_lo[drop] = work_hi[drop] = False
-        if not settled:
+        if not settled and _round + 1 == s.qp_max_rounds:
             log.warning("coordination QP: active set not settled in %d rounds", s.qp_max_rounds)
         self._last_work = (work_lo.copy(), work_hi.copy())
         return dy, sol, used, _round + 1, settled

@@ -154,3 +154,29 @@ def test_a_small_exporting_area_no_longer_diverges():
     With free copies its first local solve put a copy at 1.73 p.u. and ALADIN diverged
     (consensus 1.5 -> 306 in 7 iterations, then a local NLP failed)."""
     _check("case118", 1, 2, 15)
+
+
+def test_an_active_set_method_that_cycles_stops_and_the_proximal_step_takes_over(caplog):
+    """case300's random partition seed 13 (15 areas), T = 1: at iteration 16 the exact QP's
+    primal active-set method comes back to a working set it has been at (round 5) on the
+    QP's indefinite Hessian. It stops there instead of running its 500 rounds (on
+    case2869pegase's cycling QPs those were 40-50 s each), and the QP with a proximal term
+    gives the step (``AladinSolver._proximal``); ALADIN meets the centralized solve."""
+    net, inp, ref = _case("case300", 1)
+    records = []
+    active_set = AladinSolver._qp_active_set
+
+    def recorded(self, qp, start=None):
+        out = active_set(self, qp, start)
+        records.append(out[3:])
+        return out
+
+    with pytest.MonkeyPatch.context() as mp, caplog.at_level("WARNING", "dempc.aladin"):
+        mp.setattr(AladinSolver, "_qp_active_set", recorded)
+        with AladinSolver(net.with_areas(random_areas(net, 15, 13)), 1, inp.dt_h) as solver:
+            res = solver.solve(inp)
+    assert_matches_centralized(res, ref)
+    cut = [rounds for rounds, settled in records if not settled]
+    assert cut and all(r < AladinSettings().qp_max_rounds for r in cut)
+    assert "the active-set method cycles" in caplog.text
+    assert any(h["qp_prox"] > 0 for h in res.history)
