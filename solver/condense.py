@@ -47,6 +47,13 @@ def flip(h: sp.spmatrix, floor: float) -> sp.csc_matrix:
 
 
 LIFT_SHARE = 1 / 3  # a block is split while its correction's rank is at most this share
+# A block of more variables than this is made diagonally dominant (:func:`dominant`'s rows)
+# instead of flipped: its eigendecomposition and its dense (or wide low-rank) flip cost
+# what the rest of the QP does not. case1354pegase's random partition seed 1 (3 areas,
+# one of 988 buses: a block of about 2,900 variables) spent 2 minutes in each flipped
+# coordination QP against 10 s in the others. The graph areas' blocks of case2869pegase
+# (16 areas) have at most 524 variables, the 1,000-bus feeder's (10 areas) 214.
+FLIP_MAX_ORDER = 1000
 
 
 def flip_split(h: sp.spmatrix, floor: float) -> tuple[sp.csc_matrix, sp.csc_matrix]:
@@ -61,7 +68,8 @@ def flip_split(h: sp.spmatrix, floor: float) -> tuple[sp.csc_matrix, sp.csc_matr
     eigenvalues are negative: its 214 x 214 flipped block is -h plus a rank-30 term, and
     a KKT matrix that carries u in extra columns (``solver.aladin._Kkt``) stays sparse.
     A block whose correction has more than ``LIFT_SHARE`` of its order is flipped dense
-    into s, as :func:`flip` does."""
+    into s, as :func:`flip` does; one of more than ``FLIP_MAX_ORDER`` variables is not
+    flipped but takes :func:`dominant`'s rows (sparse, positive definite)."""
     h = sp.csr_matrix((h + h.T) / 2)
     n = h.shape[0]
     n_blocks, label = connected_components(h != 0, directed=False)
@@ -77,6 +85,14 @@ def flip_split(h: sp.spmatrix, floor: float) -> tuple[sp.csc_matrix, sp.csc_matr
     # the blocks of one size decomposed together (the horizon's intervals are alike).
     dense = h.toarray() if n <= DENSE_FLIP else None
     multi = np.flatnonzero(size > 1)
+    big = multi[size[multi] > FLIP_MAX_ORDER]
+    if big.size:
+        d = dominant(h, floor).tocoo()
+        keep = np.isin(label[d.row], big)
+        rows.append(d.row[keep])
+        cols.append(d.col[keep])
+        vals.append(d.data[keep])
+        multi = multi[size[multi] <= FLIP_MAX_ORDER]
     members = np.argsort(label, kind="stable")
     first = np.r_[0, np.cumsum(size)]
     for k in np.unique(size[multi]):

@@ -122,11 +122,13 @@ def test_interior_point_coordinator_solves_the_same_qp_as_the_active_set_one():
     assert np.max(np.abs(lam_full - lam_int)) <= 1e-5 * max(1.0, np.max(np.abs(lam_full)))
 
 
-def test_an_exact_qp_that_does_not_settle_takes_the_convexified_qps_step(caplog):
+def test_an_exact_qp_that_does_not_settle_takes_the_convexified_qps_step(caplog, monkeypatch):
     """Once consensus is below ``flip_until`` the QP has the exact Hessians; if its primal
-    active-set rounds do not settle (cut to one here), the step is the convexified QP's:
-    the same as the coordinator's answer to that QP (flipped Hessians) from the same point,
-    with the multipliers of that QP."""
+    active-set rounds do not settle (cut to one here) and neither does the QP with a
+    proximal term (``AladinSolver._proximal``, taken out here), the step is the
+    convexified QP's: the same as the coordinator's answer to that QP (flipped Hessians)
+    from the same point, with the multipliers of that QP."""
+    monkeypatch.setattr(AladinSolver, "PROX_DELTAS", ())
     net, inp = _case118()
     full, steps, lam = _first_steps(net, inp)
     mu, ys = 1e3, [st.y for st in steps]
@@ -244,6 +246,31 @@ def test_flip_split_is_the_flip_as_sparse_plus_low_rank():
     np.testing.assert_allclose(s.toarray()[np.ix_(first, first)], -h[np.ix_(first, first)])
     np.testing.assert_allclose(s.toarray()[np.ix_(second, second)], h[np.ix_(second, second)])
     np.testing.assert_allclose(s.diagonal()[where[34:]], [3.0, floor, floor])
+
+
+def test_flip_split_makes_a_block_past_the_flips_order_diagonally_dominant(monkeypatch):
+    """A block of more than ``FLIP_MAX_ORDER`` variables (12 here, one of 20 and one of 8
+    below it) is not flipped: its rows are ``dominant``'s (its entries, the diagonal
+    raised to dominance), sparse and positive definite; the small block is flipped as
+    before, exactly."""
+    monkeypatch.setattr(condense, "FLIP_MAX_ORDER", 12)
+    rng = np.random.default_rng(5)
+    floor = 1e-4
+    big = sp.random(20, 20, density=0.15, random_state=rng) - 2 * sp.identity(20)
+    big = big + big.T + sp.diags(np.ones(19), 1) + sp.diags(np.ones(19), -1)  # connected
+    q, _ = np.linalg.qr(rng.normal(size=(8, 8)))
+    small = (q * np.r_[-rng.uniform(1, 5, 6), rng.uniform(1, 5, 2)]) @ q.T
+    h = sp.block_diag([big, small]).tocsc()
+    s, u = condense.flip_split(h, floor)
+    full = (s + u @ u.T).toarray()
+    np.testing.assert_allclose(full[:20, :20], condense.dominant(big, floor).toarray(), atol=1e-12)
+    w, v = np.linalg.eigh(small)
+    np.testing.assert_allclose(full[20:, 20:], (v * np.maximum(np.abs(w), floor)) @ v.T,
+                               atol=1e-12)
+    assert np.all(full[:20, 20:] == 0)
+    assert np.linalg.eigvalsh(full)[0] >= floor * (1 - 1e-9)
+    assert s[:20, :20].nnz == condense.dominant(big, floor).nnz  # no fill
+    assert u.shape[1] <= 2  # the small block's minority only
 
 
 @pytest.mark.parametrize("make", [_lebanon13, _case118], ids=["lebanon13 T=5", "case118 4 areas"])
