@@ -50,9 +50,10 @@ LIFT_SHARE = 1 / 3  # a block is split while its correction's rank is at most th
 # A block of more variables than this is made diagonally dominant (:func:`dominant`'s rows)
 # instead of flipped: its eigendecomposition and its dense (or wide low-rank) flip cost
 # what the rest of the QP does not. case1354pegase's random partition seed 1 (3 areas,
-# one of 988 buses: a block of about 2,900 variables) spent 2 minutes in each flipped
-# coordination QP against 10 s in the others. The graph areas' blocks of case2869pegase
-# (16 areas) have at most 524 variables, the 1,000-bus feeder's (10 areas) 214.
+# one of 988 buses and 3,308 variables) spent 2 minutes in each flipped coordination QP
+# against 10 s in the others; made dominant, its run took 22 iterations and 61 s. The
+# graph areas' blocks of case2869pegase (16 areas) have at most 524 variables, the
+# 1,000-bus feeder's (10 areas) 214.
 FLIP_MAX_ORDER = 1000
 
 
