@@ -955,8 +955,8 @@ class AladinSolver(DistributedSolver):
         from round to round: the working sets cycled between two sets (the rounds from the
         last QP's set) or filled with dependent rows (multipliers of 1e12-1e18). The
         convexified QP's step taken instead threw consensus from 1.8e-7 back to 9.7e-2.
-        With delta = 0.1 each of the 6 unsettled QPs of that run settled in 3-7 rounds, its
-        step 0.02-0.2 p.u. At the coupled problem's solution dy = 0, so the term leaves the
+        With delta = 0.1 each of 7 unsettled QPs of that run settled within 10 rounds, its
+        step 0.01-0.23 p.u. At the coupled problem's solution dy = 0, so the term leaves the
         fixed point as it is; on every QP it slowed ALADIN (case118 in 4 areas: 41
         iterations at delta = 1e-2 instead of 10), so it is only the fallback."""
         for delta in self.PROX_DELTAS:
