@@ -906,8 +906,8 @@ class AladinSolver(DistributedSolver):
             if not on_exact and convex is not qp and interior is not None:
                 # The exact QP's rounds did not settle (its Hessian is indefinite: they can
                 # cycle, and their last point is no step at all; case2869pegase's at
-                # ALADIN's iteration 17 threw consensus from 9e-6 back to 1.5e-3). The
-                # convexified QP's solution is a step ALADIN can take.
+                # ALADIN's iteration 17 threw consensus from 9e-6 back to 1.5e-3), nor did
+                # the proximal QP's. The convexified QP's solution is a step ALADIN can take.
                 log.info("coordination QP: the exact QP did not settle; the convexified "
                          "QP's step instead")
                 convex = convex._replace(kkt=_Kkt(convex.h, convex.u, a, j_eq, m_rows, mu))

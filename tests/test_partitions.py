@@ -156,7 +156,8 @@ def test_a_small_exporting_area_no_longer_diverges():
     _check("case118", 1, 2, 15)
 
 
-def test_an_active_set_method_that_cycles_stops_and_the_proximal_step_takes_over(caplog):
+def test_an_active_set_method_that_cycles_stops_and_the_proximal_step_takes_over(
+        caplog, monkeypatch):
     """case300's random partition seed 13 (15 areas), T = 1: at iteration 16 the exact QP's
     primal active-set method comes back to a working set it has been at (round 5) on the
     QP's indefinite Hessian. It stops there instead of running its 500 rounds (on
@@ -171,10 +172,10 @@ def test_an_active_set_method_that_cycles_stops_and_the_proximal_step_takes_over
         records.append(out[3:])
         return out
 
-    with pytest.MonkeyPatch.context() as mp, caplog.at_level("WARNING", "dempc.aladin"):
-        mp.setattr(AladinSolver, "_qp_active_set", recorded)
-        with AladinSolver(net.with_areas(random_areas(net, 15, 13)), 1, inp.dt_h) as solver:
-            res = solver.solve(inp)
+    monkeypatch.setattr(AladinSolver, "_qp_active_set", recorded)
+    with (caplog.at_level("WARNING", "dempc.aladin"),
+          AladinSolver(net.with_areas(random_areas(net, 15, 13)), 1, inp.dt_h) as solver):
+        res = solver.solve(inp)
     assert_matches_centralized(res, ref)
     cut = [rounds for rounds, settled in records if not settled]
     assert cut and all(r < AladinSettings().qp_max_rounds for r in cut)
