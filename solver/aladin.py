@@ -17,7 +17,7 @@ import time
 import warnings
 from dataclasses import dataclass, field, replace
 from types import SimpleNamespace
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple, overload
 
 import numpy as np
 import scipy.sparse as sp
@@ -392,6 +392,7 @@ class _Kkt:
         self.n, self.nc, self.ext, self.base = n, nc, ext, ext + r
         self.n_ineq = m_rows.shape[0] - n  # M's rows before its identity rows
         self.m = m_rows
+        self._base: SimpleNamespace | None = None  # the factors later solves border
 
     def solve(self, act: np.ndarray, rhs: np.ndarray, whole: bool = True) -> np.ndarray:
         """Solve with the rows ``act`` of M as working rows; regularize (delta I on H,
@@ -429,39 +430,59 @@ class _Kkt:
                 np.concatenate([self.vals, vals, vals, np.full(act.size, -EPS_ROW)]))
 
     def _reduced(self, act: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-        """The solve with the working bounds' variables fixed and eliminated."""
+        """The solve with the working bounds' variables fixed and eliminated: by the
+        Schur complement on the base factorization where there is one (``_schur``), else
+        factored anew, which becomes the base."""
         n, base = self.n, self.base
         bound = act >= self.n_ineq
         pos_g, pos_b = np.flatnonzero(~bound), np.flatnonzero(bound)
         fix = act[bound] - self.n_ineq
         rows, cols, vals = self._with_rows(act[~bound])
-        # The unknowns without the fixed variables, renumbered.
-        keep = np.ones(base + pos_g.size, dtype=bool)
-        keep[fix] = False
-        new = np.cumsum(keep) - 1
-        x = np.zeros(keep.size)
-        x[fix] = rhs[base + pos_b]
-        kr, kc = keep[rows], keep[cols]
         b = np.r_[rhs[:base], rhs[base + pos_g]]
-        moved = kr & ~kc
-        b = b - np.bincount(rows[moved], vals[moved] * x[cols[moved]], minlength=b.size)
-        inner = kr & kc
-        dim = int(keep.sum())
-        kkt0 = sp.csc_matrix((vals[inner], (new[rows[inner]], new[cols[inner]])),
-                             shape=(dim, dim))
-        x[keep] = self._factored(kkt0, b[keep], n - fix.size)
+        x = None if self._base is None else self._schur(act[~bound], fix, rhs[base + pos_b], b,
+                                                        (rows, cols, vals))
+        if x is None:
+            # The unknowns without the fixed variables, renumbered.
+            keep = np.ones(base + pos_g.size, dtype=bool)
+            keep[fix] = False
+            new = np.cumsum(keep) - 1
+            x = np.zeros(keep.size)
+            x[fix] = rhs[base + pos_b]
+            kr, kc = keep[rows], keep[cols]
+            moved = kr & ~kc
+            b = b - np.bincount(rows[moved], vals[moved] * x[cols[moved]], minlength=b.size)
+            inner = kr & kc
+            dim = int(keep.sum())
+            kkt0 = sp.csc_matrix((vals[inner], (new[rows[inner]], new[cols[inner]])),
+                                 shape=(dim, dim))
+            x[keep], lu = self._factored(kkt0, b[keep], n - fix.size, factor=True)
+            if lu is not None and dim >= self.SCHUR_FROM:
+                self._set_base(act[~bound], fix, lu, (rows, cols, vals))
+        kr = np.ones(x.size, dtype=bool)
+        kr[fix] = False
+        kr = kr[rows]
         out = np.empty(base + act.size)
         out[:base] = x[:base]
         out[base + pos_g] = x[base:]
         # A bound's multiplier closes its variable's row: K_j x + kappa_j = rhs_j.
         row = ~kr
-        k_x = np.bincount(rows[row], vals[row] * x[cols[row]], minlength=keep.size)
+        k_x = np.bincount(rows[row], vals[row] * x[cols[row]], minlength=x.size)
         out[base + pos_b] = rhs[fix] - k_x[fix]
         return out
 
-    def _factored(self, kkt0: sp.csc_matrix, b: np.ndarray, n_free: int) -> np.ndarray:
+    @overload
+    def _factored(self, kkt0: sp.csc_matrix, b: np.ndarray, n_free: int,
+                  factor: Literal[False] = ...) -> np.ndarray: ...
+    @overload
+    def _factored(self, kkt0: sp.csc_matrix, b: np.ndarray, n_free: int,
+                  factor: Literal[True]) -> tuple[np.ndarray, spla.SuperLU | None]: ...
+
+    def _factored(
+        self, kkt0: sp.csc_matrix, b: np.ndarray, n_free: int, factor: bool = False
+    ) -> np.ndarray | tuple[np.ndarray, spla.SuperLU | None]:
         """The sparse solve, regularized (delta on the n_free variables' diagonal, -1e-10
-        on the rows) while the matrix is singular."""
+        on the rows) while the matrix is singular. ``factor``: also the LU factors of the
+        matrix as given (None where it had to be regularized)."""
         dim = kkt0.shape[0]
         delta = 0.0
         for _attempt in range(8):
@@ -474,14 +495,160 @@ class _Kkt:
             with warnings.catch_warnings():
                 warnings.simplefilter("error", spla.MatrixRankWarning)
                 try:
-                    sol = spla.spsolve(kkt, b, permc_spec="MMD_ATA" if dim >= self.ORDERING_FROM
-                                       else "COLAMD")
+                    lu = spla.splu(kkt, permc_spec="MMD_ATA" if dim >= self.ORDERING_FROM
+                                   else "COLAMD")
+                    sol = lu.solve(b)
                     if np.all(np.isfinite(sol)):
-                        return sol
+                        return (sol, None if delta else lu) if factor else sol
                 except (RuntimeError, spla.MatrixRankWarning):
                     pass
             delta = 1e-8 if delta == 0 else delta * 100
         raise RuntimeError("the coordination QP's KKT system is singular")
+
+    # Working sets that differ from the base's by more than SCHUR_MAX rows are factored
+    # anew (and become the base); a Schur solve whose backward error is past SCHUR_TOL
+    # too (the Schur complement ill-conditioned: dependent rows).
+    SCHUR_MAX = 120
+    SCHUR_TOL = 1e-12
+    # Below SCHUR_FROM rows a factorization costs less than the bordering's bookkeeping
+    # (case118 in 4 areas, 757 rows: 1 ms against 4 ms).
+    SCHUR_FROM = 3000
+
+    def _set_base(self, g: np.ndarray, fix: np.ndarray, lu: spla.SuperLU,
+                  coo: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+        """Keep ``lu`` (the reduced matrix of the working set with general rows ``g`` and
+        bounds on the variables ``fix``) as the base of later solves of this QP."""
+        rows, cols, vals = coo
+        size = self.base + g.size
+        keep = np.ones(size, dtype=bool)
+        keep[fix] = False
+        self._base = SimpleNamespace(
+            g=g, fix=fix, lu=lu, keep=keep, new=np.cumsum(keep) - 1,
+            csc=sp.csc_matrix((vals, (rows, cols)), shape=(size, size)),
+            pos={int(r): self.base + i for i, r in enumerate(g)}, cache={})
+
+    def _schur(
+        self, g: np.ndarray, fix: np.ndarray, fix_val: np.ndarray, b: np.ndarray,
+        coo: tuple[np.ndarray, np.ndarray, np.ndarray],
+    ) -> np.ndarray | None:
+        """The reduced solve of the working set (general rows ``g``, bounds holding the
+        variables ``fix`` at ``fix_val``; ``b`` the right-hand side over the unknowns before
+        the elimination, ``coo`` the matrix's entries there) by the Schur complement on the
+        base's factors: the base's system bordered with one unknown per change (Nocedal
+        & Wright, sec. 16.5). A general row added: its multiplier, with the row's entries
+        and -eps. A base row dropped: an unknown nu in its own equation and the equation
+        kappa = 0. A bound added: its multiplier, with dy_j = value. A bound dropped: its
+        variable back, with its column. Per active-set round, triangular solves with the
+        base's factors instead of a factorization (kept per change: a round adds one or a
+        few). The solution in the layout of the unknowns before elimination (the fixed
+        variables at their values); None where it differs from the base by more than
+        ``SCHUR_MAX`` changes or its backward error is past ``SCHUR_TOL``."""
+        bs, base = self._base, self.base
+        g_add = g[~np.isin(g, bs.g)]
+        g_del = bs.g[~np.isin(bs.g, g)]
+        fix_add = fix[~np.isin(fix, bs.fix)]
+        fix_del = bs.fix[~np.isin(bs.fix, fix)]
+        keys = ([("g", int(r)) for r in g_add] + [("nu", int(r)) for r in g_del]
+                + [("b", int(j)) for j in fix_add] + [("x", int(j)) for j in fix_del])
+        k = len(keys)
+        if k > self.SCHUR_MAX:
+            return None
+        val = dict(zip(fix.tolist(), fix_val, strict=True))
+        both = np.array([j for j in bs.fix.tolist() if j in val], dtype=int)
+        still = set(both.tolist())  # the variables fixed in the base and still
+        x_both = np.array([val[j] for j in both.tolist()])
+        dim_b = int(bs.keep.sum())
+        # The base's right-hand side: b over its unknowns (a dropped row's: 0, as its nu
+        # takes up the equation), less the still-fixed variables' columns.
+        b_base = np.zeros(bs.keep.size)
+        b_base[:base] = b[:base]
+        at = {int(r): base + i for i, r in enumerate(g)}
+        for r, i in bs.pos.items():
+            if r in at:
+                b_base[i] = b[at[r]]
+        b_base -= bs.csc[:, both] @ x_both
+        b_p = b_base[bs.keep]
+        # The border: E (base unknowns x changes) and F (changes x changes), and the
+        # changes' right-hand side.
+        m = self.m
+        e_cols, f = [], np.zeros((k, k))
+        b_q = np.zeros(k)
+        slot = {key: i for i, key in enumerate(keys)}
+        free = {int(j): slot[("x", int(j))] for j in fix_del}
+        for i, key in enumerate(keys):
+            kind, j = key
+            col = bs.cache.get(key)
+            if kind == "g":  # a general row: m_r dy - eps kappa_r = limit
+                lo, hi = m.indptr[j], m.indptr[j + 1]
+                idx, v = m.indices[lo:hi], m.data[lo:hi]
+                f[i, i] = -EPS_ROW
+                b_q[i] = b[at[j]]
+                for jj, vv in zip(idx.tolist(), v.tolist(), strict=True):
+                    if jj in free:
+                        f[i, free[jj]] = f[free[jj], i] = vv
+                    elif jj in still:
+                        b_q[i] -= vv * val[jj]
+                if col is None:
+                    in_p = bs.keep[idx]
+                    col = sp.csc_matrix((v[in_p], (bs.new[idx[in_p]], np.zeros(in_p.sum(), int))),
+                                        shape=(dim_b, 1))
+            elif kind == "nu":  # a dropped row: kappa_r = 0
+                if col is None:
+                    col = sp.csc_matrix(([1.0], ([bs.new[bs.pos[j]]], [0])), shape=(dim_b, 1))
+            elif kind == "b":  # a bound added: dy_j = value
+                b_q[i] = val[j]
+                if col is None:
+                    col = sp.csc_matrix(([1.0], ([bs.new[j]], [0])), shape=(dim_b, 1))
+            else:  # a bound dropped: dy_j back, its own row
+                c = bs.csc[:, [j]].tocoo()
+                b_q[i] = b[j] - float((bs.csc[[j]][:, both] @ x_both)[0])
+                for rr, vv in zip(c.row.tolist(), c.data.tolist(), strict=True):
+                    if rr in free:
+                        f[i, free[rr]] += vv
+                if col is None:
+                    in_p = bs.keep[c.row]
+                    col = sp.csc_matrix((c.data[in_p], (bs.new[c.row[in_p]],
+                                                        np.zeros(in_p.sum(), int))),
+                                        shape=(dim_b, 1))
+            e_cols.append(col)
+        if k:
+            e = sp.hstack(e_cols, format="csc")
+            z = []
+            for key, col in zip(keys, e_cols, strict=True):
+                if ("z",) + key not in bs.cache:
+                    bs.cache[key] = col
+                    bs.cache[("z",) + key] = bs.lu.solve(col.toarray().ravel())
+                z.append(bs.cache[("z",) + key])
+            zm = np.column_stack(z)
+            t = bs.lu.solve(b_p)
+            schur = f - (e.T @ zm)
+            try:
+                x_q = np.linalg.solve(schur, b_q - e.T @ t)
+            except np.linalg.LinAlgError:
+                return None
+            x_p = t - zm @ x_q
+        else:
+            x_p, x_q = bs.lu.solve(b_p), np.zeros(0)
+        # Back to the layout of the unknowns before elimination.
+        x = np.zeros(base + g.size)
+        full = np.zeros(bs.keep.size)
+        full[bs.keep] = x_p
+        x[:base] = full[:base]
+        for r, i in at.items():
+            x[i] = full[bs.pos[r]] if r in bs.pos else x_q[slot[("g", r)]]
+        for j, i in free.items():
+            x[j] = x_q[i]
+        x[fix] = fix_val
+        # The backward error of the working set's own system (its unfixed rows).
+        rows, cols, vals = coo
+        keep = np.ones(x.size, dtype=bool)
+        keep[fix] = False
+        res = np.bincount(rows, vals * x[cols], minlength=x.size) - b
+        res[fix] = 0.0
+        scale = float(np.max(np.abs(vals))) * float(np.max(np.abs(x))) + float(np.max(np.abs(b)))
+        if not np.all(np.isfinite(x)) or float(np.max(np.abs(res))) > self.SCHUR_TOL * scale:
+            return None
+        return x
 
 
 class _Qp(NamedTuple):
