@@ -566,7 +566,9 @@ class _Kkt:
         for r, i in bs.pos.items():
             if r in at:
                 b_base[i] = b[at[r]]
-        b_base -= bs.csc[:, both] @ x_both
+        x_fixed = np.zeros(bs.keep.size)
+        x_fixed[both] = x_both
+        b_base -= bs.csc @ x_fixed
         b_p = b_base[bs.keep]
         # The border: E (base unknowns x changes) and F (changes x changes), and the
         # changes' right-hand side.
@@ -601,7 +603,7 @@ class _Kkt:
                     col = sp.csc_matrix(([1.0], ([bs.new[j]], [0])), shape=(dim_b, 1))
             else:  # a bound dropped: dy_j back, its own row
                 c = bs.csc[:, [j]].tocoo()
-                b_q[i] = b[j] - float((bs.csc[[j]][:, both] @ x_both)[0])
+                b_q[i] = b[j] - float(c.data @ x_fixed[c.row])  # (K is symmetric)
                 for rr, vv in zip(c.row.tolist(), c.data.tolist(), strict=True):
                     if rr in free:
                         f[i, free[rr]] += vv
