@@ -643,8 +643,6 @@ class _Kkt:
         x[fix] = fix_val
         # The backward error of the working set's own system (its unfixed rows).
         rows, cols, vals = coo
-        keep = np.ones(x.size, dtype=bool)
-        keep[fix] = False
         res = np.bincount(rows, vals * x[cols], minlength=x.size) - b
         res[fix] = 0.0
         scale = float(np.max(np.abs(vals))) * float(np.max(np.abs(x))) + float(np.max(np.abs(b)))
