@@ -400,26 +400,35 @@ def test_the_kkt_solve_with_bounds_eliminated_is_the_whole_systems():
                                   kkt._reduced(act2, rhs2))
 
 
+def _indefinite_kkt_parts(seed: int, n: int, nc: int, ne: int, ni: int, r: int):
+    """A coordination QP's KKT parts, drawn: an indefinite Hessian (as a flipped block's
+    -h part is) with a low-rank part u, consensus rows of +-1, equality rows and M's
+    inequality rows over the identity; and the generator, for right-hand sides."""
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(seed)
+    s = sp.random(n, n, density=0.1, random_state=seed + 1)
+    s = (-(s + s.T) + 0.1 * sp.identity(n)).tocsc()
+    u = sp.csc_matrix(rng.normal(size=(n, r)) * (rng.random((n, r)) < 0.5) * 3.0)
+    a = sp.random(nc, n, density=0.15, random_state=seed + 2,
+                  data_rvs=lambda k: rng.choice([-1.0, 1.0], k))
+    j_eq = sp.random(ne, n, density=0.2, random_state=seed + 3)
+    m_rows = sp.vstack([sp.random(ni, n, density=0.2, random_state=seed + 4), sp.identity(n)],
+                       format="csr")
+    return rng, s, u, a, j_eq, m_rows
+
+
 def test_kkt_solves_bordered_on_the_base_factors_are_the_direct_solves(monkeypatch):
     """After its first solve, a coordination QP's KKT matrix solves other working sets by
     the Schur complement on the first one's factors: general rows and bounds added and
     dropped, in turn and together, a bound moved to its other value, give the steps and
     every multiplier of a solve factored anew; past ``SCHUR_MAX`` changes it factors anew
     and that becomes the base."""
-    import scipy.sparse as sp
 
     from solver.aladin import _Kkt
 
-    rng = np.random.default_rng(31)
     n, nc, ne, ni, r = 60, 6, 10, 20, 4
-    s = sp.random(n, n, density=0.06, random_state=32)
-    h = (s + s.T + 0.5 * sp.identity(n)).tocsc()  # indefinite
-    u = sp.csc_matrix(rng.normal(size=(n, r)) * (rng.random((n, r)) < 0.3))
-    a = sp.random(nc, n, density=0.1, random_state=33,
-                  data_rvs=lambda k: rng.choice([-1.0, 1.0], k))
-    j_eq = sp.random(ne, n, density=0.12, random_state=34)
-    m_rows = sp.vstack([sp.random(ni, n, density=0.15, random_state=35), sp.identity(n)],
-                       format="csr")
+    rng, h, u, a, j_eq, m_rows = _indefinite_kkt_parts(31, n, nc, ne, ni, r)
     mu = np.full(nc, 1e3)
     monkeypatch.setattr(_Kkt, "SCHUR_FROM", 0)  # (this matrix is small)
     monkeypatch.setattr(_Kkt, "SCHUR_MAX", 20)
@@ -431,9 +440,13 @@ def test_kkt_solves_bordered_on_the_base_factors_are_the_direct_solves(monkeypat
         factored.append(1)
         return real(self, *args, **kw)
 
-    b = ni + np.array([3, 8, 15, 22, 40])  # bounds (rows of M's identity part)
+    touch = m_rows[12].indices[:2]  # two variables of row 12
+    assert touch.size == 2
+    b = ni + np.unique(np.r_[3, 8, 15, 22, 40, touch])  # bounds (M's identity rows)
+    freed = b[~np.isin(b - ni, touch)]
     sets = [np.r_[1, 5, 9, b], np.r_[1, 5, 9, 12, b], np.r_[5, 9, b], np.r_[5, 9, b[1:]],
             np.r_[5, 9, 17, b[1:], ni + 50], np.r_[2, b[2:], ni + 50, ni + 51],
+            np.r_[1, 5, 9, 12, freed],  # row 12 added, its variables' bounds dropped
             np.r_[1, 5, 9, b], np.arange(ni)]
     for i, act in enumerate(sets):
         rhs = rng.normal(size=n + nc + ne + act.size)
@@ -444,7 +457,7 @@ def test_kkt_solves_bordered_on_the_base_factors_are_the_direct_solves(monkeypat
         want = _Kkt(h, u, a, j_eq, m_rows, mu).solve(act, rhs)
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9 * np.max(np.abs(want)))
         # The first set is factored (the base), the others bordered on it but the last:
-        # 20 general rows against 3 and 5 bounds, 22 changes, past SCHUR_MAX.
+        # 20 general rows against 3 and 5-7 bounds, 22-24 changes, past SCHUR_MAX.
         assert len(factored) == (1 if i in (0, len(sets) - 1) else 0), i
     np.testing.assert_array_equal(reused._base.g, np.arange(ni))  # the new base
 
@@ -457,16 +470,8 @@ def test_the_kkt_solve_with_a_low_rank_hessian_part_is_the_dense_ones():
 
     from solver.aladin import _Kkt
 
-    rng = np.random.default_rng(8)
     n, nc, ne, ni, r = 30, 4, 6, 8, 5
-    s = sp.random(n, n, density=0.1, random_state=9)
-    s = (-(s + s.T) + 0.1 * sp.identity(n)).tocsc()  # indefinite, as a -h part is
-    u = sp.csc_matrix(rng.normal(size=(n, r)) * (rng.random((n, r)) < 0.5) * 3.0)
-    a = sp.random(nc, n, density=0.15, random_state=10,
-                  data_rvs=lambda k: rng.choice([-1.0, 1.0], k))
-    j_eq = sp.random(ne, n, density=0.2, random_state=11)
-    m_rows = sp.vstack([sp.random(ni, n, density=0.2, random_state=12), sp.identity(n)],
-                       format="csr")
+    rng, s, u, a, j_eq, m_rows = _indefinite_kkt_parts(8, n, nc, ne, ni, r)
     mu = np.full(nc, 1e2)
     lifted = _Kkt(s, u, a, j_eq, m_rows, mu)
     dense = _Kkt(sp.csc_matrix(s + u @ u.T), sp.csc_matrix((n, 0)), a, j_eq, m_rows, mu)
