@@ -439,16 +439,17 @@ class _Kkt:
         fix = act[bound] - self.n_ineq
         rows, cols, vals = self._with_rows(act[~bound])
         b = np.r_[rhs[:base], rhs[base + pos_g]]
+        # The unknowns without the fixed variables.
+        keep = np.ones(base + pos_g.size, dtype=bool)
+        keep[fix] = False
+        kr = keep[rows]
         x = None if self._base is None else self._schur(act[~bound], fix, rhs[base + pos_b], b,
                                                         (rows, cols, vals))
         if x is None:
-            # The unknowns without the fixed variables, renumbered.
-            keep = np.ones(base + pos_g.size, dtype=bool)
-            keep[fix] = False
-            new = np.cumsum(keep) - 1
+            new = np.cumsum(keep) - 1  # renumbered
             x = np.zeros(keep.size)
             x[fix] = rhs[base + pos_b]
-            kr, kc = keep[rows], keep[cols]
+            kc = keep[cols]
             moved = kr & ~kc
             b = b - np.bincount(rows[moved], vals[moved] * x[cols[moved]], minlength=b.size)
             inner = kr & kc
@@ -456,17 +457,16 @@ class _Kkt:
             kkt0 = sp.csc_matrix((vals[inner], (new[rows[inner]], new[cols[inner]])),
                                  shape=(dim, dim))
             x[keep], lu = self._factored(kkt0, b[keep], n - fix.size, factor=True)
-            if lu is not None and dim >= self.SCHUR_FROM:
-                self._set_base(act[~bound], fix, lu, (rows, cols, vals))
-        kr = np.ones(x.size, dtype=bool)
-        kr[fix] = False
-        kr = kr[rows]
+            if lu is not None and dim >= self.SCHUR_FROM:  # the base of later solves
+                self._base = SimpleNamespace(
+                    g=act[~bound], fix=fix, lu=lu, keep=keep, new=new, cache={},
+                    csc=sp.csc_matrix((vals, (rows, cols)), shape=(keep.size, keep.size)))
         out = np.empty(base + act.size)
         out[:base] = x[:base]
         out[base + pos_g] = x[base:]
         # A bound's multiplier closes its variable's row: K_j x + kappa_j = rhs_j.
         row = ~kr
-        k_x = np.bincount(rows[row], vals[row] * x[cols[row]], minlength=x.size)
+        k_x = np.bincount(rows[row], vals[row] * x[cols[row]], minlength=keep.size)
         out[base + pos_b] = rhs[fix] - k_x[fix]
         return out
 
@@ -514,19 +514,6 @@ class _Kkt:
     # (case118 in 4 areas, 757 rows: 1 ms against 4 ms).
     SCHUR_FROM = 3000
 
-    def _set_base(self, g: np.ndarray, fix: np.ndarray, lu: spla.SuperLU,
-                  coo: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
-        """Keep ``lu`` (the reduced matrix of the working set with general rows ``g`` and
-        bounds on the variables ``fix``) as the base of later solves of this QP."""
-        rows, cols, vals = coo
-        size = self.base + g.size
-        keep = np.ones(size, dtype=bool)
-        keep[fix] = False
-        self._base = SimpleNamespace(
-            g=g, fix=fix, lu=lu, keep=keep, new=np.cumsum(keep) - 1,
-            csc=sp.csc_matrix((vals, (rows, cols)), shape=(size, size)),
-            pos={int(r): self.base + i for i, r in enumerate(g)}, cache={})
-
     def _schur(
         self, g: np.ndarray, fix: np.ndarray, fix_val: np.ndarray, b: np.ndarray,
         coo: tuple[np.ndarray, np.ndarray, np.ndarray],
@@ -544,12 +531,18 @@ class _Kkt:
         variables at their values); None where it differs from the base by more than
         ``SCHUR_MAX`` changes or its backward error is past ``SCHUR_TOL``."""
         bs, base = self._base, self.base
-        g_add = g[~np.isin(g, bs.g)]
-        g_del = bs.g[~np.isin(bs.g, g)]
+        held = np.isin(g, bs.g)  # the working set's general rows that the base holds too
+        kept = np.isin(bs.g, g)  # the base's general rows that the working set keeps
+        g_add, g_del = g[~held], bs.g[~kept]
+        add_at = base + np.flatnonzero(~held)  # the added rows' multipliers, in x
+        del_at = base + np.flatnonzero(~kept)  # the dropped rows', among the base's unknowns
+        order = np.argsort(bs.g)
+        held_at = base + order[np.searchsorted(bs.g, g[held], sorter=order)]  # the held rows'
         fix_add = fix[~np.isin(fix, bs.fix)]
         fix_del = bs.fix[~np.isin(bs.fix, fix)]
         keys = ([("g", int(r)) for r in g_add] + [("nu", int(r)) for r in g_del]
                 + [("b", int(j)) for j in fix_add] + [("x", int(j)) for j in fix_del])
+        spots = np.r_[add_at, del_at, fix_add, fix_del]  # each change's unknown or equation
         k = len(keys)
         if k > self.SCHUR_MAX:
             return None
@@ -562,10 +555,7 @@ class _Kkt:
         # takes up the equation), less the still-fixed variables' columns.
         b_base = np.zeros(bs.keep.size)
         b_base[:base] = b[:base]
-        at = {int(r): base + i for i, r in enumerate(g)}
-        for r, i in bs.pos.items():
-            if r in at:
-                b_base[i] = b[at[r]]
+        b_base[held_at] = b[base + np.flatnonzero(held)]
         x_fixed = np.zeros(bs.keep.size)
         x_fixed[both] = x_both
         b_base -= bs.csc @ x_fixed
@@ -575,16 +565,17 @@ class _Kkt:
         m = self.m
         e_cols, f = [], np.zeros((k, k))
         b_q = np.zeros(k)
-        slot = {key: i for i, key in enumerate(keys)}
-        free = {int(j): slot[("x", int(j))] for j in fix_del}
-        for i, key in enumerate(keys):
+        free = {int(j): g_add.size + g_del.size + fix_add.size + i
+                for i, j in enumerate(fix_del)}
+        for i, (key, at) in enumerate(zip(keys, spots.tolist(), strict=True)):
             kind, j = key
-            col = bs.cache.get(key)
+            cached = bs.cache.get(key)
+            col = None if cached is None else cached[0]
             if kind == "g":  # a general row: m_r dy - eps kappa_r = limit
                 lo, hi = m.indptr[j], m.indptr[j + 1]
                 idx, v = m.indices[lo:hi], m.data[lo:hi]
                 f[i, i] = -EPS_ROW
-                b_q[i] = b[at[j]]
+                b_q[i] = b[at]
                 for jj, vv in zip(idx.tolist(), v.tolist(), strict=True):
                     if jj in free:
                         f[i, free[jj]] = f[free[jj], i] = vv
@@ -596,7 +587,7 @@ class _Kkt:
                                         shape=(dim_b, 1))
             elif kind == "nu":  # a dropped row: kappa_r = 0
                 if col is None:
-                    col = sp.csc_matrix(([1.0], ([bs.new[bs.pos[j]]], [0])), shape=(dim_b, 1))
+                    col = sp.csc_matrix(([1.0], ([bs.new[at]], [0])), shape=(dim_b, 1))
             elif kind == "b":  # a bound added: dy_j = value
                 b_q[i] = val[j]
                 if col is None:
@@ -612,16 +603,12 @@ class _Kkt:
                     col = sp.csc_matrix((c.data[in_p], (bs.new[c.row[in_p]],
                                                         np.zeros(in_p.sum(), int))),
                                         shape=(dim_b, 1))
+            if cached is None:  # the column and its solve with the base's factors, kept
+                bs.cache[key] = (col, bs.lu.solve(col.toarray().ravel()))
             e_cols.append(col)
         if k:
             e = sp.hstack(e_cols, format="csc")
-            z = []
-            for key, col in zip(keys, e_cols, strict=True):
-                if ("z",) + key not in bs.cache:
-                    bs.cache[key] = col
-                    bs.cache[("z",) + key] = bs.lu.solve(col.toarray().ravel())
-                z.append(bs.cache[("z",) + key])
-            zm = np.column_stack(z)
+            zm = np.column_stack([bs.cache[key][1] for key in keys])
             t = bs.lu.solve(b_p)
             schur = f - (e.T @ zm)
             try:
@@ -636,10 +623,9 @@ class _Kkt:
         full = np.zeros(bs.keep.size)
         full[bs.keep] = x_p
         x[:base] = full[:base]
-        for r, i in at.items():
-            x[i] = full[bs.pos[r]] if r in bs.pos else x_q[slot[("g", r)]]
-        for j, i in free.items():
-            x[j] = x_q[i]
+        x[base + np.flatnonzero(held)] = full[held_at]
+        x[add_at] = x_q[: g_add.size]
+        x[fix_del] = x_q[k - fix_del.size :]
         x[fix] = fix_val
         # The backward error of the working set's own system (its unfixed rows).
         rows, cols, vals = coo
