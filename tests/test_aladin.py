@@ -534,6 +534,72 @@ def _graph_area_case(name: str, n_areas: int):
     return net, inp, ref
 
 
+def test_piqp_tries_the_form_that_solved_the_last_qp_first(monkeypatch):
+    """MATPOWER's case118 in 4 graph areas, T = 1, its flipped QPs through PIQP
+    (``AladinSolver._qp_interior``). Each PIQP solve starts with the ``PIQP_FORMS`` entry
+    that solved the one before; a solver told that the substituted form solved last
+    starts there; where that fails (held to one PIQP iteration here), the form that solves
+    the QP goes first from then on. The forms are told apart by what PIQP is given: the
+    slack form has the consensus slack among its unknowns, and its two entries differ in
+    cost scaling."""
+    import piqp
+
+    net, inp, ref = _graph_area_case("case118", 4)
+    real = piqp.SparseSolver
+    tried: list[list[tuple[int, bool]]] = []  # per PIQP call, the forms' (unknowns, scaled)
+
+    class Recording:
+        def __init__(self) -> None:
+            self._solver = real()
+
+        def __getattr__(self, name: str):
+            return getattr(self._solver, name)
+
+        def setup(self, p_mat, *args):
+            tried[-1].append((p_mat.shape[0], self._solver.settings.preconditioner_scale_cost))
+            if len(tried) == 1 and p_mat.shape[0] == plain[0]:
+                self._solver.settings.max_iter = 1  # the first QP's substituted form fails
+            return self._solver.setup(p_mat, *args)
+
+    interior = AladinSolver._qp_interior
+    solved: list[int] = []
+
+    plain: list[int] = []  # per PIQP call, the substituted form's unknowns (dy, w)
+
+    def recorded(self, qp, n_ineq):
+        tried.append([])
+        plain.append(qp.h.shape[0] + qp.u.shape[1])
+        out = interior(self, qp, n_ineq)
+        solved.append(self._piqp_form)
+        return out
+
+    monkeypatch.setattr(piqp, "SparseSolver", Recording)
+    monkeypatch.setattr(AladinSolver, "_qp_interior", recorded)
+    with AladinSolver(net, 1, inp.dt_h, AladinSettings()) as solver:
+        n_cons = solver.consensus.shape[0]
+        solver._piqp_form = 1  # as if the substituted form had solved the last QP
+        res = solver.solve(inp)
+    assert_matches_centralized(res, ref)
+    assert tried, "no QP went to PIQP"
+
+    def index(entry: tuple[int, bool], call: int) -> int:
+        """Which entry of PIQP_FORMS a setup was: the substituted form's unknowns are dy
+        and w only; the slack form's add the consensus slack."""
+        if entry[0] == plain[call]:
+            return 1
+        assert entry[0] == plain[call] + n_cons
+        return 0 if entry[1] else 2
+
+    assert index(tried[0][0], 0) == 1  # the substituted form first, as told
+    assert len(tried) >= 2 and len(tried[0]) >= 2 and solved[0] != 1  # it failed, another solved
+    for i in range(1, len(tried)):
+        assert index(tried[i][0], i) == solved[i - 1]  # the last solved form first
+    for i, call in enumerate(tried):  # a solved call ends with the form that solved it
+        forms = [index(e, i) for e in call]
+        assert forms[-1] == solved[i] or solved[i] not in forms
+        assert len(set(forms)) == len(forms)  # each form once
+
+
 def test_an_exact_qp_that_does_not_settle_takes_a_proximal_step(monkeypatch):
     """Where the exact coordination QP's active-set methods do not settle (forced here on
     every exact QP of case118 in 4 graph areas: no guess confirmed, the primal method
