@@ -12,6 +12,7 @@ taken from the coordinator's multipliers of the P state equations.
 
 from __future__ import annotations
 
+import copy
 import logging
 import time
 import warnings
@@ -393,6 +394,9 @@ class _Kkt:
         self.n_ineq = m_rows.shape[0] - n  # M's rows before its identity rows
         self.m = m_rows
         self._base: SimpleNamespace | None = None  # the factors later solves border
+        # The whole solves (the working bounds as rows too): the same solves on a copy
+        # that eliminates none, with its own base, so that they are bordered as well.
+        self._whole: _Kkt | None = None
 
     def solve(self, act: np.ndarray, rhs: np.ndarray, whole: bool = True) -> np.ndarray:
         """Solve with the rows ``act`` of M as working rows; regularize (delta I on H,
@@ -411,10 +415,11 @@ class _Kkt:
                 return sol
         except RuntimeError:  # singular even regularized: the whole system's -eps may hold
             pass
-        rows, cols, vals = self._with_rows(act)
-        dim = base + act.size
-        kkt0 = sp.csc_matrix((vals, (rows, cols)), shape=(dim, dim))
-        return without_w(self._factored(kkt0, rhs, self.n))
+        if self._whole is None:
+            self._whole = copy.copy(self)
+            self._whole.n_ineq = self.m.shape[0]  # every working row a row, none eliminated
+            self._whole._base = None
+        return without_w(self._whole._reduced(act, rhs))
 
     def _with_rows(self, act: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The matrix's entries with the rows ``act`` of M added (both triangles, -eps I)."""

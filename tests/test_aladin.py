@@ -462,6 +462,45 @@ def test_kkt_solves_bordered_on_the_base_factors_are_the_direct_solves(monkeypat
     np.testing.assert_array_equal(reused._base.g, np.arange(ni))  # the new base
 
 
+
+def test_whole_kkt_solves_of_dependent_working_sets_are_bordered_too(monkeypatch):
+    """A working set that holds more than it can (a general row and the bounds of all its
+    variables, at values it does not meet) gives multipliers past ``KAPPA_WHOLE`` and is
+    solved again whole, with its bounds as rows. Those solves keep a base of their own and
+    border it like the others: later dependent sets cost no factorization (case2869pegase
+    at T = 5: 16 s a round, every round, factored), and they give the steps and every
+    multiplier of a whole solve factored anew."""
+    from solver.aladin import _Kkt
+
+    n, nc, ne, ni, r = 60, 6, 10, 20, 4
+    rng, h, u, a, j_eq, m_rows = _indefinite_kkt_parts(5, n, nc, ne, ni, r)
+    mu = np.full(nc, 1e3)
+    monkeypatch.setattr(_Kkt, "SCHUR_FROM", 0)  # (this matrix is small)
+    reused = _Kkt(h, u, a, j_eq, m_rows, mu)
+    factored: list[int] = []
+    real = _Kkt._factored
+
+    def counted(self, *args, **kw):
+        factored.append(1)
+        return real(self, *args, **kw)
+
+    held = ni + m_rows[12].indices  # row 12's variables, all at a bound
+    sets = [np.r_[1, 12, held], np.r_[1, 5, 12, held], np.r_[5, 12, held, ni + 50],
+            np.r_[5, 12, 17, held, ni + 50, ni + 51]]
+    for i, act in enumerate(sets):
+        rhs = rng.normal(size=n + nc + ne + act.size)
+        factored.clear()
+        with monkeypatch.context() as m:
+            m.setattr(_Kkt, "_factored", counted)
+            got = reused.solve(act, rhs)
+        fresh = _Kkt(h, u, a, j_eq, m_rows, mu)
+        want = fresh.solve(act, rhs)
+        assert fresh._whole is not None  # solved whole
+        np.testing.assert_allclose(got, want, rtol=1e-8, atol=1e-8 * np.max(np.abs(want)))
+        # The first set factors its reduced system and its whole one; the others border.
+        assert len(factored) == (2 if i == 0 else 0), i
+
+
 def test_the_kkt_solve_with_a_low_rank_hessian_part_is_the_dense_ones():
     """A Hessian given as s + u u' (a flipped block's own entries and its low-rank
     correction, carried in extra unknowns w = u' dy) solves the KKT system of the dense
