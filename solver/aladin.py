@@ -147,7 +147,13 @@ class AladinSettings:
     second_order: bool = True
     hess_floor: float = 1e-4
     active_tol: float = 1e-6
-    qp_max_rounds: int = 500  # active-set changes in one coordination QP
+    # Active-set changes in one coordination QP. case2869pegase's first exact QP at T = 5
+    # (16 graph areas, ALADIN's iteration 12) settles in 826 rounds from PIQP's point of
+    # its flipped copy, one blocking row a round along directions of nearly no curvature
+    # (generators trading power, 8 p.u. in its step): 85 s with the bordered KKT solves.
+    # At 500 it was stopped unsettled, and the proximal and convexified steps that took
+    # its place left the objective 5.3e-4 off the optimum at consensus 3.9e-8.
+    qp_max_rounds: int = 2000
     qp_guess_rounds: int = 4  # primal-dual active-set rounds tried first
     # "full": the coordination QP assembled and solved whole here, its limits by active
     # sets; "interior": each area condenses its block onto its consensus rows (in
