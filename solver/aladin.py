@@ -844,7 +844,6 @@ class AladinSolver(DistributedSolver):
         self._qp_step: list[np.ndarray] = []
         self._corrected = False  # whether the last QP's step had its second-order correction
         self._prox = 0.0  # the last QP's proximal term (``_proximal``; 0: none)
-        self._piqp_form = 0  # the ``PIQP_FORMS`` entry that solved the last PIQP solve
 
     # ------------------------------------------------------------------------------
     def solve(self, inp: EmpcInputs, warm: AladinWarm | EmpcResult | None = None) -> EmpcResult:
@@ -1380,10 +1379,7 @@ class AladinSolver(DistributedSolver):
     # the substituted form solves in 28. Solved ones take 22-58 iterations. Third, the
     # slack form with PIQP's default scaling: case2869pegase's QP at ALADIN's iteration 8
     # (16 graph areas, mu 1.6e6-1.3e8; piqp 0.7.0) took 64 iterations cost-scaled and was
-    # not solved substituted in 200; default, 26. The form that solved the last QP goes
-    # first: case2869pegase's cold first QP at T = 5 (16 graph areas) took the slack form
-    # 60 iterations unsolved (6.5 minutes) before the substituted one solved it in 28 (3
-    # minutes), and its next flipped QPs start with the substituted form.
+    # not solved substituted in 200; default, 26.
     PIQP_FORMS = (("slack", True), ("substituted", False), ("slack", False))
     PIQP_MAX_ITER = 60
     # Where no form solves the QP, the attempt with the least dual residual among those
@@ -1410,9 +1406,7 @@ class AladinSolver(DistributedSolver):
         zero = sp.csr_matrix
         x_lo, x_hi = m_lo[n_ineq:], m_hi[n_ineq:]
         best, best_dual = None, np.inf
-        forms = list(enumerate(self.PIQP_FORMS))
-        forms.insert(0, forms.pop(self._piqp_form))  # the last solved form first
-        for i_form, (form, scale_cost) in forms:
+        for form, scale_cost in self.PIQP_FORMS:
             if form == "slack":  # unknowns (dy, w, s), s = A (y + dy)
                 extra = r + nc
                 p_mat = sp.block_diag([sp.triu(h), sp.identity(r), sp.diags(mu)], format="csc")
@@ -1444,7 +1438,6 @@ class AladinSolver(DistributedSolver):
             log.debug("PIQP (%s): %s in %d iterations", form, status, info.iter)
             if status == piqp.PIQP_SOLVED:
                 res = solver.result
-                self._piqp_form = i_form
                 break
             if info.primal_res <= self.PIQP_FEASIBLE and info.dual_res < best_dual:
                 r_ = solver.result  # copied: the solver goes with the next form
