@@ -418,6 +418,39 @@ def _indefinite_kkt_parts(seed: int, n: int, nc: int, ne: int, ni: int, r: int):
     return rng, s, u, a, j_eq, m_rows
 
 
+def _counted_kkt(monkeypatch, seed: int):
+    """The KKT matrix of ``_indefinite_kkt_parts`` (60 variables, 20 general rows), bordered
+    from its first solve on (``SCHUR_FROM`` 0), and a solve that also returns a fresh
+    matrix's own solve of the same working set and how many factorizations the reused one
+    made: (rng, m_rows, ni, reused, solve)."""
+    from solver.aladin import _Kkt
+
+    n, nc, ne, ni, r = 60, 6, 10, 20, 4
+    rng, h, u, a, j_eq, m_rows = _indefinite_kkt_parts(seed, n, nc, ne, ni, r)
+    mu = np.full(nc, 1e3)
+    monkeypatch.setattr(_Kkt, "SCHUR_FROM", 0)  # (this matrix is small)
+    reused = _Kkt(h, u, a, j_eq, m_rows, mu)
+    real = _Kkt._factored
+
+    def solve(act: np.ndarray):
+        rhs = rng.normal(size=n + nc + ne + act.size)
+        factored: list[int] = []
+
+        def counted(self, *args, **kw):
+            factored.append(1)
+            return real(self, *args, **kw)
+
+        with monkeypatch.context() as m:
+            m.setattr(_Kkt, "_factored", counted)
+            got = reused.solve(act, rhs)
+        fresh = _Kkt(h, u, a, j_eq, m_rows, mu)
+        want = fresh.solve(act, rhs)
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9 * np.max(np.abs(want)))
+        return fresh, len(factored)
+
+    return rng, m_rows, ni, reused, solve
+
+
 def test_kkt_solves_bordered_on_the_base_factors_are_the_direct_solves(monkeypatch):
     """After its first solve, a coordination QP's KKT matrix solves other working sets by
     the Schur complement on the first one's factors: general rows and bounds added and
@@ -427,19 +460,8 @@ def test_kkt_solves_bordered_on_the_base_factors_are_the_direct_solves(monkeypat
 
     from solver.aladin import _Kkt
 
-    n, nc, ne, ni, r = 60, 6, 10, 20, 4
-    rng, h, u, a, j_eq, m_rows = _indefinite_kkt_parts(31, n, nc, ne, ni, r)
-    mu = np.full(nc, 1e3)
-    monkeypatch.setattr(_Kkt, "SCHUR_FROM", 0)  # (this matrix is small)
     monkeypatch.setattr(_Kkt, "SCHUR_MAX", 20)
-    reused = _Kkt(h, u, a, j_eq, m_rows, mu)
-    factored: list[int] = []
-    real = _Kkt._factored
-
-    def counted(self, *args, **kw):
-        factored.append(1)
-        return real(self, *args, **kw)
-
+    _, m_rows, ni, reused, solve = _counted_kkt(monkeypatch, 31)
     touch = m_rows[12].indices[:2]  # two variables of row 12
     assert touch.size == 2
     b = ni + np.unique(np.r_[3, 8, 15, 22, 40, touch])  # bounds (M's identity rows)
@@ -449,16 +471,10 @@ def test_kkt_solves_bordered_on_the_base_factors_are_the_direct_solves(monkeypat
             np.r_[1, 5, 9, 12, freed],  # row 12 added, its variables' bounds dropped
             np.r_[1, 5, 9, b], np.arange(ni)]
     for i, act in enumerate(sets):
-        rhs = rng.normal(size=n + nc + ne + act.size)
-        factored.clear()
-        with monkeypatch.context() as m:
-            m.setattr(_Kkt, "_factored", counted)
-            got = reused.solve(act, rhs)
-        want = _Kkt(h, u, a, j_eq, m_rows, mu).solve(act, rhs)
-        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9 * np.max(np.abs(want)))
+        _, count = solve(act)
         # The first set is factored (the base), the others bordered on it but the last:
         # 20 general rows against 3 and 5-7 bounds, 22-24 changes, past SCHUR_MAX.
-        assert len(factored) == (1 if i in (0, len(sets) - 1) else 0), i
+        assert count == (1 if i in (0, len(sets) - 1) else 0), i
     np.testing.assert_array_equal(reused._base.g, np.arange(ni))  # the new base
 
 
@@ -470,35 +486,15 @@ def test_whole_kkt_solves_of_dependent_working_sets_are_bordered_too(monkeypatch
     border it like the others: later dependent sets cost no factorization (case2869pegase
     at T = 5: 16 s a round, every round, factored), and they give the steps and every
     multiplier of a whole solve factored anew."""
-    from solver.aladin import _Kkt
-
-    n, nc, ne, ni, r = 60, 6, 10, 20, 4
-    rng, h, u, a, j_eq, m_rows = _indefinite_kkt_parts(5, n, nc, ne, ni, r)
-    mu = np.full(nc, 1e3)
-    monkeypatch.setattr(_Kkt, "SCHUR_FROM", 0)  # (this matrix is small)
-    reused = _Kkt(h, u, a, j_eq, m_rows, mu)
-    factored: list[int] = []
-    real = _Kkt._factored
-
-    def counted(self, *args, **kw):
-        factored.append(1)
-        return real(self, *args, **kw)
-
+    _, m_rows, ni, _, solve = _counted_kkt(monkeypatch, 5)
     held = ni + m_rows[12].indices  # row 12's variables, all at a bound
     sets = [np.r_[1, 12, held], np.r_[1, 5, 12, held], np.r_[5, 12, held, ni + 50],
             np.r_[5, 12, 17, held, ni + 50, ni + 51]]
     for i, act in enumerate(sets):
-        rhs = rng.normal(size=n + nc + ne + act.size)
-        factored.clear()
-        with monkeypatch.context() as m:
-            m.setattr(_Kkt, "_factored", counted)
-            got = reused.solve(act, rhs)
-        fresh = _Kkt(h, u, a, j_eq, m_rows, mu)
-        want = fresh.solve(act, rhs)
+        fresh, count = solve(act)
         assert fresh._whole is not None  # solved whole
-        np.testing.assert_allclose(got, want, rtol=1e-8, atol=1e-8 * np.max(np.abs(want)))
         # The first set factors its reduced system and its whole one; the others border.
-        assert len(factored) == (2 if i == 0 else 0), i
+        assert count == (2 if i == 0 else 0), i
 
 
 def test_the_kkt_solve_with_a_low_rank_hessian_part_is_the_dense_ones():
