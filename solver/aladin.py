@@ -18,7 +18,7 @@ import time
 import warnings
 from dataclasses import dataclass, field, replace
 from types import SimpleNamespace
-from typing import Any, Literal, NamedTuple, overload
+from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -467,7 +467,7 @@ class _Kkt:
             dim = int(keep.sum())
             kkt0 = sp.csc_matrix((vals[inner], (new[rows[inner]], new[cols[inner]])),
                                  shape=(dim, dim))
-            x[keep], lu = self._factored(kkt0, b[keep], n - fix.size, factor=True)
+            x[keep], lu = self._factored(kkt0, b[keep], n - fix.size)
             if lu is not None and dim >= self.SCHUR_FROM:  # the base of later solves
                 self._base = SimpleNamespace(
                     g=act[~bound], fix=fix, lu=lu, keep=keep, new=new, cache={},
@@ -481,19 +481,12 @@ class _Kkt:
         out[base + pos_b] = rhs[fix] - k_x[fix]
         return out
 
-    @overload
-    def _factored(self, kkt0: sp.csc_matrix, b: np.ndarray, n_free: int,
-                  factor: Literal[False] = ...) -> np.ndarray: ...
-    @overload
-    def _factored(self, kkt0: sp.csc_matrix, b: np.ndarray, n_free: int,
-                  factor: Literal[True]) -> tuple[np.ndarray, spla.SuperLU | None]: ...
-
     def _factored(
-        self, kkt0: sp.csc_matrix, b: np.ndarray, n_free: int, factor: bool = False
-    ) -> np.ndarray | tuple[np.ndarray, spla.SuperLU | None]:
+        self, kkt0: sp.csc_matrix, b: np.ndarray, n_free: int
+    ) -> tuple[np.ndarray, spla.SuperLU | None]:
         """The sparse solve, regularized (delta on the n_free variables' diagonal, -1e-10
-        on the rows) while the matrix is singular. ``factor``: also the LU factors of the
-        matrix as given (None where it had to be regularized)."""
+        on the rows) while the matrix is singular, and the LU factors of the matrix as
+        given (None where it had to be regularized)."""
         dim = kkt0.shape[0]
         delta = 0.0
         for _attempt in range(8):
@@ -510,7 +503,7 @@ class _Kkt:
                                    else "COLAMD")
                     sol = lu.solve(b)
                     if np.all(np.isfinite(sol)):
-                        return (sol, None if delta else lu) if factor else sol
+                        return sol, None if delta else lu
                 except (RuntimeError, spla.MatrixRankWarning):
                     pass
             delta = 1e-8 if delta == 0 else delta * 100

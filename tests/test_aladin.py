@@ -381,7 +381,7 @@ def test_the_kkt_solve_with_bounds_eliminated_is_the_whole_systems():
     def whole(act, rhs):
         rows, cols, vals = kkt._with_rows(act)
         dim = base + act.size
-        return kkt._factored(sp.csc_matrix((vals, (rows, cols)), shape=(dim, dim)), rhs, n)
+        return kkt._factored(sp.csc_matrix((vals, (rows, cols)), shape=(dim, dim)), rhs, n)[0]
 
     got, want = kkt._reduced(act, rhs), whole(act, rhs)
     np.testing.assert_allclose(got, want, rtol=1e-8, atol=1e-8)
@@ -422,7 +422,7 @@ def _counted_kkt(monkeypatch, seed: int):
     """The KKT matrix of ``_indefinite_kkt_parts`` (60 variables, 20 general rows), bordered
     from its first solve on (``SCHUR_FROM`` 0), and a solve that also returns a fresh
     matrix's own solve of the same working set and how many factorizations the reused one
-    made: (rng, m_rows, ni, reused, solve)."""
+    made: (m_rows, ni, reused, solve)."""
     from solver.aladin import _Kkt
 
     n, nc, ne, ni, r = 60, 6, 10, 20, 4
@@ -448,7 +448,7 @@ def _counted_kkt(monkeypatch, seed: int):
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9 * np.max(np.abs(want)))
         return fresh, len(factored)
 
-    return rng, m_rows, ni, reused, solve
+    return m_rows, ni, reused, solve
 
 
 def test_kkt_solves_bordered_on_the_base_factors_are_the_direct_solves(monkeypatch):
@@ -461,7 +461,7 @@ def test_kkt_solves_bordered_on_the_base_factors_are_the_direct_solves(monkeypat
     from solver.aladin import _Kkt
 
     monkeypatch.setattr(_Kkt, "SCHUR_MAX", 20)
-    _, m_rows, ni, reused, solve = _counted_kkt(monkeypatch, 31)
+    m_rows, ni, reused, solve = _counted_kkt(monkeypatch, 31)
     touch = m_rows[12].indices[:2]  # two variables of row 12
     assert touch.size == 2
     b = ni + np.unique(np.r_[3, 8, 15, 22, 40, touch])  # bounds (M's identity rows)
@@ -478,7 +478,6 @@ def test_kkt_solves_bordered_on_the_base_factors_are_the_direct_solves(monkeypat
     np.testing.assert_array_equal(reused._base.g, np.arange(ni))  # the new base
 
 
-
 def test_whole_kkt_solves_of_dependent_working_sets_are_bordered_too(monkeypatch):
     """A working set that holds more than it can (a general row and the bounds of all its
     variables, at values it does not meet) gives multipliers past ``KAPPA_WHOLE`` and is
@@ -486,7 +485,7 @@ def test_whole_kkt_solves_of_dependent_working_sets_are_bordered_too(monkeypatch
     border it like the others: later dependent sets cost no factorization (case2869pegase
     at T = 5: 16 s a round, every round, factored), and they give the steps and every
     multiplier of a whole solve factored anew."""
-    _, m_rows, ni, _, solve = _counted_kkt(monkeypatch, 5)
+    m_rows, ni, _, solve = _counted_kkt(monkeypatch, 5)
     held = ni + m_rows[12].indices  # row 12's variables, all at a bound
     sets = [np.r_[1, 12, held], np.r_[1, 5, 12, held], np.r_[5, 12, held, ni + 50],
             np.r_[5, 12, 17, held, ni + 50, ni + 51]]
