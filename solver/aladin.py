@@ -1074,6 +1074,12 @@ class AladinSolver(DistributedSolver):
                     sol, used = self._solve_on(convex, *interior[:2])
                     got = sol[:n], sol, used
                 dy, sol, used = got
+            elif not settled and flip and interior is not None:
+                log.info("coordination QP: the convexified QP did not settle; PIQP's "
+                         "working set held exactly instead")
+                self._last_work = interior[:2]
+                sol, used = self._solve_on(qp, *interior[:2])
+                dy = sol[:n]
         sizes = np.cumsum([0] + [st.y.size for st in steps])
         self._qp_step = [dy[sizes[i] : sizes[i + 1]] for i in range(len(steps))]
         self._corrected = s.second_order and not flip and on_exact

@@ -144,6 +144,40 @@ def test_an_exact_qp_that_does_not_settle_takes_the_convexified_qps_step(caplog,
     assert np.max(np.abs(flipped[1] - exact[1])) <= 1e-6 * max(1.0, np.max(np.abs(flipped[1])))
 
 
+def test_a_convexified_qp_that_does_not_settle_takes_piqps_working_set(caplog, monkeypatch):
+    """Above ``flip_until`` the QP is the convexified one; if neither the guessing rounds
+    from PIQP's working set (taken out here) nor the primal active-set method (cut to one
+    round) settle it, the step is the KKT solve with PIQP's working set held, not the
+    primal method's last point (dy = 0 here): the same step as the QP's own solution
+    where PIQP found its active set. Measured where it mattered: case2869pegase on a random partition into
+    6 areas (seed 4, T = 1), whose convexified QP at ALADIN's iteration 12 cycled at
+    round 327 (PIQP stopped at its iteration limit): 38 iterations with the cycling
+    point's step, 28 with this one."""
+    net, inp = _case118()
+    full, steps, lam = _first_steps(net, inp)
+    mu, ys = 1e3, [st.y for st in steps]
+    solved = full._coordinate(steps, ys, lam, mu, 1.0)
+    guess = AladinSolver._qp_guess
+
+    def no_guess_from_piqp(self, qp, from_limits=True, rounds=None):
+        return None if from_limits else guess(self, qp, from_limits, rounds)
+
+    def unsettled(self, qp, start=None):
+        sol, used = self._solve_on(qp, *self._near_limits(qp))
+        return np.zeros(qp.h.shape[0]), sol, used, 1, False
+
+    monkeypatch.setattr(AladinSolver, "_qp_guess", no_guess_from_piqp)
+    monkeypatch.setattr(AladinSolver, "_qp_active_set", unsettled)
+    full._last_work = None
+    with caplog.at_level("INFO", logger="dempc.aladin"):
+        fallback = full._coordinate(steps, ys, lam, mu, 1.0)
+    full.close()
+    assert "the convexified QP did not settle" in caplog.text
+    for a, b in zip(solved[0], fallback[0], strict=True):
+        assert np.max(np.abs(a - b)) <= 1e-6 * max(1.0, np.max(np.abs(a)))
+    assert np.max(np.abs(solved[1] - fallback[1])) <= 1e-6 * max(1.0, np.max(np.abs(solved[1])))
+
+
 def test_piqp_stopped_short_still_starts_the_active_set_method(monkeypatch, caplog):
     """Where no PIQP form solves the QP in ``PIQP_MAX_ITER`` (cut to 10 here), its best
     feasible point still gives the working set, and ALADIN meets the centralized solve in
