@@ -149,10 +149,10 @@ def test_a_convexified_qp_that_does_not_settle_takes_piqps_working_set(caplog, m
     from PIQP's working set (taken out here) nor the primal active-set method (cut to one
     round) settle it, the step is the KKT solve with PIQP's working set held, not the
     primal method's last point (dy = 0 here): the same step as the QP's own solution
-    where PIQP found its active set. Measured where it mattered: case2869pegase on a random partition into
-    6 areas (seed 4, T = 1), whose convexified QP at ALADIN's iteration 12 cycled at
-    round 327 (PIQP stopped at its iteration limit): 38 iterations with the cycling
-    point's step, 28 with this one."""
+    where PIQP found its active set. Measured where it mattered: case2869pegase on a
+    random partition into 6 areas (seed 4, T = 1), whose convexified QP at ALADIN's
+    iteration 12 cycled at round 327 (PIQP stopped at its iteration limit): 38
+    iterations with the cycling point's step, 28 with this one."""
     net, inp = _case118()
     full, steps, lam = _first_steps(net, inp)
     mu, ys = 1e3, [st.y for st in steps]
