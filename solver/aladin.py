@@ -112,10 +112,17 @@ class AladinSettings:
     loose_above: float = 1e-3
     max_iter: int = 50
     alpha: tuple[float, float, float] = (1.0, 1.0, 1.0)  # a1 (y - z), a2 dy, a3 lambda
-    # Step-size rule for hard cases: "full" (the paper's full steps, alpha as given) or
-    # "damped": when the consensus violation grows, the next QP step and lambda step are
-    # halved (down to step_min); each iteration that improves it doubles them back to alpha.
-    step_rule: str = "full"
+    # Step-size rule: "full" (the paper's full steps, alpha as given); "damped": when the
+    # consensus violation grows, the next QP step and lambda step are halved (down to
+    # step_min), and each iteration that improves it doubles them back to alpha; "auto":
+    # full steps until the consensus violation exceeds both the first iteration's and
+    # loose_above (ALADIN going away from consensus), damped from there on. case2869pegase
+    # on a random partition into 13 areas (``benchmarks/partitions.py``'s seed 11, areas
+    # of 3-736 buses, T = 1) diverged with full steps (consensus 0.15 at iteration 1,
+    # 3.4 at 12, a local NLP failed at 14); damped from iteration 3 on, it takes 23
+    # iterations (gap 8.6e-10). No other measured run's consensus comes back above its
+    # first iteration's, so their iterates are the full steps'.
+    step_rule: str = "auto"
     step_min: float = 1 / 16
     cost_scale: float | None = None  # None: per solve, baseMVA x mean marginal cost
     # The areas' Hessians convexified (``convexify``) while the consensus violation is above
@@ -811,8 +818,8 @@ class AladinSolver(DistributedSolver):
         cost_scale: float | None = None,
     ) -> None:
         self.settings = s = settings or AladinSettings()
-        if s.step_rule not in ("full", "damped"):
-            raise ValueError(f"step_rule {s.step_rule!r}: 'full' or 'damped'")
+        if s.step_rule not in ("full", "damped", "auto"):
+            raise ValueError(f"step_rule {s.step_rule!r}: 'full', 'damped' or 'auto'")
         if s.warm_penalties not in ("keep", "reset"):
             raise ValueError(f"warm_penalties {s.warm_penalties!r}: 'keep' or 'reset'")
         if s.coordinator not in ("auto", "full", "condensed", "interior"):
@@ -861,7 +868,8 @@ class AladinSolver(DistributedSolver):
         cons_viol = np.inf
         dual_eps = s.dual_eps
         duals: list[tuple[np.ndarray, np.ndarray] | None] = [None] * len(p.areas)
-        damp, prev_viol = 1.0, np.inf
+        damp, prev_viol, first_viol = 1.0, np.inf, None
+        damped = s.step_rule == "damped"
         it = 0
         for it in range(1, s.max_iter + 1):
             t0 = time.perf_counter()
@@ -935,10 +943,16 @@ class AladinSolver(DistributedSolver):
                     and (small_dual or small_step or plateau or flat)):
                 status = "optimal"
                 break
-            if s.step_rule == "damped":
+            first_viol = cons_viol if first_viol is None else first_viol
+            if (s.step_rule == "auto" and not damped
+                    and cons_viol > max(first_viol, s.loose_above)):
+                damped = True
+                log.info("aladin: consensus %.1e above the first iteration's %.1e: damped "
+                         "steps from here", cons_viol, first_viol)
+            if damped:
                 grew = cons_viol > prev_viol
                 damp = max(damp / 2, s.step_min) if grew else min(damp * 2, 1.0)
-                prev_viol = cons_viol
+            prev_viol = cons_viol
             history[-1]["step_size"] = damp  # the damping of this iteration's update
             a1, a2, a3 = s.alpha
             a2, a3 = a2 * damp, a3 * damp

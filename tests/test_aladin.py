@@ -568,6 +568,41 @@ def _graph_area_case(name: str, n_areas: int):
     return net, inp, ref
 
 
+def test_the_auto_step_rule_damps_once_consensus_goes_back_above_its_first(monkeypatch):
+    """``step_rule="auto"`` (the default) takes the paper's full steps until consensus
+    exceeds both its first iteration's and ``loose_above``, then the damped rule's. On
+    case118 in 4 graph areas that never happens: the iterates are the full steps'. With
+    the second QP step thrown 30x too far (forced here), consensus goes from 8.6e-2 at
+    iteration 1 to 0.88 at 3: from there the steps are damped, and ALADIN still meets the
+    centralized solve. Measured where it mattered: case2869pegase on a random partition
+    into 13 areas (seed 11, T = 1), which diverged with full steps (consensus 0.15 ->
+    3.4 by iteration 12, then a local NLP failed) and takes 23 iterations damped."""
+    net, inp, ref = _graph_area_case("case118", 4)
+
+    def solve(rule: str):
+        with AladinSolver(net, 1, inp.dt_h, AladinSettings(step_rule=rule)) as solver:
+            return solver.solve(inp)
+
+    auto, full = solve("auto"), solve("full")
+    assert [h["objective"] for h in auto.history] == [h["objective"] for h in full.history]
+    assert all(h["step_size"] == 1.0 for h in auto.history)
+    coordinate, calls = AladinSolver._coordinate, []
+
+    def thrown(self, steps, ys, lam, mu, cons_viol, loose=False):
+        dy, *rest = coordinate(self, steps, ys, lam, mu, cons_viol, loose)
+        calls.append(cons_viol)
+        return ([30.0 * d for d in dy] if len(calls) == 2 else dy), *rest
+
+    monkeypatch.setattr(AladinSolver, "_coordinate", thrown)
+    res = solve("auto")
+    assert_matches_centralized(res, ref)
+    viol = [h["consensus_violation"] for h in res.history]
+    over = next(i for i, v in enumerate(viol) if v > max(viol[0], 1e-3))
+    assert all(h["step_size"] == 1.0 for h in res.history[:over])
+    assert res.history[over]["step_size"] < 1.0
+    assert min(h["step_size"] for h in res.history[over:]) >= AladinSettings().step_min
+
+
 def test_an_exact_qp_that_does_not_settle_takes_a_proximal_step(monkeypatch):
     """Where the exact coordination QP's active-set methods do not settle (forced here on
     every exact QP of case118 in 4 graph areas: no guess confirmed, the primal method
