@@ -868,7 +868,7 @@ class AladinSolver(DistributedSolver):
         cons_viol = np.inf
         dual_eps = s.dual_eps
         duals: list[tuple[np.ndarray, np.ndarray] | None] = [None] * len(p.areas)
-        damp, prev_viol, first_viol = 1.0, np.inf, None
+        damp, prev_viol = 1.0, np.inf
         damped = s.step_rule == "damped"
         it = 0
         for it in range(1, s.max_iter + 1):
@@ -943,7 +943,7 @@ class AladinSolver(DistributedSolver):
                     and (small_dual or small_step or plateau or flat)):
                 status = "optimal"
                 break
-            first_viol = cons_viol if first_viol is None else first_viol
+            first_viol = history[0]["consensus_violation"]
             if (s.step_rule == "auto" and not damped
                     and cons_viol > max(first_viol, s.loose_above)):
                 damped = True
@@ -1074,26 +1074,28 @@ class AladinSolver(DistributedSolver):
                 if got is not None:
                     qp, (dy, sol, used) = got
                     on_exact = True
-            if not on_exact and convex is not qp and interior is not None:
+            if not on_exact and interior is not None:
                 # The exact QP's rounds did not settle (its Hessian is indefinite: they can
                 # cycle, and their last point is no step at all; case2869pegase's at
                 # ALADIN's iteration 17 threw consensus from 9e-6 back to 1.5e-3), nor did
-                # the proximal QP's. The convexified QP's solution is a step ALADIN can take.
-                log.info("coordination QP: the exact QP did not settle; the convexified "
-                         "QP's step instead")
-                convex = convex._replace(kkt=_Kkt(convex.h, convex.u, a, j_eq, m_rows, mu))
+                # the proximal QP's: the convexified QP's solution is a step ALADIN can
+                # take. Where the QP is the convexified one and its rounds did not settle
+                # (they cycled: case2869pegase on a random partition into 6 areas), PIQP's
+                # working set held exactly, as its guessing rounds have failed already.
                 self._last_work = interior[:2]
-                got = self._qp_guess(convex)
+                got = None
+                if convex is not qp:
+                    log.info("coordination QP: the exact QP did not settle; the convexified "
+                             "QP's step instead")
+                    convex = convex._replace(kkt=_Kkt(convex.h, convex.u, a, j_eq, m_rows, mu))
+                    got = self._qp_guess(convex)
+                else:
+                    log.info("coordination QP: the convexified QP did not settle; PIQP's "
+                             "working set held exactly instead")
                 if got is None:  # PIQP's point, with its working set held exactly
                     sol, used = self._solve_on(convex, *interior[:2])
                     got = sol[:n], sol, used
                 dy, sol, used = got
-            elif not settled and flip and interior is not None:
-                log.info("coordination QP: the convexified QP did not settle; PIQP's "
-                         "working set held exactly instead")
-                self._last_work = interior[:2]
-                sol, used = self._solve_on(qp, *interior[:2])
-                dy = sol[:n]
         sizes = np.cumsum([0] + [st.y.size for st in steps])
         self._qp_step = [dy[sizes[i] : sizes[i + 1]] for i in range(len(steps))]
         self._corrected = s.second_order and not flip and on_exact
