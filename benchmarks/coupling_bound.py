@@ -8,7 +8,8 @@ never assembles the whole QP does, per ALADIN iteration, at least one round of:
 - each area, in parallel: factor its KKT block on a working set and condense it onto its
   consensus rows (one solve per consensus column): the slowest area counts;
 - the coordinator: one factorization of the coupled system of the consensus rows,
-  sum_i E_i' S_i E_i + I / mu (the areas' Schur complements S_i summed on the rows they share).
+  sum_i E_i' S_i E_i + I / mu (the areas' Schur complements S_i, as ``solver.condense``
+  forms them, summed on the rows they share).
 
 This measures both at ALADIN's first local solutions, on the cheapest terms: the exact
 Hessian (no flipped, dense blocks), the local active set as the working set, no iterative
@@ -26,6 +27,7 @@ or communication.
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 from collections.abc import Callable
 
@@ -63,17 +65,17 @@ def coupled_matrix(schurs: list[np.ndarray], rows_of: list[np.ndarray], n_cons: 
                          shape=(n_cons, n_cons))
 
 
-def dense_factor(m: np.ndarray) -> str:
-    """Factor m densely by the cheapest that holds: Cholesky of m or of -m (the condensed
-    system is definite where the areas' blocks are convex), else LDL' (Bunch-Kaufman)."""
-    for sign, name in ((1.0, "Cholesky"), (-1.0, "Cholesky of -M")):
+def dense_factorization(m: np.ndarray) -> tuple[str, Callable[[], object]]:
+    """The cheapest dense factorization that holds for m, and a call doing it: Cholesky of
+    m or of -m (the condensed system is definite where the areas' blocks are convex), else
+    LDL' (Bunch-Kaufman)."""
+    for signed, name in ((m, "Cholesky"), (-m, "Cholesky of -M")):
         try:
-            sla.cho_factor(sign * m)
-            return name
+            sla.cho_factor(signed)
         except np.linalg.LinAlgError:
             continue
-    sla.ldl(m)
-    return "LDL'"
+        return name, functools.partial(sla.cho_factor, signed)
+    return "LDL'", lambda: sla.ldl(m)
 
 
 def main() -> None:
@@ -96,7 +98,7 @@ def main() -> None:
 
     settings = AladinSettings(coordinator="condensed")
     with AladinSolver(net, T, inp.dt_h, settings, executor="serial") as solver:
-        starts = solver._begin(inp)
+        starts = solver._begin(inp)  # the step's data to the agents, as solve() begins
         t0 = time.perf_counter()
         steps = solver.pool.call("step", [
             (np.zeros(r.size), z, settings.rho0, True, True, False, None)
@@ -116,8 +118,8 @@ def main() -> None:
         mat = coupled_matrix(schurs, solver.rows_of, n_cons, settings.mu0)
     dense = mat.toarray()
     t_sparse = best_of(args.repeats, lambda: spla.splu(mat, permc_spec="MMD_AT_PLUS_A"))
-    how = dense_factor(dense)
-    t_dense = best_of(args.repeats, lambda: dense_factor(dense))
+    how, factor = dense_factorization(dense)
+    t_dense = best_of(args.repeats, factor)
     t_coupled = min(t_sparse, t_dense)
     sizes = [r.size for r in solver.rows_of]
     t_round = float(per_area.max()) + t_coupled
