@@ -71,6 +71,49 @@ class Settings(BaseSettings):
         None, description="A Ray cluster's address, e.g. ray://head:10001 or head:6379; with "
         "it the area agents run there (executor ray)")
 
+    # The market's bounds (app.market.bounds applies them to every way in).
+    offer_floor_usd_per_mwh: float = Field(
+        -150.0, allow_inf_nan=False, description="Offer floor: no bid's marginal price "
+        "(b, and b + 2 a p_flex) below it, $/MWh (ISO-NE's energy offer floor)")
+    offer_cap_usd_per_mwh: float = Field(
+        2000.0, allow_inf_nan=False, description="Offer cap: no bid's marginal price above "
+        "it, $/MWh (FERC Order 831's hard cap); c_usd_per_h at most cap x p_flex_mw")
+    p_flex_factor: float = Field(
+        1.5, gt=0, allow_inf_nan=False, description="A bid's p_flex_mw is at most this "
+        "times the largest load of its bus in the feeder's data")
+    wholesale_floor_usd_per_mwh: float = Field(
+        -1000.0, allow_inf_nan=False, description="The lowest wholesale price accepted, "
+        "$/MWh (wider than the offer range: shortage pricing and congestion)")
+    wholesale_cap_usd_per_mwh: float = Field(
+        10000.0, allow_inf_nan=False, description="The highest wholesale price accepted, "
+        "$/MWh")
+    participant_forecast_factor: float = Field(
+        3.0, gt=0, allow_inf_nan=False, description="A participant's load forecast is at "
+        "most this times its bus's largest load in the feeder's data (PV: its PV rating; "
+        "Q: within +- this times the bus's largest |Q| or P)")
+    operator_forecast_factor: float = Field(
+        10.0, gt=0, allow_inf_nan=False, description="The operator's forecasts: as "
+        "DEMPC_PARTICIPANT_FORECAST_FACTOR, with this factor")
+    measurement_tolerance: float = Field(
+        0.1, ge=0, allow_inf_nan=False, description="A measured state may lie outside its "
+        "element's limits by this fraction of the limits' span (or of 1 MW / 1 p.u.h where "
+        "the span is 0)")
+    max_days_ahead: float = Field(
+        7.0, gt=0, le=366, allow_inf_nan=False, description="Bids, forecasts, prices and "
+        "runs at most this many days ahead of now")
+    degraded_after_fallbacks: int = Field(
+        3, ge=1, description="This many runs in a row without the market method's own "
+        "prices (fallbacks or failures) put the market in the degraded state")
+
+    @model_validator(mode="after")
+    def _ranges_ordered(self) -> Settings:
+        for low, high in (("offer_floor_usd_per_mwh", "offer_cap_usd_per_mwh"),
+                          ("wholesale_floor_usd_per_mwh", "wholesale_cap_usd_per_mwh")):
+            if getattr(self, low) >= getattr(self, high):
+                raise ValueError(f"DEMPC_{low.upper()} ({getattr(self, low)}) must be below "
+                                 f"DEMPC_{high.upper()} ({getattr(self, high)})")
+        return self
+
     @model_validator(mode="before")
     @classmethod
     def _ray_address_implies_ray(cls, data: Any) -> Any:
