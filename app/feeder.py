@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from datetime import datetime
+from functools import cached_property
 from pathlib import Path
 from zoneinfo import ZoneInfo
 
@@ -14,6 +15,16 @@ import numpy as np
 from solver.cases import case_profiles_path, load_case
 from solver.inputs import Profiles, read_profiles
 from solver.network import ControllableDemand, Network, graph_areas
+
+
+@dataclass(frozen=True)
+class BusPeaks:
+    """Each bus's largest load P, |Q| and PV rating in the feeder's data (the case's values
+    and its shipped profiles), case bus number -> MW / Mvar; buses without one are absent."""
+
+    load_p_mw: dict[int, float]
+    load_q_mvar: dict[int, float]
+    pv_p_mw: dict[int, float]
 
 
 @dataclass(frozen=True)
@@ -37,6 +48,25 @@ class Feeder:
     @property
     def bus_ids(self) -> list[int]:
         return [int(i) for i in self.net.buses.ids]
+
+    @cached_property
+    def peaks(self) -> BusPeaks:
+        net, prof = self.net, self.profiles
+        load_p, load_q, pv = {}, {}, {}
+        for bus in self.bus_ids:
+            at, sol = self.loads_at(bus), self.solar_at(bus)
+            if at.size:
+                p, q = [abs(net.loads.p_mw[at].sum())], [abs(net.loads.q_mvar[at].sum())]
+                if prof is not None:
+                    p.append(float(np.abs(prof.load_p_mw[:, at].sum(axis=1)).max()))
+                    q.append(float(np.abs(prof.load_q_mvar[:, at].sum(axis=1)).max()))
+                load_p[bus], load_q[bus] = float(max(p)), float(max(q))
+            if sol.size:
+                v = [float(net.solar.p_max_mw[sol].sum())]
+                if prof is not None:
+                    v.append(float(prof.solar_p_mw[:, sol].sum(axis=1).max()))
+                pv[bus] = max(v)
+        return BusPeaks(load_p, load_q, pv)
 
     def loads_at(self, bus: int) -> np.ndarray:
         return np.flatnonzero(self.net.loads.bus == self.net.bus_index(bus))

@@ -128,7 +128,9 @@ def test_the_market_flow_matches_the_solver(tmp_path, database_url, case):
         assert run2["settings"]["warm_start_from_run_id"] == run1["id"]
         assert run1["build_seconds"] > 0 and run2["build_seconds"] == 0  # compiled once
         audit = m.client.get("/v1/audit", headers=op).json()["items"]
-        assert [a["action"] for a in audit] == ["participant.register"] * 7 + ["run.request"] * 2
+        # The operator's price post (before the participants), registrations, two runs.
+        assert [a["action"] for a in audit] == (["prices.post"] + ["participant.register"] * 7
+                                                + ["run.request"] * 2)
         inputs2 = m.client.get(f"/v1/runs/{run2['id']}/inputs", headers=op).json()["inputs"]
         assert inputs2["state"]["source"] == "previous_plan"
         assert {f["source"] for f in inputs2["forecasts"] if f["quantity"] != "pv_p_mw"} == \
@@ -225,9 +227,10 @@ def test_rerun_refuses_a_missing_sqlite_file(tmp_path):
 
 
 def _infeasible_forecast(m, t):
-    """50 MW at bus 6: more than the substation can import (10 MW)."""
+    """20 MW at bus 6 (within the operator's 10 x its largest load, 2.4 MW): more than the
+    substation can import (10 MW)."""
     r = m.client.post("/v1/forecasts", headers=m.operator(), json={
-        "interval_start": iso(t), "bus": 6, "load_p_mw": 50.0, "load_q_mvar": 20.0})
+        "interval_start": iso(t), "bus": 6, "load_p_mw": 20.0, "load_q_mvar": 10.0})
     assert r.status_code == 201
 
 

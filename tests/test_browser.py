@@ -75,9 +75,9 @@ class Live:
         """The devices bid for the next open interval; the scheduler clears it. Returns the
         run once published (and, for ALADIN, checked against the centralized solve)."""
         t = self.api("/v1/clock")["next_open_interval"]
-        if infeasible:  # 50 MW at bus 6: more than the substation can import
+        if infeasible:  # 20 MW at bus 6: more than the substation can import
             r = self.m.client.post("/v1/forecasts", headers=self.m.operator(), json={
-                "interval_start": t, "bus": 6, "load_p_mw": 50.0, "load_q_mvar": 20.0})
+                "interval_start": t, "bus": 6, "load_p_mw": 20.0, "load_q_mvar": 10.0})
             assert r.status_code == 201, r.text
         for h in self.headers:
             r = self.m.client.post("/v1/bids", json=bid(_t(t), p_flex_mw=0.15), headers=h)

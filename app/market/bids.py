@@ -14,6 +14,7 @@ from sqlalchemy.orm import Session
 from app.auth import Principal
 from app.clock import iso
 from app.feeder import Feeder
+from app.market.bounds import Bounds, check_ahead, check_bid
 from app.market.errors import Conflict, Forbidden, GateClosed, Invalid, NotFound
 from app.market.gate import closed, gate_open
 from app.models import Bid, Participant
@@ -35,8 +36,9 @@ def status(b: Bid) -> str:
 
 
 def submit(db: Session, feeder: Feeder, who: Principal, bids: list[BidIn], now: datetime,
-           lead_s: float, pointer_prefix: list[str]) -> list[Bid]:
-    """Accept every bid or none (raises before anything is written)."""
+           lead_s: float, pointer_prefix: list[str], bounds: Bounds) -> list[Bid]:
+    """Accept every bid or none (raises before anything is written); each within the
+    market's bounds (``app.market.bounds``)."""
     if who.participant_id is None:
         raise Forbidden("only a participant bids; an operator has no demand to offer")
     p = db.get(Participant, who.participant_id)
@@ -52,6 +54,10 @@ def submit(db: Session, feeder: Feeder, who: Principal, bids: list[BidIn], now: 
             raise Invalid(f"{what} appears twice in this batch (bids {seen[b.interval_start]} "
                           f"and {k})", f"{where}/interval_start")
         seen[b.interval_start] = k
+        check_bid(bounds, feeder, p.bus, b.a_usd_per_mw2h, b.b_usd_per_mwh, b.c_usd_per_h,
+                  b.p_flex_mw, where)
+        if b.interval_start is not None:
+            check_ahead(bounds, b.interval_start, now, f"{where}/interval_start")
         if b.interval_start in shut:
             raise GateClosed(f"the gate of interval {iso(b.interval_start)} has closed",
                              f"{where}/interval_start")

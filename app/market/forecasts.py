@@ -12,6 +12,14 @@ from sqlalchemy.orm import Session
 from app.auth import Principal
 from app.clock import INTERVAL, iso
 from app.feeder import Feeder
+from app.market.audit import audit
+from app.market.bounds import (
+    Bounds,
+    check_ahead,
+    check_forecast,
+    check_measurement,
+    check_wholesale_price,
+)
 from app.market.errors import Conflict, Forbidden, Invalid
 from app.models import Forecast, Measurement, Participant, WholesalePrice
 
@@ -27,15 +35,21 @@ class ForecastIn:
     pv_p_mw: float | None = None
 
 
-def _not_past(t: datetime, now: datetime, where: str) -> None:
+def _not_past(t: datetime, now: datetime, where: str, bounds: Bounds) -> None:
     if t + INTERVAL <= now:
         raise Conflict(f"interval {iso(t)} is over: a forecast of it can no longer be used",
                        f"{where}/interval_start")
+    check_ahead(bounds, t, now, f"{where}/interval_start")
+
+
+def _span(ts: list[datetime]) -> dict[str, str | int]:
+    return {"count": len(ts), "first_interval": iso(min(ts)), "last_interval": iso(max(ts))}
 
 
 def post_forecasts(db: Session, feeder: Feeder, who: Principal, items: list[ForecastIn],
-                   now: datetime, pointer_prefix: list[str]) -> list[Forecast]:
-    """Store every value or none. A participant forecasts only its own bus."""
+                   now: datetime, pointer_prefix: list[str], bounds: Bounds) -> list[Forecast]:
+    """Store every value or none, each within its bus's range (``app.market.bounds``). A
+    participant forecasts only its own bus; the operator's forecasts are audited."""
     own_bus = None
     if not who.is_operator:
         p = db.get(Participant, who.participant_id)
@@ -63,33 +77,47 @@ def post_forecasts(db: Session, feeder: Feeder, who: Principal, items: list[Fore
             raise Invalid(f"bus {f.bus} has no PV (PV buses: "
                           f"{', '.join(map(str, sorted(solar_buses))) or 'none'})",
                           f"{where}/pv_p_mw")
-        _not_past(f.interval_start, now, where)
+        _not_past(f.interval_start, now, where, bounds)
         for q, v in values.items():
+            check_forecast(bounds, feeder, f.bus, q, float(v), who.is_operator, f"{where}/{q}")
             rows.append(Forecast(feeder_id=feeder.id, bus=f.bus, interval_start=f.interval_start,
                                  quantity=q, value=float(v), participant_id=who.participant_id,
                                  created_at=now))
     db.add_all(rows)
     db.flush()
+    if who.is_operator:
+        audit(db, who, "forecasts.post", f"feeder/{feeder.id}", now,
+              _span([f.interval_start for f in items]) | {
+                  "forecast_ids": [r.id for r in rows],
+                  "buses": sorted({f.bus for f in items})})
     return rows
 
 
-def post_prices(db: Session, feeder: Feeder, items: list[tuple[datetime, float]],
-                now: datetime, pointer_prefix: list[str]) -> list[WholesalePrice]:
+def post_prices(db: Session, feeder: Feeder, who: Principal,
+                items: list[tuple[datetime, float]], now: datetime, pointer_prefix: list[str],
+                bounds: Bounds) -> list[WholesalePrice]:
+    """Store every wholesale price or none, each within the sanity range; audited."""
     rows = []
     for k, (t, price) in enumerate(items):
-        _not_past(t, now, pointer_prefix[k])
+        _not_past(t, now, pointer_prefix[k], bounds)
+        check_wholesale_price(bounds, float(price), f"{pointer_prefix[k]}/price_usd_per_mwh")
         rows.append(WholesalePrice(feeder_id=feeder.id, interval_start=t,
                                    price_usd_per_mwh=float(price), created_at=now))
     db.add_all(rows)
     db.flush()
+    audit(db, who, "prices.post", f"feeder/{feeder.id}", now,
+          _span([t for t, _ in items]) | {"price_ids": [r.id for r in rows],
+                                          "prices_usd_per_mwh": [float(p) for _, p in items]})
     return rows
 
 
-def post_measurement(db: Session, feeder: Feeder, t: datetime, energy: dict[int, float],
-                     gen_p: dict[str, float], now: datetime) -> Measurement:
-    """The state at the end of interval t: every bus's energy state, every generator's P."""
-    if t + INTERVAL > now:
-        raise Conflict(f"interval {iso(t)} has not ended yet", "/interval_start")
+def post_measurement(db: Session, feeder: Feeder, who: Principal, t: datetime,
+                     energy: dict[int, float], gen_p: dict[str, float], now: datetime,
+                     bounds: Bounds) -> Measurement:
+    """The state at the end of interval t: every bus's energy state, every generator's P,
+    of an interval that ended within the last day and within the elements' limits plus the
+    tolerance; audited."""
+    check_measurement(bounds, feeder, t, energy, gen_p, now)
     buses, gens = feeder.bus_ids, list(feeder.net.gens.ids)
     for k, b in enumerate(energy):
         if b not in buses:
@@ -110,6 +138,8 @@ def post_measurement(db: Session, feeder: Feeder, t: datetime, energy: dict[int,
                     generator_p_mw={g: float(gen_p[g]) for g in gens}, created_at=now)
     db.add(m)
     db.flush()
+    audit(db, who, "measurement.post", f"measurement/{m.id}", now,
+          {"interval_start": iso(t)})
     return m
 
 

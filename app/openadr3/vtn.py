@@ -31,6 +31,7 @@ from sqlalchemy.orm import Session
 from app.auth import Principal
 from app.clock import INTERVAL, on_grid
 from app.feeder import Feeder
+from app.market.bounds import Bounds, check_usage
 from app.market.errors import Forbidden, Invalid, NotFound
 from app.models import (
     BusResult,
@@ -309,9 +310,11 @@ def _duration_s(d: str | None) -> float | None:
     return h * 3600 + mi * 60 + s
 
 
-def usage_of(body: ReportIn, resource: str, now: datetime) -> list[tuple[datetime, float]]:
-    """The (interval start, kWh) measurements in a report; Invalid naming the field when a
-    usage value is not a measurement of one past 5-minute interval of ``resource``."""
+def usage_of(body: ReportIn, resource: str, now: datetime
+             ) -> list[tuple[datetime, float, str]]:
+    """The (interval start, kWh, the value's pointer) measurements in a report; Invalid
+    naming the field when a usage value is not a measurement of one past 5-minute interval
+    of ``resource``."""
     kwh_per_unit = 1.0
     for i, d in enumerate(body.payloadDescriptors or []):
         if d.payloadType == "USAGE" and d.units is not None:
@@ -319,7 +322,7 @@ def usage_of(body: ReportIn, resource: str, now: datetime) -> list[tuple[datetim
                 raise Invalid(f"USAGE units {d.units!r}: use KWH, WH or MWH",
                               f"/payloadDescriptors/{i}/units")
             kwh_per_unit = USAGE_UNITS_KWH[d.units]
-    out: list[tuple[datetime, float]] = []
+    out: list[tuple[datetime, float, str]] = []
     for i, res in enumerate(body.resources):
         where = f"/resources/{i}"
         if res.resourceName != resource:
@@ -353,12 +356,14 @@ def usage_of(body: ReportIn, resource: str, now: datetime) -> list[tuple[datetim
                         0 <= v < 1e9:
                     raise Invalid("a USAGE payload has one value, a finite number of kWh "
                                   ">= 0", f"{at}/payloads/{k}/values")
-                out.append((t, float(v) * kwh_per_unit))
+                out.append((t, float(v) * kwh_per_unit, f"{at}/payloads/{k}/values"))
     return out
 
 
 def create_report(db: Session, feeder: Feeder, who: Principal, body: ReportIn,
-                  now: datetime) -> Report:
+                  now: datetime, bounds: Bounds) -> Report:
+    """Store a VEN's report and its USAGE values, each within the bus's range
+    (``app.market.bounds.check_usage``)."""
     if who.is_operator:
         raise Forbidden("reports come from a participant's VEN")
     p = _participant(db, who)
@@ -369,6 +374,8 @@ def create_report(db: Session, feeder: Feeder, who: Principal, body: ReportIn,
     except NotFound as exc:
         raise Invalid(f"no event {body.eventID!r} for this VEN", "/eventID") from exc
     values = usage_of(body, resource_name(p.id), now)
+    for _, kwh, pointer in values:
+        check_usage(bounds, feeder, p.bus, kwh, pointer)
     stored = body.model_dump(mode="json", exclude_none=True,
                              exclude={"id", "createdDateTime", "modificationDateTime"})
     stored |= {"objectType": "REPORT", "programID": program_id(feeder),
@@ -377,7 +384,7 @@ def create_report(db: Session, feeder: Feeder, who: Principal, body: ReportIn,
                    body=stored, created_at=now, modified_at=now)
     db.add(r)
     db.flush()
-    for t, kwh in values:
+    for t, kwh, _ in values:
         db.add(UsageMeasurement(feeder_id=feeder.id, participant_id=p.id, interval_start=t,
                                 energy_kwh=kwh, report_id=r.id, created_at=now))
     return _report_out(r)

@@ -13,8 +13,10 @@ from app.api.common import (
     errors,
     idempotent,
     local,
+    located,
     one_or_batch,
     page,
+    participant_scope,
 )
 from app.api.deps import DbDep, MarketDep, PrincipalDep
 from app.api.schemas import (
@@ -28,6 +30,7 @@ from app.api.schemas import (
     Time,
 )
 from app.market import bids as svc
+from app.market.bounds import Bounds
 from app.market.errors import Invalid
 from app.models import Bid
 
@@ -57,8 +60,10 @@ def _to_market(b: BidIn, where: str) -> svc.BidIn:
     description="One bid, or `{\"bids\": [...]}` accepted all together or not at all. A bid "
     "for an interval replaces the participant's earlier one for it; a standing bid replaces "
     "the earlier standing bid. Refused with 409 once the interval's gate has closed. With "
-    "`Idempotency-Key`, a retry returns the first answer and stores nothing again.",
-    responses=errors(*AUTH_ERRORS, 409, 413, 422),
+    "`Idempotency-Key`, a retry returns the first answer and stores nothing again. "
+    "`Location` is the bid's URL (a batch: its first bid's).",
+    responses=errors(*AUTH_ERRORS, 409, 413, 422) | located(
+        "The bid's URL, `/v1/bids/{id}` (a batch: its first bid's)", "/v1/bids/17"),
 )
 def post(body: Annotated[BidBody, Body(openapi_examples=one_or_batch(BidIn, BidBatchIn))],
          db: DbDep, market: MarketDep,
@@ -74,11 +79,12 @@ def post(body: Annotated[BidBody, Body(openapi_examples=one_or_batch(BidIn, BidB
     def produce() -> BidsOut:
         bids = [_to_market(b, w) for b, w in zip(items, prefix, strict=True)]
         rows = svc.submit(db, market.feeder, who, bids, now,
-                          market.settings.gate_lead_seconds, prefix)
+                          market.settings.gate_lead_seconds, prefix,
+                          Bounds.of(market.settings))
         return BidsOut(bids=[out(b, market.feeder.tz) for b in rows])
 
     return idempotent(db, who, idempotency_key, body.model_dump(mode="json"), 201, now,
-                      produce)
+                      produce, lambda made: f"/v1/bids/{made['bids'][0]['id']}")
 
 
 @router.get("/bids", response_model=Page[BidOut], operation_id="list_bids",
@@ -90,11 +96,13 @@ def listing(db: DbDep, market: MarketDep, who: PrincipalDep,
             start: Annotated[Time | None, Query()] = None,
             end: Annotated[Time | None, Query()] = None,
             status: Annotated[str | None, Query(pattern="^(active|replaced|withdrawn)$")] = None,
-            participant_id: Id | None = None,
+            participant_id: Annotated[Id | None, Query(
+                description="One participant's (the operator; a participant: only its own, "
+                "another's is 403)")] = None,
             limit: Annotated[int, Query(ge=1, le=1000)] = 100,
             cursor: str | None = None) -> Page[BidOut]:
-    rows = svc.listing(db, who, cursor_of(cursor), limit, start, end, participant_id,
-                       status)
+    rows = svc.listing(db, who, cursor_of(cursor), limit, start, end,
+                       participant_scope(who, participant_id), status)
     return Page[BidOut](**page(rows, limit, lambda b: out(b, market.feeder.tz)))
 
 

@@ -1,9 +1,9 @@
 """What the operator (and participants, for their own bus) tell the market: forecasts, the
-wholesale price, measurements."""
+wholesale price, measurements; each created one readable at its ``Location``."""
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, TypeVar
 
 from fastapi import APIRouter, Body, Header, Query
 from fastapi.responses import JSONResponse
@@ -14,6 +14,7 @@ from app.api.common import (
     errors,
     idempotent,
     local,
+    located,
     one_or_batch,
     page,
 )
@@ -36,10 +37,20 @@ from app.api.schemas import (
     WholesalePricesOut,
 )
 from app.market import forecasts as svc
-from app.market.errors import Invalid
+from app.market.bounds import Bounds
+from app.market.errors import Invalid, NotFound
 from app.models import Forecast, Measurement, WholesalePrice
 
 router = APIRouter(tags=["forecasts, prices and measurements"])
+Row = TypeVar("Row", Forecast, WholesalePrice, Measurement)
+
+
+def _row(db: DbDep, market: MarketDep, model: type[Row], row_id: int, what: str) -> Row:
+    """One posted row of this feeder (NotFound otherwise)."""
+    row = db.get(model, row_id)
+    if row is None or row.feeder_id != market.feeder.id:
+        raise NotFound(f"no {what} {row_id}")
+    return row
 
 
 def _fout(f: Forecast, tz: object) -> ForecastOut:
@@ -54,8 +65,10 @@ def _fout(f: Forecast, tz: object) -> ForecastOut:
     summary="Post load and PV forecasts per bus",
     description="The operator forecasts any bus; a participant only its own bus (used where "
     "the operator posted none for that bus and interval). One forecast or "
-    "`{\"forecasts\": [...]}`, all-or-nothing.",
-    responses=errors(*AUTH_ERRORS, 409, 413, 422),
+    "`{\"forecasts\": [...]}`, all-or-nothing; each value is one forecast (a quantity of a "
+    "bus and interval). `Location` is the first one's URL.",
+    responses=errors(*AUTH_ERRORS, 409, 413, 422) | located(
+        "The first forecast's URL, `/v1/forecasts/{id}`", "/v1/forecasts/41"),
 )
 def post_forecasts(body: Annotated[ForecastBody, Body(
                        openapi_examples=one_or_batch(ForecastIn, ForecastBatchIn))],
@@ -70,11 +83,11 @@ def post_forecasts(body: Annotated[ForecastBody, Body(
     def produce() -> ForecastsOut:
         rows = svc.post_forecasts(db, market.feeder, who, [svc.ForecastIn(
             f.interval_start, f.bus, f.load_p_mw, f.load_q_mvar, f.pv_p_mw) for f in items],
-            now, prefix)
+            now, prefix, Bounds.of(market.settings))
         return ForecastsOut(forecasts=[_fout(f, market.feeder.tz) for f in rows])
 
     return idempotent(db, who, idempotency_key, body.model_dump(mode="json"), 201, now,
-                      produce)
+                      produce, lambda made: f"/v1/forecasts/{made['forecasts'][0]['id']}")
 
 
 @router.get("/forecasts", response_model=Page[ForecastOut], operation_id="list_forecasts",
@@ -87,6 +100,17 @@ def list_forecasts(db: DbDep, market: MarketDep, who: PrincipalDep,
                    cursor: str | None = None) -> Page[ForecastOut]:
     rows = svc.list_forecasts(db, market.feeder, who, cursor_of(cursor), limit, start, end, bus)
     return Page[ForecastOut](**page(rows, limit, lambda f: _fout(f, market.feeder.tz)))
+
+
+@router.get("/forecasts/{forecast_id}", response_model=ForecastOut, operation_id="get_forecast",
+            summary="One posted forecast (a participant: its own)",
+            responses=errors(*AUTH_ERRORS, 404))
+def one_forecast(forecast_id: Id, db: DbDep, market: MarketDep, who: PrincipalDep
+                 ) -> ForecastOut:
+    f = _row(db, market, Forecast, forecast_id, "forecast")
+    if not who.is_operator and f.participant_id != who.participant_id:
+        raise NotFound(f"no forecast {forecast_id}")
+    return _fout(f, market.feeder.tz)
 
 
 def _pout(r: WholesalePrice, tz: object) -> WholesalePriceOut:
@@ -114,6 +138,15 @@ def list_prices(db: DbDep, market: MarketDep, who: PrincipalDep,
     return Page[WholesalePriceOut](**page(rows, limit, lambda r: _pout(r, market.feeder.tz)))
 
 
+@router.get("/prices/wholesale/{price_id}", response_model=WholesalePriceOut,
+            operation_id="get_wholesale_price", summary="One posted wholesale price",
+            responses=errors(*AUTH_ERRORS, 404))
+def one_price(price_id: Id, db: DbDep, market: MarketDep, who: PrincipalDep
+              ) -> WholesalePriceOut:
+    return _pout(_row(db, market, WholesalePrice, price_id, "wholesale price"),
+                 market.feeder.tz)
+
+
 @router.get("/measurements", response_model=Page[MeasurementOut],
             operation_id="list_measurements",
             summary="List posted measurements (operator)", responses=errors(*AUTH_ERRORS, 422))
@@ -126,13 +159,23 @@ def list_measurements(db: DbDep, market: MarketDep, who: OperatorDep,
     return Page[MeasurementOut](**page(rows, limit, lambda m: _mout(m, market.feeder.tz)))
 
 
+@router.get("/measurements/{measurement_id}", response_model=MeasurementOut,
+            operation_id="get_measurement", summary="One posted measurement (operator)",
+            responses=errors(*AUTH_ERRORS, 404))
+def one_measurement(measurement_id: Id, db: DbDep, market: MarketDep, who: OperatorDep
+                    ) -> MeasurementOut:
+    return _mout(_row(db, market, Measurement, measurement_id, "measurement"),
+                 market.feeder.tz)
+
+
 @router.post(
     "/prices/wholesale", status_code=201, response_model=WholesalePricesOut,
     operation_id="post_wholesale_prices",
     summary="Post the wholesale price at the substation (operator)",
     description="What the substation import costs per interval; the import's marginal cost "
-    "in the runs that clear those intervals.",
-    responses=errors(*AUTH_ERRORS, 409, 413, 422),
+    "in the runs that clear those intervals. `Location` is the (first) price's URL.",
+    responses=errors(*AUTH_ERRORS, 409, 413, 422) | located(
+        "The first price's URL, `/v1/prices/wholesale/{id}`", "/v1/prices/wholesale/8"),
 )
 def post_prices(body: Annotated[WholesalePriceBody, Body(
                     openapi_examples=one_or_batch(WholesalePriceIn, WholesalePriceBatchIn))],
@@ -146,12 +189,13 @@ def post_prices(body: Annotated[WholesalePriceBody, Body(
     tz = market.feeder.tz
 
     def produce() -> WholesalePricesOut:
-        rows = svc.post_prices(db, market.feeder, [(p.interval_start, p.price_usd_per_mwh)
-                                                   for p in items], now, prefix)
+        rows = svc.post_prices(db, market.feeder, who, [(p.interval_start, p.price_usd_per_mwh)
+                                                        for p in items], now, prefix,
+                               Bounds.of(market.settings))
         return WholesalePricesOut(prices=[_pout(r, tz) for r in rows])
 
     return idempotent(db, who, idempotency_key, body.model_dump(mode="json"), 201, now,
-                      produce)
+                      produce, lambda made: f"/v1/prices/wholesale/{made['prices'][0]['id']}")
 
 
 @router.post(
@@ -161,7 +205,8 @@ def post_prices(body: Annotated[WholesalePriceBody, Body(
     description="Every bus's energy state and every generator's P at the end of "
     "`interval_start` (SCADA). Runs start from the latest one, carried forward through "
     "the binding plans since.",
-    responses=errors(*AUTH_ERRORS, 409, 413, 422),
+    responses=errors(*AUTH_ERRORS, 409, 413, 422) | located(
+        "The measurement's URL, `/v1/measurements/{id}`", "/v1/measurements/5"),
 )
 def post_measurement(body: MeasurementIn, db: DbDep, market: MarketDep, who: OperatorDep,
                      idempotency_key: Annotated[str | None, Header(max_length=255)] = None
@@ -180,8 +225,9 @@ def post_measurement(body: MeasurementIn, db: DbDep, market: MarketDep, who: Ope
         gens[g.generator] = g.p_mw
 
     def produce() -> MeasurementOut:
-        m = svc.post_measurement(db, market.feeder, body.interval_start, energy, gens, now)
+        m = svc.post_measurement(db, market.feeder, who, body.interval_start, energy, gens,
+                                 now, Bounds.of(market.settings))
         return _mout(m, market.feeder.tz)
 
     return idempotent(db, who, idempotency_key, body.model_dump(mode="json"), 201, now,
-                      produce)
+                      produce, lambda made: f"/v1/measurements/{made['id']}")

@@ -11,6 +11,7 @@ from fastapi import APIRouter, Body, Query, Request
 from app.api.common import AUTH_ERRORS, errors
 from app.api.deps import DbDep, MarketDep, PrincipalDep
 from app.api.routes import auth
+from app.market.bounds import Bounds
 from app.openadr3 import vtn
 from app.openadr3.schemas import (
     AuthServerInfo,
@@ -208,7 +209,8 @@ def resource(resourceID: ObjectID, db: DbDep, market: MarketDep, who: PrincipalD
 def create_report(body: Annotated[ReportIn, Body(openapi_examples={
         "usage": {"summary": "Metered usage of one interval", "value": REPORT_IN}})],
         db: DbDep, market: MarketDep, who: PrincipalDep) -> Report:
-    return vtn.create_report(db, market.feeder, who, body, market.clock.now())
+    return vtn.create_report(db, market.feeder, who, body, market.clock.now(),
+                             Bounds.of(market.settings))
 
 
 @router.get("/reports", response_model=list[Report], summary="Reports (a VEN: its own)",
