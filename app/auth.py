@@ -4,6 +4,11 @@ Secrets and tokens are 256-bit random strings, shown once and stored as SHA-256 
 with that much entropy a fast hash is safe (no dictionary to try), and lookups stay cheap.
 Digests are compared in constant time. Tokens are opaque, expire, and are revoked in the
 database when a participant is disabled or its secret rotated.
+
+Credentials live on the wall clock, not the market's: a token (or a pages' session) lasts its
+ttl of real seconds however fast a replay runs the market (``--speed 60`` moves gates and
+runs sixty times faster, not expiry). ``wall_now()`` reads ``wall_clock``, which tests
+replace (``monkeypatch.setattr(app.auth, "wall_clock", SetClock(...))``).
 """
 
 from __future__ import annotations
@@ -20,9 +25,18 @@ from datetime import datetime, timedelta
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
+from app.clock import Clock, WallClock
 from app.models import Client, Participant, Token
 
 OPERATOR, PARTICIPANT = "operator", "participant"
+MIN_SECRET_LENGTH = 16  # a secret someone chose (the settings' operator's, a rotation's)
+
+wall_clock: Clock = WallClock()
+
+
+def wall_now() -> datetime:
+    """The time credential lifetimes are counted in (a token's issued_at and expires_at)."""
+    return wall_clock.now()
 
 
 class AuthError(Exception):
@@ -41,7 +55,7 @@ class Principal:
     client_id: str
     scope: str
     participant_id: int | None
-    expires_at: datetime | None = None  # the token's
+    expires_at: datetime | None = None  # the token's, on the wall clock
 
     @property
     def is_operator(self) -> bool:
@@ -50,6 +64,10 @@ class Principal:
 
 def digest(secret: str) -> str:
     return hashlib.sha256(secret.encode()).hexdigest()
+
+
+def secret_matches(client: Client, secret: str) -> bool:
+    return hmac.compare_digest(client.secret_hash, digest(secret))
 
 
 def new_secret() -> str:
@@ -79,15 +97,14 @@ def ensure_operator(db: Session, client_id: str, secret: str, now: datetime) -> 
         create_client(db, client_id, OPERATOR, now, secret=secret)
     elif c.scope != OPERATOR:
         raise ValueError(f"client {client_id!r} exists and is not an operator")
-    elif not hmac.compare_digest(c.secret_hash, digest(secret)):
+    elif not secret_matches(c, secret):
         c.secret_hash, c.secret_rotated_at = digest(secret), now
         revoke_tokens(db, c.id)
 
 
-def issue_token(
-    db: Session, client_id: str, secret: str, now: datetime, ttl_s: int
-) -> tuple[str, int, str]:
-    """Check the credentials; returns (access token, expires_in seconds, scope)."""
+def issue_token(db: Session, client_id: str, secret: str, ttl_s: int) -> tuple[str, int, str]:
+    """Check the credentials; returns (access token, expires_in seconds, scope). The token
+    lasts ``ttl_s`` seconds of wall time."""
     c = db.scalar(select(Client).where(Client.client_id == client_id))
     # Compare against a digest even for an unknown client, so timing tells nothing.
     known = c.secret_hash if c is not None else digest("")
@@ -95,7 +112,7 @@ def issue_token(
         raise AuthError("invalid_client", "unknown client_id or wrong client_secret")
     if not c.enabled or not _participant_enabled(db, c):
         raise AuthError("invalid_client", "this client is disabled")
-    token = secrets.token_urlsafe(32)
+    token, now = secrets.token_urlsafe(32), wall_now()
     db.add(Token(token_hash=digest(token), client_pk=c.id, scope=c.scope, issued_at=now,
                  expires_at=now + timedelta(seconds=ttl_s), revoked=False))
     return token, ttl_s, c.scope
@@ -108,9 +125,10 @@ def _participant_enabled(db: Session, c: Client) -> bool:
     return p is not None and p.enabled
 
 
-def authenticate(db: Session, token: str, now: datetime) -> Principal:
+def authenticate(db: Session, token: str, market_now: datetime | None = None) -> Principal:
     """The principal of a bearer token, or AuthError(invalid_token). One query: the token,
-    its client and the client's participant (every request makes it)."""
+    its client and the client's participant (every request makes it). Expiry is checked on
+    the wall clock; ``market_now`` is not used (app/api/deps.py still passes it)."""
     row = db.execute(
         select(Token.revoked, Token.expires_at, Client.id, Client.client_id, Client.scope,
                Client.participant_id, Client.enabled, Participant.enabled.label("p_enabled"))
@@ -119,7 +137,7 @@ def authenticate(db: Session, token: str, now: datetime) -> Principal:
         .where(Token.token_hash == digest(token))).first()
     if row is None or row.revoked:
         raise AuthError("invalid_token", "the access token is not valid")
-    if row.expires_at <= now:
+    if row.expires_at <= wall_now():
         raise AuthError("invalid_token", "the access token has expired")
     if not row.enabled or (row.participant_id is not None and not row.p_enabled):
         raise AuthError("invalid_token", "the client of this token is disabled")
@@ -130,9 +148,12 @@ def revoke_tokens(db: Session, client_pk: int) -> None:
     db.execute(update(Token).where(Token.client_pk == client_pk).values(revoked=True))
 
 
-def rotate_secret(db: Session, client: Client, now: datetime) -> str:
-    """A new secret; the old one and every token issued with it stop working."""
-    secret = new_secret()
+def rotate_secret(db: Session, client: Client, now: datetime, secret: str | None = None) -> str:
+    """A new secret (generated, unless ``secret`` is given: at least ``MIN_SECRET_LENGTH``
+    characters, else ValueError); the old one and every token issued with it stop working."""
+    if secret is not None and len(secret) < MIN_SECRET_LENGTH:
+        raise ValueError(f"a client secret has at least {MIN_SECRET_LENGTH} characters")
+    secret = secret or new_secret()
     client.secret_hash, client.secret_rotated_at = digest(secret), now
     revoke_tokens(db, client.id)
     return secret
@@ -149,14 +170,17 @@ class PrincipalCache:
         self._items: dict[str, tuple[float, Principal]] = {}
         self._lock = threading.Lock()
 
-    def get(self, token: str, now: datetime) -> Principal | None:
+    def get(self, token: str, market_now: datetime | None = None) -> Principal | None:
+        """The cached principal (None: look it up). Expiry is on the wall clock;
+        ``market_now`` is not used (app/api/deps.py still passes it)."""
         key = digest(token)
         with self._lock:
             hit = self._items.get(key)
         if hit is None:
             return None
         until, who = hit
-        if time.monotonic() > until or (who.expires_at is not None and who.expires_at <= now):
+        if time.monotonic() > until or (who.expires_at is not None
+                                        and who.expires_at <= wall_now()):
             with self._lock:
                 self._items.pop(key, None)
             return None

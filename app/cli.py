@@ -1,4 +1,5 @@
-"""The ``dempc`` command: solve the EMPC ACOPF of a case from the command line."""
+"""The ``dempc`` command: solve the EMPC ACOPF of a case from the command line, and run the
+market service (serve, scheduler, demo, db, rerun; a bad setting of it: one line, exit 2)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import sys
 from collections.abc import Callable, Iterator
 from datetime import datetime
 from pathlib import Path
-from typing import Annotated, TypeVar
+from typing import TYPE_CHECKING, Annotated, Any, NoReturn, TypeVar
 from zoneinfo import ZoneInfo
 
 import click
@@ -21,6 +22,12 @@ from solver.cases import case_profiles_path, load_case
 from solver.inputs import Profiles, constant_profiles, read_profiles, window
 from solver.network import CaseError, Network
 from solver.results import EmpcResult, json_safe
+
+if TYPE_CHECKING:
+    from pydantic_core import ErrorDetails
+    from sqlalchemy.engine import Engine
+
+    from app.settings import Settings
 
 app = typer.Typer(
     add_completion=False,
@@ -57,7 +64,7 @@ def _stdout_to_stderr() -> Iterator[None]:
         os.close(saved)
 
 
-def _fail(message: str, code: int) -> None:
+def _fail(message: str, code: int) -> NoReturn:
     typer.echo(f"dempc: {message}", err=True)
     raise typer.Exit(code)
 
@@ -360,26 +367,99 @@ def _service_logging() -> None:
         logging.getLogger(name).propagate = True
 
 
-def _settings():  # noqa: ANN202 - pydantic-settings import kept out of solve/simulate
+def _bad_setting(message: str) -> NoReturn:
+    """A setting the process cannot start with: one line on stderr (``dempc: VARIABLE:
+    what is wrong``), exit code 2."""
+    _fail(" ".join(message.split()), 2)
+
+
+def _database_env() -> str:
+    """The variable the database URL came from: DATABASE_URL (or DEMPC_DATABASE_URL, when
+    only that one is set)."""
+    only_dempc = "DATABASE_URL" not in os.environ and "DEMPC_DATABASE_URL" in os.environ
+    return "DEMPC_DATABASE_URL" if only_dempc else "DATABASE_URL"
+
+
+def _setting_env(field: str) -> str:
+    """The environment variable of a Settings field or alias (a pydantic error's ``loc``)."""
+    if field in ("database_url", "DATABASE_URL", "DEMPC_DATABASE_URL"):
+        return _database_env()
+    return field if field.isupper() else f"DEMPC_{field.upper()}"
+
+
+def _setting_problem(error: ErrorDetails) -> str:
+    """``VARIABLE: message`` of one pydantic error of Settings."""
+    msg = error["msg"].removeprefix("Value error, ")
+    if not error["loc"]:  # a model validator's: its message names the variables
+        return msg
+    name = _setting_env(str(error["loc"][0]))
+    if error["type"] != "value_error" and name != "DEMPC_OPERATOR_CLIENT_SECRET":
+        msg += f" (got {error.get('input')!r})"  # pydantic's own words do not say
+    return msg if msg.startswith(name) else f"{name}: {msg}"
+
+
+def _settings(**fixed: Any) -> Settings:
+    """The settings from the environment (``fixed``: values the command sets itself); any
+    that is wrong is one line naming its variable and exit code 2, not a traceback."""
     from pydantic import ValidationError
 
-    from app.settings import Settings
+    from app.settings import Settings  # pydantic-settings kept out of solve / simulate
 
     try:
-        return Settings()
+        return Settings(**fixed)
     except ValidationError as exc:
-        e = exc.errors()[0]
-        _fail(f"setting DEMPC_{str(e['loc'][0]).upper()}: {e['msg']}", 2)
+        _bad_setting("; ".join(_setting_problem(e) for e in exc.errors()))
+
+
+def _check_market(s: Settings) -> None:
+    """Check first what ``open_market`` refuses only after migrating the database (and
+    logging that), so a bad setting is the only line on stderr."""
+    from app.market.clearing import ClearingEngine
+
+    secret = s.operator_client_secret
+    if s.operator_client_id and secret and len(secret) < 16:
+        _bad_setting(f"DEMPC_OPERATOR_CLIENT_SECRET: needs at least 16 characters (it has "
+                     f"{len(secret)})")
+    if s.ray_address and s.method != "centralized":  # where ClearingEngine would connect
+        try:
+            ClearingEngine._check_reachable(s.ray_address)
+        except ValueError as exc:
+            _bad_setting(str(exc))
+
+
+def _database_error(s: Settings, exc: Exception) -> NoReturn:
+    """The database of the URL could not be opened (SQLAlchemy's OperationalError)."""
+    reason = str(getattr(exc, "orig", None) or exc).splitlines()[0]
+    _bad_setting(f"{_database_env()}: cannot open {_safe_url(s.database_url)}: {reason}")
+
+
+def _open_existing(s: Settings) -> Engine:
+    """The engine of the settings' migrated database; exit 2 naming DATABASE_URL if not."""
+    from sqlalchemy.exc import OperationalError
+
+    from app.db import open_existing
+
+    try:
+        return open_existing(s.database_url)
+    except ValueError as exc:  # its message names DATABASE_URL
+        _bad_setting(str(exc))
+    except OperationalError as exc:
+        _database_error(s, exc)
 
 
 @db_app.command("upgrade")
 def db_upgrade(revision: Annotated[str, typer.Argument(help="Alembic revision")] = "head"
                ) -> None:
     """Apply the database migrations (an empty database gets every table)."""
+    from sqlalchemy.exc import OperationalError
+
     from app.db import upgrade
 
     s = _settings()
-    upgrade(s.database_url, revision)
+    try:
+        upgrade(s.database_url, revision)
+    except OperationalError as exc:
+        _database_error(s, exc)
     typer.echo(f"dempc: database at revision {revision}: {_safe_url(s.database_url)}")
 
 
@@ -463,16 +543,20 @@ def _market_setup(replay: str | None, start: str, speed: float, scheduler: bool
     return s.model_copy(update=update), clock
 
 
-def _started(start: Callable[[], T]) -> T:
-    """Start the market (``create_app`` / ``open_market``); a bad feeder file or setting is
-    a message naming it and exit code 2, not a traceback."""
+def _started(s: Settings, start: Callable[[], T]) -> T:
+    """Start the market (``create_app`` / ``open_market`` of ``s``); a bad feeder file,
+    database or setting is one line naming its variable and exit code 2, not a traceback."""
+    from sqlalchemy.exc import OperationalError
+
+    _check_market(s)
     try:
         return start()
     except CaseError as exc:
-        _fail(f"DEMPC_FEEDER: {exc}", 2)
-    except ValueError as exc:
-        _fail(str(exc), 2)
-    raise AssertionError("unreachable")
+        _bad_setting(f"DEMPC_FEEDER: {exc}")
+    except OperationalError as exc:
+        _database_error(s, exc)
+    except ValueError as exc:  # open_market's messages name the variable
+        _bad_setting(str(exc))
 
 
 ReplayOpt = Annotated[str | None, typer.Option(
@@ -502,7 +586,7 @@ def serve(
 
     _service_logging()
     s, clock = _market_setup(replay, start, speed, not no_scheduler)
-    api = _started(lambda: create_app(s, clock))
+    api = _started(s, lambda: create_app(s, clock))
     what = f"replay of {replay} from {start} at speed {speed:g}" if replay else "wall clock"
     log.info("dempc-market: feeder %s, database %s, %s, API docs at http://%s:%d/docs",
              s.feeder, _safe_url(s.database_url), what, host, port)
@@ -525,7 +609,7 @@ def scheduler(
 
     _service_logging()
     s, clock = _market_setup(replay, start, speed, True)
-    market = _started(lambda: open_market(s, clock))
+    market = _started(s, lambda: open_market(s, clock))
     wait = tuple(w.strip() for w in s.replay_wait_for.split(",") if w.strip())
     sched = Scheduler(market, wait_for=wait)
     done = threading.Event()
@@ -560,6 +644,10 @@ def demo(
     if intervals < 1:
         _fail("--intervals: at least 1", 2)
     _replay_clock(date, start, speed, "America/New_York", 60.0)  # checks the options
+    # The service's other settings come from the environment: check them here (its own
+    # failure to start would be its log), all but those run_demo sets itself.
+    _check_market(_settings(database_url="sqlite://", feeder="lebanon13",
+                            operator_client_id=None, operator_client_secret=None))
     try:
         summary = run_demo(intervals, start, speed, date, out=typer.echo, hold=hold)
     except RuntimeError as exc:
@@ -571,12 +659,18 @@ def demo(
 @app.command()
 def rerun(
     run_id: Annotated[int, typer.Argument(help="The run to solve again")],
-    method: Annotated[str | None, typer.Option(help="Solve with another method")] = None,
+    method: Annotated[str | None, typer.Option(
+        help="Solve with this method (default: the one its stored prices came from)")] = None,
+    tolerance: Annotated[float, typer.Option(
+        min=0.0, help="The largest |LMP - stored| ($/MWh) that still counts as the same "
+        "prices")] = 1e-3,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object on stdout")] = False,
 ) -> None:
     """Solve a stored run's recorded inputs again and report the difference from its stored
-    prices (0 up to the solver's tolerance)."""
-    from app.db import open_existing, session_factory
+    prices. Exit codes: 0 the prices are reproduced (every LMP within --tolerance), 1 the
+    re-solve failed or an LMP differs by more, 2 bad input (no such run, or one without
+    prices of its own: failed, missed, priced from the previous plan; a bad setting)."""
+    from app.db import session_factory
     from app.feeder import load_feeder
     from app.market.errors import MarketError
     from app.market.rerun import rerun as do_rerun
@@ -584,20 +678,33 @@ def rerun(
     s = _settings()
     try:
         feeder = load_feeder(s.feeder, s.timezone)
-        factory = session_factory(open_existing(s.database_url))
+    except CaseError as exc:
+        _bad_setting(f"DEMPC_FEEDER: {exc}")
+    factory = session_factory(_open_existing(s))
+    try:
         with factory() as db, _stdout_to_stderr():
             rep = do_rerun(db, feeder, run_id, method)
     except (CaseError, MarketError, ValueError) as exc:
         _fail(str(exc), 2)
+    diff = rep["max_lmp_difference_usd_per_mwh"]
+    reproduced = bool(rep["solved"] and diff is not None and diff <= tolerance)
+    rep |= {"tolerance_usd_per_mwh": tolerance, "reproduced": reproduced}
     if as_json:
-        typer.echo(json.dumps(json_safe(rep)))
-        return
-    typer.echo(f"run {rep['run_id']} ({rep['interval_start']}, stored {rep['stored_status']}): "
-               f"{rep['method']} {rep['status']} in {rep['iterations']} iterations")
-    if rep["max_lmp_difference_usd_per_mwh"] is not None:
-        typer.echo(f"  max |LMP - stored|: {rep['max_lmp_difference_usd_per_mwh']:.3e} $/MWh")
-        typer.echo("  max |VG - stored|:  "
-                   f"{rep['max_virtual_generation_difference_mw']:.3e} MW")
+        typer.echo(json.dumps(json_safe(rep), allow_nan=False))
+    else:
+        typer.echo(f"run {rep['run_id']} ({rep['interval_start']}, stored {rep['stored_status']}"
+                   f", prices from {rep['stored_price_source']}): {rep['method']} "
+                   f"{rep['status']} in {rep['iterations']} iterations")
+        if rep["solved"]:
+            typer.echo(f"  max |LMP - stored|: {diff:.3e} $/MWh (tolerance {tolerance:g})")
+            typer.echo("  max |VG - stored|:  "
+                       f"{rep['max_virtual_generation_difference_mw']:.3e} MW")
+    if not rep["solved"]:
+        _fail(f"run {run_id}: the re-solve did not succeed ({rep['method']}: status "
+              f"{rep['status']}), so there is no difference to report", 1)
+    if not reproduced:
+        _fail(f"run {run_id}: max |LMP - stored| is {diff:.3e} $/MWh, more than --tolerance "
+              f"{tolerance:g}", 1)
 
 
 def main() -> None:

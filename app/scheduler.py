@@ -37,6 +37,8 @@ from app.service import Market
 log = logging.getLogger("dempc.scheduler")
 MAX_MISSED = 288  # at most a day of missed intervals is recorded after a long outage
 READY_WAIT = ("bids", "prices", "forecasts", "measurements")
+DEADLINE_PASSED = ("still open when its interval ended (its deadline): ended by the clock "
+                   "(its process stopped or its solve hung)")
 
 
 class Scheduler:
@@ -59,8 +61,10 @@ class Scheduler:
         """Record the missed intervals and start the due run; returns the runs started."""
         m = self.market
         now = m.clock.now()
-        with transaction(m.factory) as db:  # a replica that died mid-run leaves it open
-            abandon_interrupted(db, m.feeder.id, now - INTERVAL)
+        # A run still open once its interval has ended (its deadline) is ended by the clock,
+        # whoever owns it: a replica that died mid-run, or a solve that hangs.
+        with transaction(m.factory) as db:
+            abandon_interrupted(db, m.feeder.id, now - INTERVAL, DEADLINE_PASSED)
         due = floor_grid(now + self.lead)  # the latest interval whose gate has come
         with m.factory() as db:
             last = db.scalar(select(func.max(Run.interval_start)).where(

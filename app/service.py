@@ -172,6 +172,8 @@ def create_app(settings: Settings | None = None, clock: Clock | None = None) -> 
             "8601 in UTC (responses add the feeder's local time in `*_local`)."
         ),
         lifespan=lifespan,
+        docs_url=None,  # app.api.routes.docs serves /docs and /redoc without a CDN
+        redoc_url=None,
     )
     app.state.market = market
     app.state.scheduler = scheduler

@@ -1,7 +1,10 @@
 """The service's settings, from the environment (pydantic-settings); the README lists each.
 
 Every variable is ``DEMPC_<NAME>`` except ``DATABASE_URL``, the name every deployment tool
-uses. Read once at start-up (``get_settings``); tests build their own ``Settings``.
+uses. Read once at start-up (``get_settings``); tests build their own ``Settings``. The
+validators refuse what the service cannot start with (a time zone that does not exist, a
+database URL SQLAlchemy cannot use, bounds out of order) with a message for ``dempc`` to
+report under the variable's name.
 """
 
 from __future__ import annotations
@@ -9,9 +12,12 @@ from __future__ import annotations
 from functools import lru_cache
 from importlib.util import find_spec
 from typing import Any, Literal
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 from pydantic import AliasChoices, Field, ValidationInfo, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+from sqlalchemy.engine import make_url
+from sqlalchemy.exc import ArgumentError
 
 
 class Settings(BaseSettings):
@@ -122,6 +128,39 @@ class Settings(BaseSettings):
                 and data.get("executor") is None:
             data = data | {"executor": "ray"}
         return data
+
+    @field_validator("database_url")
+    @classmethod
+    def _database_url_usable(cls, url: str) -> str:
+        # A URL SQLAlchemy can parse, of a dialect it knows, whose driver is installed.
+        try:
+            parsed = make_url(url)
+        except ArgumentError:
+            raise ValueError("not an SQLAlchemy URL (dialect+driver://user:password@host/"
+                             "database, e.g. sqlite:///./dempc.db or "
+                             "postgresql+psycopg://user@host/db)") from None
+        shown = parsed.render_as_string(hide_password=True)
+        try:
+            dialect = parsed.get_dialect()
+        except ArgumentError:  # NoSuchModuleError: no such dialect or driver
+            raise ValueError(f"{shown}: SQLAlchemy has no dialect {parsed.drivername!r} "
+                             "(sqlite:///FILE or postgresql+psycopg://...)") from None
+        try:
+            dialect.import_dbapi()
+        except ImportError as exc:
+            raise ValueError(f"{shown}: the driver of {parsed.drivername} is not installed "
+                             f"(no module {exc.name or exc})") from None
+        return url
+
+    @field_validator("timezone")
+    @classmethod
+    def _timezone_exists(cls, name: str) -> str:
+        try:
+            ZoneInfo(name)
+        except (ZoneInfoNotFoundError, ValueError):
+            raise ValueError(f"no time zone {name!r} (an IANA name, e.g. America/New_York)"
+                             ) from None
+        return name
 
     @field_validator("executor")
     @classmethod

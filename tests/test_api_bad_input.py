@@ -387,10 +387,12 @@ def test_deeply_nested_json_is_422(shared: Shared, content: bytes, ctype: str) -
                  id="xml"),
     pytest.param({"content": json.dumps(GOOD).encode()}, id="no-content-type"),
 ])
-def test_wrong_content_type_is_4xx(shared: Shared, kw: dict[str, Any]) -> None:
-    body = rejected(shared, "participant", "POST", "/v1/bids", kw, (415, 422), None)
-    if body["status"] == 422:
-        assert body["errors"][0]["pointer"] == "/", body
+def test_wrong_content_type_is_415(shared: Shared, kw: dict[str, Any]) -> None:
+    """A JSON operation's body of another media type (or none named): 415, naming the
+    accepted type and the Content-Type header."""
+    body = rejected(shared, "participant", "POST", "/v1/bids", kw, 415, None)
+    assert "application/json" in body["detail"], body
+    assert body["errors"] == [{"header": "Content-Type", "detail": body["errors"][0]["detail"]}]
 
 
 # ------------------------------------------------------------------------ body size

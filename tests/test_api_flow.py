@@ -269,7 +269,7 @@ def test_a_failed_solve_without_an_earlier_plan_is_recorded_with_its_reason(tmp_
         op = m.operator()
         _infeasible_forecast(m, T0)
         bad = m.clear()
-        assert bad["status"] == "failed" and bad["price_source"] is None
+        assert bad["status"] == "failed" and bad["price_source"] == "none"
         assert "infeasible" in bad["failure_reason"]
         assert "no earlier run" in bad["failure_reason"]
         listed = m.client.get("/v1/runs", params={"status": "failed"}, headers=op).json()

@@ -13,7 +13,8 @@ from zoneinfo import ZoneInfo
 import pytest
 from market_api import LOAD_BUSES, OPERATOR_SECRET, START, STEP, T0, bid, market_client
 
-from app.clock import iso
+from app import auth
+from app.clock import SetClock, iso
 
 PROBLEM = "application/problem+json"
 TYPES = "https://dempc-market.example/problems/"
@@ -52,6 +53,14 @@ def gate_closed(t: datetime, pointer: str = "/interval_start") -> dict[str, Any]
 def not_found(what: str) -> dict[str, Any]:
     return {"type": TYPES + "not-found", "title": "Not found", "status": 404,
             "detail": what}
+
+
+def not_yours(participant_id: int) -> dict[str, Any]:
+    """403 for a participant naming another one in a ``participant_id`` query."""
+    return {"type": TYPES + "forbidden", "title": "Forbidden", "status": 403,
+            "detail": f"participant_id {participant_id} is not yours: a participant reads "
+            "only its own data",
+            "errors": [{"parameter": "participant_id", "detail": "another participant's"}]}
 
 
 def local(t: datetime) -> str:
@@ -416,8 +425,10 @@ def test_a_participant_sees_only_its_own(tmp_path, database_url):
             return r.json()
 
         assert [b["id"] for b in get_a("/v1/bids")["items"]] == [ba["id"]]
-        assert [b["id"] for b in get_a("/v1/bids", participant_id=pb["id"])["items"]] == [
+        assert [b["id"] for b in get_a("/v1/bids", participant_id=pa["id"])["items"]] == [
             ba["id"]]
+        # naming another participant is 403 (not one's own data in its name)
+        assert get_a("/v1/bids", 403, participant_id=pb["id"]) == not_yours(pb["id"])
         assert get_a(f"/v1/bids/{bb['id']}", 404) == not_found(f"no bid {bb['id']}")
         assert get_a(f"/v1/participants/{pb['id']}", 404) == not_found(
             f"no participant {pb['id']}")
@@ -439,13 +450,16 @@ def test_a_participant_sees_only_its_own(tmp_path, database_url):
         assert [v["participant_id"] for v in full["virtual_generation"]] == [pa["id"], pb["id"]]
         assert len(full["buses"]) == 13 and full["generators"]
 
-        for params in ({}, {"participant_id": pb["id"]}):
+        assert get_a("/v1/settlements", 403, day=DAY, participant_id=pb["id"]) == not_yours(
+            pb["id"])
+        assert get_a("/v1/dispatch", 403, participant_id=pb["id"]) == not_yours(pb["id"])
+        for params in ({}, {"participant_id": pa["id"]}):
             st = get_a("/v1/settlements", day=DAY, **params)
             assert [p["participant_id"] for p in st["participants"]] == [pa["id"]], params
             assert [i["bid_id"] for i in st["participants"][0]["intervals"]] == [ba["id"]]
             assert st["payment_usd"] == st["participants"][0]["payment_usd"]
         csv = m.client.get("/v1/settlements", params={"day": DAY, "format": "csv",
-                                                      "participant_id": pb["id"]}, headers=ha)
+                                                      "participant_id": pa["id"]}, headers=ha)
         assert csv.status_code == 200, csv.text
         seen.append(csv.text)
         rows = [line.split(",") for line in csv.text.splitlines()[1:]]
@@ -505,7 +519,9 @@ def test_token_endpoint_errors_and_basic_auth(tmp_path, database_url):
         invalid_client(r, "unknown client_id or wrong client_secret")
 
 
-def test_missing_garbage_and_expired_tokens_are_401(tmp_path, database_url):
+def test_missing_garbage_and_expired_tokens_are_401(tmp_path, database_url, monkeypatch):
+    wall = SetClock(datetime.now(UTC))  # tokens expire on the wall clock (app.auth.wall_now)
+    monkeypatch.setattr(auth, "wall_clock", wall)
     with market_client(tmp_path, database_url=database_url, **FAST) as m:
         p = m.register(bus=2)
         r = token_response(m, p["client_id"], p["client_secret"])
@@ -520,9 +536,9 @@ def test_missing_garbage_and_expired_tokens_are_401(tmp_path, database_url):
         r = m.client.post("/v1/bids", json=bid(T0), headers=bearer("garbage-token"))
         assert_bearer_401(r, "invalid_token", "the access token is not valid")
 
-        m.clock.advance(timedelta(seconds=ttl - 1))
+        wall.advance(timedelta(seconds=ttl - 1))
         assert m.client.get("/v1/bids", headers=h).status_code == 200
-        m.clock.advance(timedelta(seconds=2))
+        wall.advance(timedelta(seconds=2))
         r = m.client.get("/v1/bids", headers=h)
         assert_bearer_401(r, "invalid_token", "the access token has expired")
         assert m.client.get("/v1/bids", headers=m.login(p)).status_code == 200

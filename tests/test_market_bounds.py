@@ -209,3 +209,19 @@ def test_the_operators_price_moving_inputs_are_audited(market):
     assert by["prices.post"]["detail"]["first_interval"] == iso(T0)
     assert by["forecasts.post"]["detail"]["buses"] == [2]
     assert by["measurement.post"]["detail"] == {"interval_start": iso(T0 - 2 * STEP)}
+
+
+def test_the_openapi_document_shows_this_deployments_bounds(tmp_path):
+    """Static bounds as minimum / maximum (the settings'), the per-bus rule in the text."""
+    with market_client(tmp_path, offer_cap_usd_per_mwh=1000.0) as m:
+        doc = m.client.get("/openapi.json").json()["components"]["schemas"]
+    b = doc["BidIn"]["properties"]
+    assert (b["b_usd_per_mwh"]["minimum"], b["b_usd_per_mwh"]["maximum"]) == (-150.0, 1000.0)
+    assert b["p_flex_mw"]["maximum"] == pytest.approx(1.5 * 2.396503)  # bus 6, the largest
+    assert "DEMPC_P_FLEX_FACTOR" in b["p_flex_mw"]["description"]
+    assert "DEMPC_MAX_DAYS_AHEAD" in b["interval_start"]["description"]
+    w = doc["WholesalePriceIn"]["properties"]["price_usd_per_mwh"]
+    assert (w["minimum"], w["maximum"]) == (-1000.0, 10000.0)
+    q = doc["ForecastIn"]["properties"]["load_q_mvar"]
+    num = next(s for s in q["anyOf"] if s.get("type") == "number")
+    assert num["minimum"] == -num["maximum"] == pytest.approx(-10 * 2.396503)

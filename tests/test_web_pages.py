@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterator
-from datetime import timedelta
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +26,8 @@ from market_api import (
     market_client,
 )
 
-from app.clock import iso
+from app import auth
+from app.clock import SetClock, iso
 from app.feeder import load_feeder
 from app.web.sessions import csrf_token
 
@@ -99,7 +100,10 @@ def no_session(r: httpx.Response) -> None:
     assert SESSION not in set_cookies(r)
 
 
-def test_signing_in_sets_a_strict_session_cookie_and_lands_on_the_right_page(tmp_path: Path):
+def test_signing_in_sets_a_strict_session_cookie_and_lands_on_the_right_page(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    wall = SetClock(datetime.now(UTC))  # sessions expire on the wall clock (app.auth.wall_now)
+    monkeypatch.setattr(auth, "wall_clock", wall)
     with market_client(tmp_path, **FAST) as m:
         p = m.register(bus=2)
         r = post_login(m, OPERATOR_ID, OPERATOR_SECRET)
@@ -140,10 +144,10 @@ def test_signing_in_sets_a_strict_session_cookie_and_lands_on_the_right_page(tmp
         assert "content-security-policy" in r.headers
         r = m.client.get("/dashboard", headers=session(ptoken), follow_redirects=False)
         assert (r.status_code, r.headers["location"]) == (303, "/portal")
-        # The session lasts session_ttl_seconds of the market's clock, no longer.
-        m.clock.advance(timedelta(seconds=m.settings.session_ttl_seconds - 1))
+        # The session lasts session_ttl_seconds of wall time, no longer.
+        wall.advance(timedelta(seconds=m.settings.session_ttl_seconds - 1))
         assert m.client.get("/v1/bids", headers=session(ptoken)).status_code == 200
-        m.clock.advance(timedelta(seconds=1))
+        wall.advance(timedelta(seconds=1))
         assert m.client.get("/v1/bids", headers=session(ptoken)).status_code == 401
         r = m.client.get("/dashboard", headers=session(token), follow_redirects=False)
         assert (r.status_code, r.headers["location"]) == (303, "/login?next=/dashboard")
@@ -305,7 +309,7 @@ def cleared(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]
                 ts = [t + i * STEP for i in range(0 if k == 0 else 4, 5)]
                 body = {"bids": [bid(s, 20.0 + 5 * j, 5.0 + j, 0.0, 0.3) for s in ts]}
                 if k:
-                    body["bids"].append(bid(t, 8.0 + 4 * j + k, 2.0, 0.0, 0.5))
+                    body["bids"].append(bid(t, 8.0 + 4 * j + k, 2.0, 0.0, 0.35))
                 r = m.client.post("/v1/bids", json=body, headers=m.login(p))
                 assert r.status_code == 201, r.text
             run = m.clear()

@@ -18,8 +18,11 @@ from pydantic import (
     Field,
     PlainSerializer,
     Tag,
+    field_validator,
 )
+from pydantic.fields import FieldInfo
 
+from app.auth import MIN_SECRET_LENGTH
 from app.clock import on_grid, to_utc
 
 _ISO = re.compile(r"^\d{4}-\d{2}-\d{2}[T ]\d{2}:\d{2}")
@@ -145,6 +148,34 @@ class TokenOut(BaseModel):
                               "scope": "participant"})
 
 
+class SecretRotationIn(Strict):
+    """The caller's own secret, replaced: the current one proves that the caller is the
+    client (not only someone holding one of its tokens)."""
+
+    current_secret: str = Field(min_length=1, max_length=1000,
+                                description="The client secret in use now",
+                                examples=["m-QIbsD6bnqim9NN6XQk6mMpRf0iFl5SK"])
+    new_secret: str | None = Field(
+        None, min_length=MIN_SECRET_LENGTH, max_length=200, pattern=r"^[\x21-\x7e]+$",
+        description=f"The new secret, {MIN_SECRET_LENGTH} or more visible ASCII characters; "
+        "leave it out for a generated one (256 random bits: the better choice)",
+        examples=["a-long-secret-of-my-own-0042"])
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"current_secret": "m-QIbsD6bnqim9NN6XQk6mMpRf0iFl5SK"},
+        {"current_secret": "m-QIbsD6bnqim9NN6XQk6mMpRf0iFl5SK",
+         "new_secret": "a-long-secret-of-my-own-0042"}]})
+
+
+class ClientSecretOut(BaseModel):
+    client_id: str
+    scope: Literal["operator", "participant"]
+    client_secret: str = Field(description="Shown this once; only its hash is stored")
+
+    model_config = _examples({"client_id": "participant-3-3fa2c9d1", "scope": "participant",
+                              "client_secret": "Jx2vQ0bTqL5hW9sYc3nR8kD1fG7mZ4aE6uP0oI2yV5w"})
+
+
 # ------------------------------------------------------------------------ participants
 
 
@@ -188,6 +219,39 @@ class DisableIn(Strict):
 
     model_config = ConfigDict(extra="forbid", json_schema_extra={
         "examples": [{"reason": "moved out of the CCA's territory"}]})
+
+
+class EnableIn(DisableIn):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={
+        "examples": [{"reason": "back in the CCA's territory"}]})
+
+
+def _patched(field: str) -> Any:
+    """``ParticipantIn``'s field, optional: a patch's members follow registration's rules."""
+    return FieldInfo.merge_field_infos(ParticipantIn.model_fields[field], default=None)
+
+
+def _patch_schema(schema: dict[str, Any]) -> None:
+    for member in schema["properties"].values():
+        member.pop("default", None)  # left out means unchanged, not null (null is refused)
+    schema["examples"] = [{"name": "Lebanon High School (gym)"}, {"bus": 6}]
+
+
+class ParticipantPatch(Strict):
+    """A JSON merge patch (RFC 7396) of a participant: the members sent change, those left
+    out stay; null would remove a member, and a participant keeps both, so it is refused."""
+
+    name: str = _patched("name")
+    bus: int = _patched("bus")
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra=_patch_schema)
+
+    @field_validator("name", "bus", mode="before")
+    @classmethod
+    def _kept(cls, v: Any) -> Any:
+        if v is None:
+            raise ValueError("a participant always has one: null (remove) is refused")
+        return v
 
 
 # ------------------------------------------------------------------------ bids
@@ -467,8 +531,9 @@ class PriceOut(BaseModel):
     lmp_q_usd_per_mvarh: float
     binding: bool = Field(description="true: the run that cleared this interval (settled)")
     run_id: int
-    stale: bool = Field(description="true: a newer run for this interval failed; these are "
-                                    "the last good run's prices")
+    stale: bool = Field(description="true: a newer run for this interval failed or could "
+                        "not clear it (missed, abandoned, cancelled, or the market suspended); "
+                        "these are the last good run's prices")
 
     model_config = _examples({
         "interval_start": _T0, "interval_start_local": _T0_LOCAL, "bus": 6,
@@ -609,6 +674,7 @@ class _NullAsOmitted:
 
 RunBody = Annotated[RunIn | None, _NullAsOmitted()]
 DisableBody = Annotated[DisableIn | None, _NullAsOmitted()]
+EnableBody = Annotated[EnableIn | None, _NullAsOmitted()]
 
 
 # ------------------------------------------------------------------------ one or a batch

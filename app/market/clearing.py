@@ -30,8 +30,9 @@ from app.feeder import Feeder
 from app.market import inputs as run_inputs
 from app.market.announcements import announce
 from app.market.audit import audit
+from app.market.bounds import Bounds, check_ahead
 from app.market.errors import Conflict, GateClosed, NotFound
-from app.market.gate import gate_open, next_open_interval, run_for
+from app.market.gate import gate_open, next_open, run_for
 from app.market.participants import active
 from app.market.settlement import interval_amounts
 from app.market.state import suspended
@@ -49,6 +50,8 @@ from solver.network import Network
 from solver.results import EmpcResult, json_safe
 
 log = logging.getLogger("dempc.clearing")
+NONE = "none"  # the price source of a run that published no prices
+MAX_PLAN = 288  # the longest horizon a plan can have (a day of intervals)
 
 
 def solver_version() -> str:
@@ -177,10 +180,22 @@ class ClearingEngine:
 
 def request_run(db: Session, feeder: Feeder, who: Principal | str, now: datetime,
                 lead_s: float, method: str, horizon: int,
-                interval_start: datetime | None = None) -> Run:
-    """A queued run for ``interval_start`` (default: the next interval whose gate is open);
-    creating it closes that gate. Conflict (with the existing run) if t has one."""
-    t = interval_start if interval_start is not None else next_open_interval(now, lead_s)
+                interval_start: datetime | None = None, bounds: Bounds | None = None) -> Run:
+    """A queued run for ``interval_start`` (default: the next open interval, ``next_open``);
+    creating it closes that gate. Conflict (with the existing run) if t has one. With
+    ``bounds``, t is at most ``max_ahead`` after now: an explicit t further is Invalid, and
+    no open interval up to there a Conflict."""
+    ahead = bounds.max_ahead if bounds is not None else None
+    t = interval_start
+    if t is not None and bounds is not None:
+        check_ahead(bounds, t, now, "/interval_start")
+    if t is None:
+        t = next_open(db, feeder.id, now, lead_s, ahead)
+        if t is None:  # every interval up to now + ahead has a run (only with a bound)
+            limit = ahead or timedelta(0)
+            raise Conflict(f"every interval up to {iso(now + limit)} already has a run: runs "
+                           f"clear at most {limit / timedelta(days=1):g} days ahead "
+                           "(DEMPC_MAX_DAYS_AHEAD)")
     existing = run_for(db, feeder.id, t)
     if existing is not None:
         raise Conflict(f"interval {iso(t)} already has run {existing.id} ({existing.status})",
@@ -212,7 +227,9 @@ def new_run(db: Session, feeder: Feeder, who: Principal | str, now: datetime, le
     return run
 
 
-def abandon_interrupted(db: Session, feeder_id: str, now: datetime) -> list[int]:
+def abandon_interrupted(db: Session, feeder_id: str, now: datetime,
+                        reason: str = "the service stopped before this run finished"
+                        ) -> list[int]:
     """Runs left queued or running by a process that stopped: marked abandoned (their
     interval's gate stays closed; the past is never solved). Only runs whose interval has
     begun: a live process (another replica) gives up on a run at its interval's start, so
@@ -222,27 +239,68 @@ def abandon_interrupted(db: Session, feeder_id: str, now: datetime) -> list[int]
                                              Run.interval_start <= now)))
     for r in left:
         r.status, r.finished_at = "abandoned", now
-        r.failure_reason = "the service stopped before this run finished"
+        r.failure_reason, r.price_source = reason, NONE
         announce(db, r, now)
-        log.warning("run %d (%s) abandoned: the service stopped during it", r.id,
-                    iso(r.interval_start))
+        log.warning("run %d (%s) abandoned: %s", r.id, iso(r.interval_start), reason,
+                    extra={"run_id": r.id, "interval_start": iso(r.interval_start)})
     return [r.id for r in left]
 
 
 def execute_run(factory: sessionmaker[Session], engine: ClearingEngine, run_id: int,
                 clock: Clock) -> Run:
     """Resolve the inputs, solve, fall back if need be, and store the outcome; never raises
-    for a failed solve.
+    but for a run that does not exist.
 
     The fallback chain (market.md), each step recorded in ``attempts`` with its reason: the
     market's method (ALADIN) -> the centralized solve of the same inputs -> the previous
-    run's plan shifted one interval. A solve still waiting for the solver when interval t
-    starts gives up (the next step is taken), so a late run never delays the next."""
+    run's plan shifted one interval (only as far as that plan reaches). A solve still
+    waiting for the solver when interval t starts gives up (the next step is taken), so a
+    late run never delays the next. Any exception on the way (resolving the inputs, the
+    solve, the fallback, the settlement, storing the results) ends the run ``failed`` with
+    price source ``none`` and the exception as its reason, stored and logged: no run is left
+    queued or running by a live process."""
+    try:
+        return _execute_run(factory, engine, run_id, clock)
+    except NotFound:
+        raise
+    except Exception as exc:
+        log.exception("run %d raised: ending it failed", run_id, extra={"run_id": run_id})
+        return fail_run(factory, run_id, clock.now(),
+                        f"the run raised {type(exc).__name__}: {exc}".strip())
+
+
+def fail_run(factory: sessionmaker[Session], run_id: int, now: datetime, reason: str) -> Run:
+    """End an open (queued or running) run ``failed``, price source ``none``, with
+    ``reason``: in a transaction of its own (whatever the failed one wrote is rolled back),
+    announced. A run already final is returned as it is."""
+    with factory() as db, db.begin():
+        run = db.get(Run, run_id)
+        if run is None:
+            raise NotFound(f"no run {run_id}")
+        if run.status in ("queued", "running"):
+            run.status, run.price_source, run.finished_at = "failed", NONE, now
+            run.late = now > run.interval_start
+            run.failure_reason = reason[:2000]
+            run.attempts = json_safe(list(run.attempts or []) + [
+                {"step": "error", "status": "error", "reason": reason[:2000]}])
+            announce(db, run, now)
+            log.error("run %d (%s) failed: %s", run_id, iso(run.interval_start), reason,
+                      extra={"run_id": run_id, "interval_start": iso(run.interval_start),
+                             "status": "failed", "price_source": NONE})
+    return run
+
+
+def _execute_run(factory: sessionmaker[Session], engine: ClearingEngine, run_id: int,
+                 clock: Clock) -> Run:
     feeder = engine.feeder
     with factory() as db, db.begin():
         run = db.get(Run, run_id)
         if run is None:
             raise NotFound(f"no run {run_id}")
+        if run.status != "queued":  # cancelled or ended by the clock before it began
+            log.warning("run %d is %s: not started", run_id, run.status,
+                        extra={"run_id": run_id})
+            return run
         started = clock.now()
         run.status, run.started_at = "running", started
         participants = active(db, feeder)
@@ -318,7 +376,7 @@ def execute_run(factory: sessionmaker[Session], engine: ClearingEngine, run_id: 
             else:
                 attempts.append({"step": "previous_plan", "status": "unavailable",
                                  "reason": "no earlier run's plan covers this interval"})
-                run.status = "failed"
+                run.status, run.price_source = "failed", NONE
                 run.failure_reason = "; ".join(a["reason"] for a in attempts if a["reason"])
         run.attempts = json_safe(attempts)
         finished = clock.now()
@@ -359,40 +417,43 @@ def _centralized_check(factory: sessionmaker[Session], engine: ClearingEngine, r
 
 def shift_previous_plan(db: Session, feeder: Feeder, run: Run, rec: dict[str, Any]
                         ) -> Run | None:
-    """The last fallback: the latest good run's plan (advisory for t) as run's results,
-    one interval on (its last interval repeated), t binding and settled. None if no earlier
-    run's plan covers t."""
-    prev = db.scalar(select(Run).where(
-        Run.feeder_id == feeder.id, Run.status == "succeeded",
-        Run.interval_start < run.interval_start,
-        Run.interval_start > run.interval_start - run.horizon * INTERVAL,
+    """The last fallback: the plan of the latest good run that covers t (its advisory t
+    becomes binding, and is settled), for the intervals of run's horizon that plan reaches
+    and no further: nothing is copied past a plan's end, so a chain of fallbacks ends (with
+    no binding price) once the last solved plan runs out. None if no plan covers t."""
+    t0 = run.interval_start
+    prev = db.scalar(select(Run).join(BusResult, BusResult.run_id == Run.id).where(
+        Run.feeder_id == feeder.id, Run.status == "succeeded", Run.interval_start < t0,
+        Run.interval_start > t0 - MAX_PLAN * INTERVAL, BusResult.interval_start == t0,
     ).order_by(Run.interval_start.desc()).limit(1))
     if prev is None:
         return None
-    prev_ts = intervals(prev.interval_start, prev.horizon)
+    covered = set(db.scalars(select(IntervalResult.interval_start).where(
+        IntervalResult.run_id == prev.id)))
     bids = {(b["interval_start"], b["participant_id"]): b for b in rec["bids"]}
-    for k, t in enumerate(intervals(run.interval_start, run.horizon)):
-        src = t if t in prev_ts else prev_ts[-1]
+    for k, t in enumerate(intervals(t0, run.horizon)):
+        if t not in covered:
+            break  # the plan ends here: the rest of the horizon has no numbers
         binding = k == 0
         for r in db.scalars(select(BusResult).where(BusResult.run_id == prev.id,
-                                                    BusResult.interval_start == src)):
+                                                    BusResult.interval_start == t)):
             db.add(BusResult(run_id=run.id, interval_start=t, bus=r.bus, binding=binding,
                              vm_pu=r.vm_pu, va_deg=r.va_deg, lmp_usd_per_mwh=r.lmp_usd_per_mwh,
                              lmp_q_usd_per_mvarh=r.lmp_q_usd_per_mvarh,
                              energy_state_pu_h=r.energy_state_pu_h))
         for g in db.scalars(select(GeneratorResult).where(GeneratorResult.run_id == prev.id,
-                                                          GeneratorResult.interval_start == src)):
+                                                          GeneratorResult.interval_start == t)):
             db.add(GeneratorResult(run_id=run.id, interval_start=t, generator=g.generator,
                                    bus=g.bus, binding=binding, pg_mw=g.pg_mw,
                                    qg_mvar=g.qg_mvar))
-        tot = db.get(IntervalResult, (prev.id, src))
+        tot = db.get(IntervalResult, (prev.id, t))
         if tot is not None:
             db.add(IntervalResult(run_id=run.id, interval_start=t, binding=binding,
                                   losses_mw=tot.losses_mw, demand_mw=tot.demand_mw,
                                   virtual_generation_mw=tot.virtual_generation_mw))
         for v in db.scalars(select(ClearedVirtualGeneration).where(
                 ClearedVirtualGeneration.run_id == prev.id,
-                ClearedVirtualGeneration.interval_start == src)):
+                ClearedVirtualGeneration.interval_start == t)):
             bid = bids.get((iso(t), v.participant_id))
             if bid is None:  # no longer a participant: nothing of it is dispatched
                 continue

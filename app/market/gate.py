@@ -1,8 +1,9 @@
 """Gate closure: which intervals still take bids, and which interval a run clears.
 
 Interval t's gate closes at t - lead (``DEMPC_GATE_LEAD_SECONDS``) or when its run starts,
-whichever comes first; past intervals are closed. A run clears the next interval whose gate
-is still open by the clock.
+whichever comes first; past intervals are closed. A run clears, by default, the next open
+interval (``next_open``): the first whose gate time is ahead of the clock and that has no run
+yet, at most DEMPC_MAX_DAYS_AHEAD ahead.
 """
 
 from __future__ import annotations
@@ -40,8 +41,25 @@ def closed(db: Session, feeder_id: str, ts: list[datetime], now: datetime, lead_
 
 
 def next_open_interval(now: datetime, lead_s: float) -> datetime:
-    """The first interval whose gate time is still ahead of ``now``."""
+    """The first interval whose gate time is still ahead of ``now``, by the clock alone
+    (``next_open`` also skips the intervals that have a run)."""
     t = floor_grid(now + timedelta(seconds=lead_s))
     while gate_time(t, lead_s) <= now:
         t += INTERVAL
     return t
+
+
+def next_open(db: Session, feeder_id: str, now: datetime, lead_s: float,
+              max_ahead: timedelta | None = None) -> datetime | None:
+    """The next open interval, the one a run clears by default: the first whose gate time
+    is ahead of ``now`` and that has no run (a run closes its interval's gate). None if
+    every interval up to ``now + max_ahead`` has a run."""
+    t = next_open_interval(now, lead_s)
+    last = None if max_ahead is None else now + max_ahead
+    q = select(Run.interval_start).where(Run.feeder_id == feeder_id, Run.interval_start >= t)
+    if last is not None:
+        q = q.where(Run.interval_start <= last)
+    taken = set(db.scalars(q))
+    while t in taken:
+        t += INTERVAL
+    return t if last is None or t <= last else None

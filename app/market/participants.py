@@ -1,4 +1,5 @@
-"""Participants: register (at a bus with load), read, disable, rotate credentials."""
+"""Participants: register (at a bus with load), read, edit, disable and enable; rotate
+credentials (a participant's by the operator, or any client's own)."""
 
 from __future__ import annotations
 
@@ -8,10 +9,17 @@ from datetime import datetime
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.auth import PARTICIPANT, Principal, create_client, revoke_tokens, rotate_secret
+from app.auth import (
+    PARTICIPANT,
+    Principal,
+    create_client,
+    revoke_tokens,
+    rotate_secret,
+    secret_matches,
+)
 from app.feeder import Feeder
 from app.market.audit import audit
-from app.market.errors import Invalid, NotFound
+from app.market.errors import Forbidden, Invalid, NotFound
 from app.models import Client, Participant
 
 KINDS = ("flexible_load",)
@@ -20,11 +28,7 @@ KINDS = ("flexible_load",)
 def register(db: Session, feeder: Feeder, actor: Principal, name: str, bus: int, kind: str,
              now: datetime) -> tuple[Participant, Client, str]:
     """A new participant with its client credentials; returns the secret (shown once)."""
-    if bus not in feeder.bus_ids:
-        raise Invalid(f"bus {bus} is not a bus of feeder {feeder.id}", "/bus")
-    if bus not in feeder.load_buses:
-        raise Invalid(f"bus {bus} has no load to offer as flexible demand (buses with load: "
-                      f"{', '.join(map(str, feeder.load_buses))})", "/bus")
+    check_bus(feeder, bus)
     if kind not in KINDS:
         raise Invalid(f"kind must be one of {', '.join(KINDS)}", "/kind")
     p = Participant(feeder_id=feeder.id, name=name, bus=bus, kind=kind, enabled=True,
@@ -36,6 +40,15 @@ def register(db: Session, feeder: Feeder, actor: Principal, name: str, bus: int,
     audit(db, actor, "participant.register", f"participant/{p.id}", now,
           {"name": name, "bus": bus, "client_id": client.client_id})
     return p, client, secret
+
+
+def check_bus(feeder: Feeder, bus: int) -> None:
+    """A participant's bus is one of the feeder's with load (Invalid at /bus otherwise)."""
+    if bus not in feeder.bus_ids:
+        raise Invalid(f"bus {bus} is not a bus of feeder {feeder.id}", "/bus")
+    if bus not in feeder.load_buses:
+        raise Invalid(f"bus {bus} has no load to offer as flexible demand (buses with load: "
+                      f"{', '.join(map(str, feeder.load_buses))})", "/bus")
 
 
 def get(db: Session, feeder: Feeder, who: Principal, participant_id: int) -> Participant:
@@ -65,6 +78,24 @@ def listing(db: Session, feeder: Feeder, who: Principal, after: int, limit: int,
     return list(db.scalars(q.order_by(Participant.id).limit(limit)))
 
 
+def edit(db: Session, feeder: Feeder, actor: Principal, participant_id: int, now: datetime,
+         name: str | None = None, bus: int | None = None) -> Participant:
+    """Change a participant's name or bus (None: left as it is). A run takes its
+    participants when it starts, so a new bus counts from the next run that starts: a run
+    under way, and the results and settlements of earlier runs, keep the old one. Audited
+    when something changed (each field from and to)."""
+    p = get(db, feeder, actor, participant_id)
+    if bus is not None:
+        check_bus(feeder, bus)
+    changes = {k: {"from": getattr(p, k), "to": v} for k, v in (("name", name), ("bus", bus))
+               if v is not None and v != getattr(p, k)}
+    for k, change in changes.items():
+        setattr(p, k, change["to"])
+    if changes:
+        audit(db, actor, "participant.edit", f"participant/{p.id}", now, changes)
+    return p
+
+
 def disable(db: Session, feeder: Feeder, actor: Principal, participant_id: int, now: datetime,
             reason: str | None = None) -> Participant:
     """Out of the market from the next run on; every token of its client is revoked."""
@@ -78,6 +109,19 @@ def disable(db: Session, feeder: Feeder, actor: Principal, participant_id: int, 
     return p
 
 
+def enable(db: Session, feeder: Feeder, actor: Principal, participant_id: int, now: datetime,
+           reason: str | None = None) -> Participant:
+    """Back in the market from the next run on (enabling an enabled one changes nothing):
+    its client may request tokens again with the secret it had (the tokens revoked when it
+    was disabled stay revoked)."""
+    p = get(db, feeder, actor, participant_id)
+    if not p.enabled:
+        p.enabled, p.disabled_at = True, None
+        client_of(db, p.id).enabled = True
+        audit(db, actor, "participant.enable", f"participant/{p.id}", now, {"reason": reason})
+    return p
+
+
 def rotate(db: Session, feeder: Feeder, actor: Principal, participant_id: int,
            now: datetime) -> tuple[Participant, Client, str]:
     p = get(db, feeder, actor, participant_id)
@@ -85,6 +129,29 @@ def rotate(db: Session, feeder: Feeder, actor: Principal, participant_id: int,
     secret = rotate_secret(db, c, now)
     audit(db, actor, "participant.rotate_secret", f"participant/{p.id}", now, None)
     return p, c, secret
+
+
+def rotate_own(db: Session, who: Principal, current_secret: str, now: datetime,
+               new_secret: str | None = None) -> tuple[Client, str]:
+    """The caller's own client secret, replaced (by ``new_secret``, at least
+    ``MIN_SECRET_LENGTH`` characters, else a generated one) once it has proved that it
+    knows the current one (a stolen token alone cannot take the client over). Every token
+    of the client, the caller's own included, is revoked. Returns the client and the new
+    secret (shown once)."""
+    c = db.get(Client, who.client_pk)
+    if c is None:
+        raise NotFound(f"no client {who.client_id}")
+    if not secret_matches(c, current_secret):
+        raise Forbidden("current_secret is not this client's secret", "/current_secret")
+    try:
+        secret = rotate_secret(db, c, now, new_secret)
+    except ValueError as exc:  # too short
+        raise Invalid(str(exc), "/new_secret") from None
+    subject = (f"client/{c.client_id}" if c.participant_id is None
+               else f"participant/{c.participant_id}")
+    audit(db, who, "client.rotate_own_secret", subject, now,
+          {"client_id": c.client_id, "secret": "chosen" if new_secret else "generated"})
+    return c, secret
 
 
 def active(db: Session, feeder: Feeder) -> list[Participant]:

@@ -1,4 +1,10 @@
-"""Reproduce a run: solve its stored inputs again and compare with its stored prices."""
+"""Reproduce a run: solve its stored inputs again and compare with its stored prices.
+
+Only a run whose stored prices came from a solve of its inputs can be reproduced: one that
+failed, was missed or is still to come has none, and one priced from the previous run's plan
+(``price_source`` previous_plan) has prices no solve of its inputs gave; ``rerun`` refuses
+those (``Invalid``). A re-solve that does not succeed reports no difference (None).
+"""
 
 from __future__ import annotations
 
@@ -18,14 +24,25 @@ from solver.mpc import make_solver
 
 def rerun(db: Session, feeder: Feeder, run_id: int, method: str | None = None
           ) -> dict[str, Any]:
-    """Solve run ``run_id``'s inputs (cold start) and report the largest differences from
-    its stored LMPs ($/MWh) and cleared virtual generation (MW)."""
+    """Solve run ``run_id``'s inputs (cold start) with ``method`` (default: the method its
+    stored prices came from) and report the largest differences from its stored LMPs
+    ($/MWh) and cleared virtual generation (MW); ``solved`` says whether the re-solve
+    succeeded (without it the differences are None)."""
     run = db.get(Run, run_id)
     if run is None or run.feeder_id != feeder.id:
         raise NotFound(f"no run {run_id}")
+    if run.status != "succeeded":
+        raise Invalid(f"run {run_id} ({run.status}) has no stored prices to compare with")
+    if run.price_source == "previous_plan":
+        raise Invalid(f"run {run_id}'s prices are the previous run's plan shifted "
+                      "(price_source previous_plan), not a solve of its inputs: there is "
+                      "nothing to reproduce")
     if run.inputs is None:
         raise Invalid(f"run {run_id} ({run.status}) has no recorded inputs")
-    method = method or run.method
+    stored = list(db.scalars(select(BusResult).where(BusResult.run_id == run.id)))
+    if not stored:
+        raise Invalid(f"run {run_id} ({run.status}) has no stored prices to compare with")
+    method = method or run.price_source or run.method
     net, inp = run_inputs.to_empc(feeder, run.inputs)
     solver = make_solver(method, net, inp.T, inp.dt_h)
     try:
@@ -33,26 +50,24 @@ def rerun(db: Session, feeder: Feeder, run_id: int, method: str | None = None
     finally:
         solver.close()
     out: dict[str, Any] = {"run_id": run.id, "interval_start": iso(run.interval_start),
-                           "stored_status": run.status, "method": method,
-                           "status": res.status, "iterations": res.iterations,
-                           "objective_usd_per_h": res.objective,
+                           "stored_status": run.status, "stored_price_source": run.price_source,
+                           "method": method, "status": res.status, "solved": res.ok,
+                           "iterations": res.iterations, "objective_usd_per_h": res.objective,
                            "stored_objective_usd_per_h": run.objective_usd_per_h}
-    if run.status != "succeeded":
+    if not res.ok:  # its numbers are no solution: no difference to report
         return out | {"max_lmp_difference_usd_per_mwh": None,
-                      "max_virtual_generation_difference_mw": None}
+                      "max_virtual_generation_difference_mw": None,
+                      "objective_difference_usd_per_h": None}
     ts = intervals(run.interval_start, run.horizon)
     col = {int(b): j for j, b in enumerate(net.buses.ids)}
-    lmp_diff = 0.0
-    for r in db.scalars(select(BusResult).where(BusResult.run_id == run.id)):
-        k = ts.index(r.interval_start)
-        lmp_diff = max(lmp_diff, abs(float(res.lmp_usd_per_mwh[k, col[r.bus]])
-                                     - r.lmp_usd_per_mwh))
+    # np.max, not max(): a NaN price is a difference, never hidden as 0.
+    lmp_diff = np.max([abs(float(res.lmp_usd_per_mwh[ts.index(r.interval_start), col[r.bus]])
+                           - r.lmp_usd_per_mwh) for r in stored])
     part = {p["participant_id"]: j for j, p in enumerate(run.inputs["participants"])}
-    vg_diff = 0.0
-    for v in db.scalars(select(ClearedVirtualGeneration).where(
-            ClearedVirtualGeneration.run_id == run.id)):
-        k = ts.index(v.interval_start)
-        vg_diff = max(vg_diff, abs(float(res.pvg_mw[k, part[v.participant_id]]) - v.p_mw))
+    vg_diff = np.max([0.0] + [
+        abs(float(res.pvg_mw[ts.index(v.interval_start), part[v.participant_id]]) - v.p_mw)
+        for v in db.scalars(select(ClearedVirtualGeneration).where(
+            ClearedVirtualGeneration.run_id == run.id))])
     return out | {"max_lmp_difference_usd_per_mwh": float(lmp_diff),
                   "max_virtual_generation_difference_mw": float(vg_diff),
                   "objective_difference_usd_per_h": float(

@@ -1,6 +1,8 @@
 """What the market publishes, read back: for each interval the prices and dispatch of the
 latest succeeded run that covers it (binding if that run cleared it, else advisory), and
-whether a newer run for it failed (``stale``: the last good run's numbers still served)."""
+whether a newer run for it failed or could not clear it (``stale``: the last good run's
+numbers still served: after a failed, missed, abandoned or cancelled run, or while the
+market is suspended)."""
 
 from __future__ import annotations
 
@@ -21,6 +23,10 @@ from app.models import (
 )
 
 MAX_HORIZON = 288
+# A run in any of these states for an interval that an earlier plan covers makes that
+# plan's numbers stale there (a newer run failed, or no run could clear it: missed,
+# abandoned, cancelled, or the market suspended).
+FINAL = ("succeeded", "failed", "missed", "abandoned", "suspended", "cancelled")
 
 
 @dataclass(frozen=True)
@@ -45,7 +51,7 @@ def sources(db: Session, feeder_id: str, start: datetime, end: datetime,
         Run.id, Run.interval_start, Run.horizon, Run.status)).where(
         Run.feeder_id == feeder_id, Run.interval_start < end,
         Run.interval_start > start - MAX_HORIZON * INTERVAL,
-        Run.status.in_(("succeeded", "failed")),
+        Run.status.in_(FINAL),
     ).order_by(Run.interval_start)))
     out: dict[datetime, Source] = {}
     newest_any: dict[datetime, Run] = {}

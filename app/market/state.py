@@ -1,15 +1,25 @@
-"""The market's state: the operator suspends and resumes it (with a reason, audited)."""
+"""The market's state: the operator suspends and resumes it (with a reason, audited); and its
+health: ``degraded`` after a run of fallbacks (runs in a row without the market method's own
+prices), with the reason."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from datetime import datetime
 
-from sqlalchemy.orm import Session
+from sqlalchemy import select
+from sqlalchemy.orm import Session, load_only
 
 from app.auth import Principal
+from app.clock import iso
 from app.market.audit import audit
 from app.market.errors import Conflict
-from app.models import MarketState
+from app.models import MarketState, Run
+
+# The runs that were meant to publish prices: each either did so by its own method, or fell
+# back (a centralized solve, the previous plan) or failed (no prices).
+_CLEARING = ("succeeded", "failed", "abandoned")
+HEALTH_WINDOW = 288  # at most a day of runs is looked back over
 
 
 def state(db: Session, feeder_id: str) -> MarketState | None:
@@ -35,3 +45,41 @@ def set_suspended(db: Session, feeder_id: str, actor: Principal, on: bool, reaso
           now, {"reason": reason})
     db.flush()
     return s
+
+
+@dataclass(frozen=True)
+class Health:
+    degraded: bool
+    fallbacks_in_a_row: int  # the latest runs without the market method's own prices
+    since: datetime | None  # the binding interval of the first of them
+    reason: str | None  # why (null when healthy)
+
+
+def _fell_back(r: Run) -> bool:
+    return r.status != "succeeded" or r.price_source != r.method
+
+
+def health(db: Session, feeder_id: str, threshold: int) -> Health:
+    """Degraded once the latest ``threshold`` clearing runs (or more) in a row all fell back
+    or failed (DEMPC_DEGRADED_AFTER_FALLBACKS); healthy again with the next run priced by the
+    market's method."""
+    runs = list(db.scalars(select(Run).options(load_only(
+        Run.id, Run.interval_start, Run.status, Run.method, Run.price_source,
+        Run.failure_reason)).where(Run.feeder_id == feeder_id, Run.status.in_(_CLEARING))
+        .order_by(Run.interval_start.desc()).limit(HEALTH_WINDOW)))
+    row = []
+    for r in runs:
+        if not _fell_back(r):
+            break
+        row.append(r)
+    if len(row) < threshold or not row:
+        return Health(False, len(row), row[-1].interval_start if row else None, None)
+    last = row[0]
+    what = (f"prices from {last.price_source}" if last.status == "succeeded"
+            else f"{last.status}, no prices")
+    reason = (f"{len(row)} runs in a row without the {last.method} method's own prices "
+              f"since {iso(row[-1].interval_start)}; the latest, run {last.id} "
+              f"({iso(last.interval_start)}): {what}")
+    if last.failure_reason:
+        reason += f" ({last.failure_reason})"
+    return Health(True, len(row), row[-1].interval_start, reason[:1000])

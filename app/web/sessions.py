@@ -1,11 +1,11 @@
 """Signing in to the pages: client credentials exchanged for a session cookie.
 
-The session is an ordinary access token (``app.auth``: stored as its digest, expiring,
-revoked with its client's secret) carried in the ``dempc_session`` cookie: HttpOnly (no
-script reads it), SameSite=Strict (no other site's page sends it), Secure when served over
-TLS. Because a browser sends the cookie by itself, every state-changing request made with
-it must also carry the session's CSRF token (the synchronizer-token pattern): in the
-``X-CSRF-Token`` header for the API, in a ``csrf_token`` form field for the pages' forms.
+The session is an ordinary access token (``app.auth``: stored as its digest, expiring on
+the wall clock, revoked with its client's secret) carried in the ``dempc_session`` cookie:
+HttpOnly (no script reads it), SameSite=Strict (no other site's page sends it), Secure when
+served over TLS. Because a browser sends the cookie by itself, every state-changing request
+made with it must also carry the session's CSRF token (the synchronizer-token pattern): in
+the ``X-CSRF-Token`` header for the API, in a ``csrf_token`` form field for the pages' forms.
 That token is a digest of the session's secret token, so only a page of the session can
 know it. The login form, posted before there is a session, is protected the same way by a
 random token held in a cookie of its own (double submit).
@@ -43,10 +43,12 @@ def new_login_csrf() -> str:
     return secrets.token_urlsafe(24)
 
 
-def sign_in(db: Session, client_id: str, client_secret: str, now: datetime, ttl_s: int
-            ) -> tuple[str, str]:
-    """Check the credentials (AuthError if wrong); returns (session token, scope)."""
-    token, _, scope = issue_token(db, client_id, client_secret, now, ttl_s)
+def sign_in(db: Session, client_id: str, client_secret: str, market_now: datetime | None,
+            ttl_s: int) -> tuple[str, str]:
+    """Check the credentials (AuthError if wrong); returns (session token, scope). The
+    session lasts ``ttl_s`` seconds of wall time (``app.auth.wall_now``), whatever the
+    market's clock does; ``market_now`` is not used (app/web/views.py still passes it)."""
+    token, _, scope = issue_token(db, client_id, client_secret, ttl_s)
     return token, scope
 
 

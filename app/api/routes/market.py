@@ -7,13 +7,16 @@ from typing import Literal
 
 from fastapi import APIRouter
 from pydantic import BaseModel, ConfigDict, Field
+from sqlalchemy.orm import Session
 
 from app.api.common import AUTH_ERRORS, errors, local
 from app.api.deps import DbDep, MarketDep, OperatorDep, PrincipalDep
 from app.api.schemas import Strict
 from app.clock import ReplayClock, SetClock
 from app.market import state as svc
-from app.market.gate import next_open_interval
+from app.market.bounds import Bounds
+from app.market.gate import next_open
+from app.service import Market
 
 router = APIRouter(tags=["market"])
 
@@ -26,14 +29,20 @@ class ReasonIn(Strict):
         "examples": [{"reason": "feeder maintenance at bus 6"}]})
 
 
+NEXT_OPEN = ("The next open interval, the one a bodiless `POST /v1/runs` clears: the first "
+             "whose gate time is ahead and that has no run yet (still taking bids), UTC; "
+             "null if every interval up to `DEMPC_MAX_DAYS_AHEAD` days ahead has a run")
+NEXT_OPEN_LOCAL = "The same in the feeder's local time (`DEMPC_TIMEZONE`)"
+
+
 class MarketOut(BaseModel):
     feeder_id: str
     suspended: bool
     reason: str | None
     changed_at: datetime | None
     changed_by: str | None
-    next_open_interval: datetime
-    next_open_interval_local: datetime
+    next_open_interval: datetime | None = Field(description=NEXT_OPEN)
+    next_open_interval_local: datetime | None = Field(description=NEXT_OPEN_LOCAL)
 
     model_config = ConfigDict(json_schema_extra={"examples": [{
         "feeder_id": "lebanon13", "suspended": True, "reason": "feeder maintenance at bus 6",
@@ -50,17 +59,25 @@ class ClockOut(BaseModel):
         "simulated, moved gate to gate as runs publish (replay at speed 0)")
     speed: float | None
     gate_lead_seconds: float
-    next_open_interval: datetime = Field(description="The next interval still taking bids")
+    next_open_interval: datetime | None = Field(description=NEXT_OPEN)
+    next_open_interval_local: datetime | None = Field(description=NEXT_OPEN_LOCAL)
 
     model_config = ConfigDict(json_schema_extra={"examples": [{
         "now": "2026-07-15T14:58:30Z", "now_local": "2026-07-15T10:58:30-04:00",
         "kind": "replay", "speed": 60.0, "gate_lead_seconds": 60.0,
-        "next_open_interval": "2026-07-15T15:00:00Z"}]})
+        "next_open_interval": "2026-07-15T15:00:00Z",
+        "next_open_interval_local": "2026-07-15T11:00:00-04:00"}]})
+
+
+def _next_open(market: Market, db: Session, now: datetime) -> datetime | None:
+    """The interval a bodiless POST /v1/runs clears now (``request_run``'s default)."""
+    return next_open(db, market.feeder.id, now, market.settings.gate_lead_seconds,
+                     Bounds.of(market.settings).max_ahead)
 
 
 def _out(market: MarketDep, db: DbDep) -> MarketOut:
     s = svc.state(db, market.feeder.id)
-    nxt = next_open_interval(market.clock.now(), market.settings.gate_lead_seconds)
+    nxt = _next_open(market, db, market.clock.now())
     return MarketOut(feeder_id=market.feeder.id, suspended=bool(s and s.suspended),
                      reason=s.reason if s else None, changed_at=s.changed_at if s else None,
                      changed_by=s.changed_by if s else None, next_open_interval=nxt,
@@ -96,12 +113,13 @@ def resume(body: ReasonIn, market: MarketDep, db: DbDep, who: OperatorDep) -> Ma
             summary="The market's clock",
             description="What time it is for the market (a replay runs on simulated time); "
             "devices read it to know which intervals are open.")
-def clock(market: MarketDep) -> ClockOut:
+def clock(market: MarketDep, db: DbDep) -> ClockOut:
     c = market.clock
     kind = "replay" if isinstance(c, ReplayClock) else "stepped" if isinstance(
         c, SetClock) else "wall"
     now = c.now()
+    nxt = _next_open(market, db, now)
     return ClockOut(now=now, now_local=local(now, market.feeder.tz), kind=kind,
                     speed=c.speed if isinstance(c, ReplayClock) else 0.0 if kind == "stepped"
                     else None, gate_lead_seconds=market.settings.gate_lead_seconds,
-                    next_open_interval=next_open_interval(now, market.settings.gate_lead_seconds))
+                    next_open_interval=nxt, next_open_interval_local=local(nxt, market.feeder.tz))

@@ -6,9 +6,9 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, Query, Request
+from fastapi import APIRouter, Body, Query, Request, Response
 
-from app.api.common import AUTH_ERRORS, errors
+from app.api.common import AUTH_ERRORS, errors, located
 from app.api.deps import DbDep, MarketDep, PrincipalDep
 from app.api.routes import auth
 from app.market.bounds import Bounds
@@ -100,6 +100,14 @@ SUB_EXAMPLE = SUB_IN | {"id": "subscription-2", "createdDateTime": "2026-07-15T1
 
 def ok(example: Any, code: int = 200) -> dict[int | str, dict[str, Any]]:
     return {code: {"content": {"application/json": {"example": example}}}}
+
+
+def created(example: dict[str, Any], kind: str) -> dict[int | str, dict[str, Any]]:
+    """A 201 with the created object and its URL in ``Location`` (RFC 9110; OpenADR 3 names
+    no header, its clients read the body)."""
+    return located(f"The {kind[:-1]}'s URL, `/openadr3/{kind}/{{id}}`",
+                   f"/openadr3/{kind}/{example['id']}",
+                   content={"application/json": {"example": example}})
 
 
 def _docs(request: Request) -> str:
@@ -205,12 +213,14 @@ def resource(resourceID: ObjectID, db: DbDep, market: MarketDep, who: PrincipalD
     description="`USAGE` in kWh (or WH, MWH by the payload descriptor's `units`) of the "
     "VEN's resource per past 5-minute interval, against one of its events. Each value is "
     "stored as the participant's measured usage of that interval.",
-    responses=errors(*AUTH_ERRORS, 413) | ok(REPORT_EXAMPLE, 201), **OUT)
+    responses=errors(*AUTH_ERRORS, 413) | created(REPORT_EXAMPLE, "reports"), **OUT)
 def create_report(body: Annotated[ReportIn, Body(openapi_examples={
         "usage": {"summary": "Metered usage of one interval", "value": REPORT_IN}})],
-        db: DbDep, market: MarketDep, who: PrincipalDep) -> Report:
-    return vtn.create_report(db, market.feeder, who, body, market.clock.now(),
-                             Bounds.of(market.settings))
+        response: Response, db: DbDep, market: MarketDep, who: PrincipalDep) -> Report:
+    r = vtn.create_report(db, market.feeder, who, body, market.clock.now(),
+                          Bounds.of(market.settings))
+    response.headers["Location"] = f"/openadr3/reports/{r.id}"
+    return r
 
 
 @router.get("/reports", response_model=list[Report], summary="Reports (a VEN: its own)",
@@ -242,11 +252,13 @@ _SUB_BODY = Body(openapi_examples={"webhook": {"summary": "Be told of new events
     "read, with `Authorization: Bearer <bearerToken>` when one is given. A callback host "
     "that does not resolve, or is inside a private network (unless the service allows "
     "that), is 422.",
-    responses=errors(*AUTH_ERRORS, 413) | ok(SUB_EXAMPLE, 201), **OUT)
-def create_subscription(body: Annotated[SubscriptionIn, _SUB_BODY], db: DbDep,
-                        market: MarketDep, who: PrincipalDep) -> Subscription:
-    return vtn.create_subscription(db, market.feeder, who, body, market.clock.now(),
-                                   market.settings.webhook_private_networks)
+    responses=errors(*AUTH_ERRORS, 413) | created(SUB_EXAMPLE, "subscriptions"), **OUT)
+def create_subscription(body: Annotated[SubscriptionIn, _SUB_BODY], response: Response,
+                        db: DbDep, market: MarketDep, who: PrincipalDep) -> Subscription:
+    s = vtn.create_subscription(db, market.feeder, who, body, market.clock.now(),
+                                market.settings.webhook_private_networks)
+    response.headers["Location"] = f"/openadr3/subscriptions/{s.id}"
+    return s
 
 
 @router.get("/subscriptions", response_model=list[Subscription],

@@ -1,26 +1,29 @@
-"""Participants: the operator registers, lists, disables and rotates; a participant reads
-itself."""
+"""Participants: the operator registers, lists, edits, disables, enables and rotates; a
+participant reads itself."""
 
 from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Body, Query
+from fastapi import APIRouter, Body, Query, Response
 
-from app.api.common import AUTH_ERRORS, cursor_of, errors, page
+from app.api.common import AUTH_ERRORS, cursor_of, errors, located, page
 from app.api.deps import DbDep, MarketDep, OperatorDep, PrincipalDep
 from app.api.schemas import (
     DisableBody,
+    EnableBody,
     Id,
     Page,
     ParticipantCredentials,
     ParticipantIn,
     ParticipantOut,
+    ParticipantPatch,
 )
 from app.market import participants as svc
 from app.models import Client, Participant
 
 router = APIRouter(tags=["participants"])
+MERGE_PATCH = "application/merge-patch+json"  # RFC 7396
 
 
 def out(p: Participant, c: Client) -> ParticipantOut:
@@ -33,12 +36,15 @@ def out(p: Participant, c: Client) -> ParticipantOut:
              operation_id="register_participant",
              summary="Register a participant (operator)",
              description="Flexible demand at one bus that has load. The answer carries the "
-             "participant's `client_id` and `client_secret`; the secret is shown only here.",
-             responses=errors(*AUTH_ERRORS, 413, 422))
-def register(body: ParticipantIn, db: DbDep, market: MarketDep, who: OperatorDep
-             ) -> ParticipantCredentials:
+             "participant's `client_id` and `client_secret`; the secret is shown only here. "
+             "`Location` is the participant's URL.",
+             responses=errors(*AUTH_ERRORS, 413, 422) | located(
+                 "The participant's URL, `/v1/participants/{id}`", "/v1/participants/3"))
+def register(body: ParticipantIn, response: Response, db: DbDep, market: MarketDep,
+             who: OperatorDep) -> ParticipantCredentials:
     p, c, secret = svc.register(db, market.feeder, who, body.name, body.bus, body.kind,
                                 market.clock.now())
+    response.headers["Location"] = f"/v1/participants/{p.id}"
     return ParticipantCredentials(**out(p, c).model_dump(), client_secret=secret)
 
 
@@ -63,6 +69,24 @@ def one(participant_id: Id, db: DbDep, market: MarketDep, who: PrincipalDep
     return out(p, svc.client_of(db, p.id))
 
 
+@router.patch("/participants/{participant_id}", response_model=ParticipantOut,
+              operation_id="edit_participant",
+              summary="Edit a participant's name or bus (operator)",
+              description="A JSON merge patch (RFC 7396, `application/merge-patch+json`; "
+              "`application/json` is taken too): the members sent change, those left out "
+              "stay, `null` is 422 (a participant always has a name and a bus). The bus must "
+              "be one of the feeder's with load, as at registration. A run takes its "
+              "participants when it starts, so a new bus counts from the next run that "
+              "starts; a run under way and the results and settlements of earlier runs keep "
+              "the old one. Each change goes to the audit log.",
+              responses=errors(*AUTH_ERRORS, 404, 413, 422))
+def edit(participant_id: Id, body: Annotated[ParticipantPatch, Body(media_type=MERGE_PATCH)],
+         db: DbDep, market: MarketDep, who: OperatorDep) -> ParticipantOut:
+    p = svc.edit(db, market.feeder, who, participant_id, market.clock.now(), body.name,
+                 body.bus)
+    return out(p, svc.client_of(db, p.id))
+
+
 @router.post("/participants/{participant_id}/disable", response_model=ParticipantOut,
              operation_id="disable_participant",
              summary="Disable a participant (operator)",
@@ -73,6 +97,21 @@ def disable(participant_id: Id, db: DbDep, market: MarketDep, who: OperatorDep,
     p = svc.disable(db, market.feeder, who, participant_id, market.clock.now(),
                     body.reason if body else None)
     market.principals.clear()  # its tokens: refused from now on in this process
+    return out(p, svc.client_of(db, p.id))
+
+
+@router.post("/participants/{participant_id}/enable", response_model=ParticipantOut,
+             operation_id="enable_participant",
+             summary="Enable a disabled participant (operator)",
+             description="It is back in the market from the next run; its client may request "
+             "tokens again with the secret it had (the tokens revoked when it was disabled "
+             "stay revoked). Enabling an enabled participant changes nothing (200, as "
+             "disabling a disabled one). The reason goes to the audit log.",
+             responses=errors(*AUTH_ERRORS, 404, 413, 422))
+def enable(participant_id: Id, db: DbDep, market: MarketDep, who: OperatorDep,
+           body: Annotated[EnableBody, Body()] = None) -> ParticipantOut:
+    p = svc.enable(db, market.feeder, who, participant_id, market.clock.now(),
+                   body.reason if body else None)
     return out(p, svc.client_of(db, p.id))
 
 

@@ -10,7 +10,7 @@ from fastapi import APIRouter, Query
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import Response
 
-from app.api.common import AUTH_ERRORS, errors, local
+from app.api.common import AUTH_ERRORS, errors, local, participant_scope
 from app.api.deps import DbDep, MarketDep, PrincipalDep
 from app.api.schemas import (
     BusDispatchOut,
@@ -115,18 +115,22 @@ def _prices_body(market: Market, start: datetime | None, end: datetime | None,
     summary="Dispatch per interval",
     description="The operator sees the whole feeder (|V|, angles, generators, losses, every "
     "participant's cleared virtual generation); a participant only its own cleared virtual "
-    "generation.",
+    "generation. `participant_id`: that participant's cleared virtual generation only (a "
+    "participant naming another is 403).",
     responses=errors(*AUTH_ERRORS, 422),
 )
 def dispatch(db: DbDep, market: MarketDep, who: PrincipalDep,
              start: Annotated[Time | None, Query()] = None,
              end: Annotated[Time | None, Query()] = None, binding: bool | None = None,
              run_id: Annotated[Id | None, Query(description="One run's own dispatch")] = None,
+             participant_id: Annotated[Id | None, Query(
+                 description="One participant's cleared virtual generation (the operator; a "
+                 "participant: only its own, another's is 403)")] = None,
              limit: Annotated[int, Query(ge=1, le=1000)] = 100,
              cursor: str | None = None) -> Page[DispatchOut]:
+    scope = participant_scope(who, participant_id)
     start, end = _window(market, start, end, db, run_id)
-    rows = svc.dispatch(db, market.feeder.id, start, end, binding,
-                        None if who.is_operator else who.participant_id, run_id)
+    rows = svc.dispatch(db, market.feeder.id, start, end, binding, scope, run_id)
     off = _offset(cursor)
     tz = market.feeder.tz
     items = []

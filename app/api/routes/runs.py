@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Body, Query
+from fastapi import APIRouter, Body, Header, Query
 from fastapi.responses import JSONResponse
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
-from app.api.common import AUTH_ERRORS, cursor_of, errors, local, page
+from app.api.common import AUTH_ERRORS, cursor_of, errors, idempotent, local, located, page
 from app.api.deps import DbDep, MarketDep, OperatorDep, PrincipalDep
 from app.api.problems import problem
 from app.api.schemas import (
@@ -23,6 +23,7 @@ from app.api.schemas import (
 )
 from app.clock import intervals
 from app.db import transaction
+from app.market.bounds import Bounds
 from app.market.clearing import request_run
 from app.market.errors import Conflict, NotFound
 from app.models import Run
@@ -48,26 +49,43 @@ def out(r: Run, tz: object) -> RunOut:
 @router.post(
     "/runs", status_code=202, response_model=RunOut, operation_id="request_run",
     summary="Clear the next open interval",
-    description="Closes the gate of the next interval t whose gate is still open (or of "
-    "`interval_start`) and solves t .. t+T-1 on the solver thread; answers at once with the "
-    "queued run. Poll `GET /v1/runs/{id}` until it has succeeded or failed. 409 with the "
-    "existing run if t already has one.",
-    responses=errors(*AUTH_ERRORS, 409, 413, 422),
+    description="Closes the gate of the next open interval t (the first whose gate time is "
+    "ahead and that has no run yet, as `GET /v1/clock` names it; at most "
+    "`DEMPC_MAX_DAYS_AHEAD` days ahead, else 409), or of `interval_start` (at most that far "
+    "ahead, else 422), and solves t .. t+T-1 on the solver thread; answers at once with the "
+    "queued run and its `Location`. Poll `GET /v1/runs/{id}` until it has succeeded or "
+    "failed. 409 with the existing run if t already has one. With `Idempotency-Key`, a "
+    "retry returns the first answer (the same run) and clears nothing again.",
+    responses=errors(*AUTH_ERRORS, 409, 413, 422) | located(
+        "The queued run: `/v1/runs/{id}`", "/v1/runs/12", 202),
 )
 def post(market: MarketDep, who: OperatorDep,
-         body: Annotated[RunBody, Body()] = None) -> JSONResponse:
+         body: Annotated[RunBody, Body()] = None,
+         idempotency_key: Annotated[str | None, Header(max_length=255)] = None
+         ) -> JSONResponse:
+    now, tz = market.clock.now(), market.feeder.tz
+    queued: list[int] = []
     try:
         with transaction(market.factory) as db:
-            run = request_run(db, market.feeder, who, market.clock.now(),
-                              market.settings.gate_lead_seconds, market.settings.method,
-                              market.settings.horizon, body.interval_start if body else None)
+            def produce() -> RunOut:
+                run = request_run(db, market.feeder, who, now,
+                                  market.settings.gate_lead_seconds, market.settings.method,
+                                  market.settings.horizon,
+                                  body.interval_start if body else None,
+                                  Bounds.of(market.settings))
+                queued.append(run.id)
+                return out(run, tz)
+
+            answer = idempotent(db, who, idempotency_key,
+                                body.model_dump(mode="json") if body else None, 202, now,
+                                produce, lambda run: f"/v1/runs/{run['id']}")
     except IntegrityError:  # another request created t's run meanwhile
         return _conflict(market, None, Conflict("this interval already has a run"))
     except Conflict as exc:
         return _conflict(market, exc.extra.get("run_id"), exc)
-    market.submit_run(run.id)
-    return JSONResponse(out(run, market.feeder.tz).model_dump(mode="json"), status_code=202,
-                        headers={"Location": f"/v1/runs/{run.id}"})
+    for run_id in queued:  # committed: the solver thread finds it (none on a replay)
+        market.submit_run(run_id)
+    return answer
 
 
 def _conflict(market: MarketDep, run_id: int | None, exc: Conflict) -> JSONResponse:

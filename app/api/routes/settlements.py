@@ -9,7 +9,7 @@ from typing import Annotated
 from fastapi import APIRouter, Header, Query
 from fastapi.responses import Response
 
-from app.api.common import AUTH_ERRORS, errors, local
+from app.api.common import AUTH_ERRORS, errors, local, participant_scope
 from app.api.deps import DbDep, MarketDep, PrincipalDep
 from app.api.schemas import Day, Id, ParticipantStatementOut, SettlementIntervalOut, StatementOut
 from app.market.settlement import statement
@@ -23,21 +23,23 @@ router = APIRouter(tags=["settlements"])
     description="Per participant and binding interval of `day` (the feeder's local day: 23 "
     "or 25 hours on the DST days): LMP, virtual generation, payment = LMP x VG x 5/60 h, "
     "the bid's cost and the surplus, unrounded; day totals rounded to the cent. A "
-    "participant sees its own. `format=csv` (or `Accept: text/csv`) gives the same as CSV.",
+    "participant sees its own (naming another in `participant_id` is 403). `format=csv` "
+    "(or `Accept: text/csv`) gives the same as CSV.",
     responses=errors(*AUTH_ERRORS, 404, 422) | {200: {"content": {
         "text/csv": {"schema": {"type": "string"}}}}},
 )
 def settlements(db: DbDep, market: MarketDep, who: PrincipalDep,
                 day: Annotated[Day, Query(description="YYYY-MM-DD, the feeder's local day",
                                            examples=["2026-07-15"])],
-                participant_id: Id | None = None,
+                participant_id: Annotated[Id | None, Query(
+                    description="One participant's (the operator; a participant: only its "
+                    "own, another's is 403)")] = None,
                 as_format: Annotated[str | None, Query(alias="format",
                                                        pattern="^(json|csv)$")] = None,
                 accept: Annotated[str | None, Header(include_in_schema=False)] = None,
                 ) -> Response:
-    if not who.is_operator:
-        participant_id = who.participant_id
-    st = statement(db, market.feeder.id, market.feeder.tz, day, participant_id)
+    st = statement(db, market.feeder.id, market.feeder.tz, day,
+                   participant_scope(who, participant_id))
     tz = market.feeder.tz
     body = StatementOut(
         day=day.isoformat(), timezone=str(tz), start=st["start"], end=st["end"],

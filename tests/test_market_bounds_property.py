@@ -1,0 +1,104 @@
+"""A property of the market's bounds (Hypothesis): random finite floats across the whole
+range of every numeric field of a bid, a forecast, a wholesale price and a measurement,
+posted through HTTP. Every answer is 201 or 422 (never a 5xx), and every accepted set of
+inputs gives a run that ends (succeeded, or failed with its fallback chain recorded), in
+bounded time. Before the bounds, ``b_usd_per_mwh: 1e308`` was accepted and broke both
+solvers, and ``-1e17`` ran ALADIN to its iteration limit."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from market_api import STEP, MarketClient, market_client
+
+from app.clock import floor_grid, iso
+
+RUN_WALL_LIMIT_S = 120.0  # a run that takes longer has hung (lebanon13 solves in ~1 s)
+
+
+def number(low: float, high: float) -> st.SearchStrategy[float]:
+    """Any finite float (most refused), a plausible one (mostly accepted; drawn most
+    often), or an edge."""
+    plausible = st.floats(low, high, allow_nan=False)
+    return st.one_of(st.floats(allow_nan=False, allow_infinity=False), plausible, plausible,
+                     plausible, plausible,
+                     st.sampled_from([0.0, -0.0, 5e-324, -5e-324, 1e-300, 1e300, -1e300,
+                                      1.7976931348623157e308, low, high]))
+
+
+@pytest.fixture(scope="module")
+def market(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    with market_client(tmp_path_factory.mktemp("property"), rate_limit_per_minute=0) as m:
+        p = m.register(bus=6)  # a load bus with PV
+        yield {"m": m, "op": m.operator(), "p": m.login(p), "k": 0}
+
+
+def _post(m: MarketClient, path: str, body: dict[str, Any], headers: dict[str, str]) -> bool:
+    r = m.client.post(path, json=body, headers=headers)
+    assert r.status_code in (201, 422), (path, body, r.status_code, r.text)
+    if r.status_code == 422:
+        assert r.json()["errors"][0]["pointer"], r.text  # names the field
+    return r.status_code == 201
+
+
+@settings(max_examples=30, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(bid=st.one_of(  # a whole plausible bid half the time, else any number per field
+           st.tuples(st.floats(0, 400), st.floats(-150, 1500), st.floats(0, 50),
+                     st.floats(0, 3.5)),
+           st.tuples(number(0, 400), number(-200, 2500), number(0, 100), number(0, 4))),
+       load_p=number(0, 30), load_q=number(-20, 20), pv=number(0, 4), price=number(-1500, 12000),
+       x=number(-0.001, 0.001), pg=number(-5, 12))
+def test_any_finite_numbers_are_201_or_422_and_every_run_ends(
+        market: dict[str, Any], bid: tuple[float, float, float, float], load_p: float,
+        load_q: float, pv: float, price: float, x: float, pg: float) -> None:
+    a, b, c, p_flex = bid
+    m: MarketClient = market["m"]
+    op, part = market["op"], market["p"]
+    clock = m.clock
+    t = floor_grid(clock.now() + STEP)  # the next open interval (the clock is 90 s before it)
+    accepted = [
+        _post(m, "/v1/bids", {"interval_start": iso(t), "a_usd_per_mw2h": a,
+                              "b_usd_per_mwh": b, "c_usd_per_h": c, "p_flex_mw": p_flex}, part),
+        _post(m, "/v1/forecasts", {"interval_start": iso(t), "bus": 6, "load_p_mw": load_p,
+                                   "load_q_mvar": load_q, "pv_p_mw": pv}, op),
+        _post(m, "/v1/prices/wholesale", {"interval_start": iso(t),
+                                          "price_usd_per_mwh": price}, op),
+        _post(m, "/v1/measurements", {
+            "interval_start": iso(t - 2 * STEP),
+            "buses": [{"bus": k, "energy_state_pu_h": x if k == 6 else 0.0}
+                      for k in range(13)],
+            "generators": [{"generator": "SUB", "p_mw": pg}]}, op),
+    ]
+    r = m.client.post("/v1/runs", json={"interval_start": iso(t)}, headers=op)
+    assert r.status_code == 202, r.text
+    start = time.monotonic()
+    run = m.wait(r.json()["id"], timeout_s=RUN_WALL_LIMIT_S)
+    assert time.monotonic() - start < RUN_WALL_LIMIT_S
+    assert run["status"] in ("succeeded", "failed"), run
+    assert run["attempts"], run  # the chain it took is recorded
+    if run["status"] == "failed":
+        assert run["price_source"] == "none" and run["failure_reason"]
+    else:  # prices a market can publish: finite, and within a wide sanity range
+        prices = m.client.get("/v1/prices", headers=op, params={
+            "run_id": run["id"]}).json()["items"]
+        assert prices and all(abs(x["lmp_usd_per_mwh"]) < 1e6 for x in prices), run
+    market["k"] += 1
+    market.setdefault("accepted", []).append(accepted)
+    clock.advance(STEP)
+
+
+def test_the_property_ran_on_accepted_and_refused_inputs(market: dict[str, Any]) -> None:
+    """The draws above were neither all refused nor all accepted: each kind of input (bid,
+    forecast, price, measurement) was accepted into runs, and refused, several times."""
+    seen = market.get("accepted", [])
+    assert len(seen) >= 20
+    for kind in range(4):
+        took = sum(x[kind] for x in seen)
+        print(f"input {kind}: {took} of {len(seen)} accepted")
+        assert 5 <= took <= len(seen) - 3, (kind, took, len(seen))
