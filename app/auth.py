@@ -89,17 +89,21 @@ def create_client(
 
 
 def ensure_operator(db: Session, client_id: str, secret: str, now: datetime) -> None:
-    """The first operator, from the settings: created, or its secret brought up to date.
-    (Processes starting together: the one whose insert loses fails with IntegrityError;
-    ``app.service.open_market`` tries again and finds it.)"""
+    """The first operator, from the settings: created, or its secret brought up to date when
+    the setting changed since it was last applied (a secret rotated through the API stays
+    until DEMPC_OPERATOR_CLIENT_SECRET itself changes). (Processes starting together: the
+    one whose insert loses fails with IntegrityError; ``app.service.open_market`` tries
+    again and finds it.)"""
     c = db.scalar(select(Client).where(Client.client_id == client_id))
+    applied = digest(secret)
     if c is None:
-        create_client(db, client_id, OPERATOR, now, secret=secret)
+        c, _ = create_client(db, client_id, OPERATOR, now, secret=secret)
     elif c.scope != OPERATOR:
         raise ValueError(f"client {client_id!r} exists and is not an operator")
-    elif not secret_matches(c, secret):
-        c.secret_hash, c.secret_rotated_at = digest(secret), now
+    elif c.settings_secret_hash != applied and not secret_matches(c, secret):
+        c.secret_hash, c.secret_rotated_at = applied, now
         revoke_tokens(db, c.id)
+    c.settings_secret_hash = applied
 
 
 def issue_token(db: Session, client_id: str, secret: str, ttl_s: int) -> tuple[str, int, str]:
@@ -125,10 +129,10 @@ def _participant_enabled(db: Session, c: Client) -> bool:
     return p is not None and p.enabled
 
 
-def authenticate(db: Session, token: str, market_now: datetime | None = None) -> Principal:
+def authenticate(db: Session, token: str) -> Principal:
     """The principal of a bearer token, or AuthError(invalid_token). One query: the token,
     its client and the client's participant (every request makes it). Expiry is checked on
-    the wall clock; ``market_now`` is not used (app/api/deps.py still passes it)."""
+    the wall clock."""
     row = db.execute(
         select(Token.revoked, Token.expires_at, Client.id, Client.client_id, Client.scope,
                Client.participant_id, Client.enabled, Participant.enabled.label("p_enabled"))
@@ -170,9 +174,8 @@ class PrincipalCache:
         self._items: dict[str, tuple[float, Principal]] = {}
         self._lock = threading.Lock()
 
-    def get(self, token: str, market_now: datetime | None = None) -> Principal | None:
-        """The cached principal (None: look it up). Expiry is on the wall clock;
-        ``market_now`` is not used (app/api/deps.py still passes it)."""
+    def get(self, token: str) -> Principal | None:
+        """The cached principal (None: look it up). Expiry is on the wall clock."""
         key = digest(token)
         with self._lock:
             hit = self._items.get(key)

@@ -24,6 +24,7 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    text,
 )
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
@@ -105,6 +106,9 @@ class Client(Base):
     enabled: Mapped[bool] = mapped_column(Boolean, default=True)
     created_at: Mapped[datetime] = mapped_column(UtcDateTime)
     secret_rotated_at: Mapped[datetime] = mapped_column(UtcDateTime)
+    # The settings' operator: the digest of the DEMPC_OPERATOR_CLIENT_SECRET last applied, so
+    # a start-up resets the secret only when that setting changed (not after a rotation).
+    settings_secret_hash: Mapped[str | None] = mapped_column(String(128), nullable=True)
 
 
 class Token(Base):
@@ -183,7 +187,12 @@ class Run(Base):
     """One market clearing: interval ``interval_start`` binding, the rest advisory."""
 
     __tablename__ = "runs"
-    __table_args__ = (UniqueConstraint("feeder_id", "interval_start", name="uq_runs_interval"),)
+    # One run per feeder and interval (the exactly-once rule: of two processes creating it,
+    # one fails), cancelled runs aside: the run that supersedes a cancelled one is the
+    # interval's run.
+    __table_args__ = (Index("uq_runs_interval", "feeder_id", "interval_start", unique=True,
+                            sqlite_where=text("status <> 'cancelled'"),
+                            postgresql_where=text("status <> 'cancelled'")),)
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     feeder_id: Mapped[str] = mapped_column(String(100))
     interval_start: Mapped[datetime] = mapped_column(UtcDateTime)
@@ -211,6 +220,8 @@ class Run(Base):
     # The centralized solve of the same inputs (DEMPC_CENTRALIZED_CHECK): its objective,
     # the relative deviation of the run's and the largest LMP difference.
     centralized_check: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    # A cancelled run: the run of its interval started after it (null: none yet).
+    superseded_by: Mapped[int | None] = mapped_column(Integer, nullable=True)
 
 
 class MarketState(Base):

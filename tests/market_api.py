@@ -102,8 +102,9 @@ def market_client(tmp_path: Path, now: datetime = START, **settings: Any
     """A service on a fresh SQLite database in ``tmp_path`` (or ``database_url``, e.g. the
     ``database_url`` fixture's: SQLite and PostgreSQL) and a set clock."""
     settings.setdefault("database_url", f"sqlite:///{tmp_path / 'market.db'}")
-    s = Settings(operator_client_id=OPERATOR_ID, operator_client_secret=OPERATOR_SECRET,
-                 **settings)
+    settings.setdefault("operator_client_id", OPERATOR_ID)
+    settings.setdefault("operator_client_secret", OPERATOR_SECRET)
+    s = Settings(**settings)
     clock = SetClock(now)
     app = create_app(s, clock)
     try:

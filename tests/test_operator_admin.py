@@ -291,6 +291,24 @@ def test_the_operator_rotates_its_own_secret_to_one_it_chose(tmp_path, database_
         assert chosen not in str(e)
 
 
+def test_a_rotated_operator_secret_survives_a_restart(tmp_path):
+    """The service starts again with the same DEMPC_OPERATOR_CLIENT_SECRET: the rotated
+    secret stays (a start-up brought the settings' secret back); a changed setting is
+    applied."""
+    chosen = "the-operators-new-secret-0042"
+    with market_client(tmp_path, **FAST) as m:
+        r = m.client.post("/v1/auth/secret", json={"current_secret": OPERATOR_SECRET,
+                                                   "new_secret": chosen}, headers=m.operator())
+        assert r.status_code == 200, r.text
+    with market_client(tmp_path, **FAST) as m:  # the same database and settings
+        assert token_status(m, OPERATOR_ID, OPERATOR_SECRET) == 401
+        assert token_status(m, OPERATOR_ID, chosen) == 200
+    changed = "a-secret-set-in-the-environment-7"
+    with market_client(tmp_path, operator_client_secret=changed, **FAST) as m:
+        assert token_status(m, OPERATOR_ID, chosen) == 401
+        assert token_status(m, OPERATOR_ID, changed) == 200
+
+
 def test_rotating_ones_own_secret_needs_a_token(tmp_path):
     with market_client(tmp_path, **FAST) as m:
         r = m.client.post("/v1/auth/secret", json={"current_secret": OPERATOR_SECRET})

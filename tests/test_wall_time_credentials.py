@@ -113,7 +113,7 @@ def test_the_functions_count_lifetimes_on_the_wall_clock(tmp_path: Path, wall: S
         factory = m.app.state.market.factory
         with factory() as db, db.begin():
             token, ttl, scope = auth.issue_token(db, p["client_id"], p["client_secret"], TTL)
-            page, _ = sign_in(db, OPERATOR_ID, OPERATOR_SECRET, m.clock.now(), TTL)
+            page, _ = sign_in(db, OPERATOR_ID, OPERATOR_SECRET, TTL)
         assert (ttl, scope) == (TTL, "participant")
         with factory() as db:
             who = auth.authenticate(db, token)

@@ -49,13 +49,13 @@ DbDep = Annotated[Session, Depends(get_db, scope="function")]
 def lookup_principal(market: Market, token: str) -> Principal:
     """The principal of a token, from the database (AuthError if it is not valid)."""
     with market.factory() as db:
-        return authenticate(db, token, market.clock.now())
+        return authenticate(db, token)
 
 
 def cached_principal(market: Market, token: str) -> Principal:
     """The principal of a token seen in the last seconds, else looked up and remembered
     (AuthError if it is not valid)."""
-    who = market.principals.get(token, market.clock.now())
+    who = market.principals.get(token)
     if who is None:
         who = lookup_principal(market, token)
         market.principals.put(token, who)
@@ -87,7 +87,7 @@ async def get_principal(request: Request, market: MarketDep,
     """The caller (async: a token seen in the last seconds costs no thread and no query)."""
     token = caller_token(request, authorization)
     request.state.token = token  # the event stream checks it again while it lasts
-    who = market.principals.get(token, market.clock.now())  # a hit costs no thread
+    who = market.principals.get(token)  # a hit costs no thread
     if who is None:
         who = await run_in_threadpool(cached_principal, market, token)
     wait = market.limiter.check(who.client_id)

@@ -464,9 +464,15 @@ class RunOut(BaseModel):
     advisory_intervals: list[datetime]
     horizon: int
     status: Literal["queued", "running", "succeeded", "failed", "missed", "abandoned",
-                    "suspended"]
+                    "suspended", "cancelled"] = Field(
+        description="queued, running; succeeded (prices published, see price_source), failed "
+        "(none: the fallback chain ran out), missed (no run before the interval began), "
+        "abandoned (still open when its interval ended), suspended (the market was), "
+        "cancelled (by the operator; see superseded_by)")
     method: str
-    price_source: str | None
+    price_source: str | None = Field(description="Where the prices came from: the market's "
+                                     "method (aladin), centralized, previous_plan; none for a "
+                                     "run that published none (failed, abandoned, cancelled)")
     late: bool
     created_at: datetime
     started_at: datetime | None
@@ -486,8 +492,18 @@ class RunOut(BaseModel):
         "objective, relative_deviation and max_lmp_deviation_usd_per_mwh")
     solver_version: str
     settings: dict[str, Any]
+    superseded_by: int | None = Field(
+        None, description="A cancelled run: the run of its interval started after it")
 
     model_config = _examples(_RUN)
+
+
+class CancelIn(Strict):
+    reason: str = Field(min_length=1, max_length=500, pattern=r"^[^\x00]*$",
+                        description="Why (stored with the run and in the audit log)")
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={
+        "examples": [{"reason": "the solve hung on a Ray node that went away"}]})
 
 
 class RunInputsOut(BaseModel):

@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session
 
 from app.models import MarketEvent, Run
 
-FINAL = ("succeeded", "failed", "missed", "suspended", "abandoned")
+FINAL = ("succeeded", "failed", "missed", "suspended", "abandoned", "cancelled")
 
 
 def announce(db: Session, run: Run, now: datetime) -> None:

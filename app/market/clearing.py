@@ -32,7 +32,7 @@ from app.market.announcements import announce
 from app.market.audit import audit
 from app.market.bounds import Bounds, check_ahead
 from app.market.errors import Conflict, GateClosed, NotFound
-from app.market.gate import gate_open, next_open, run_for
+from app.market.gate import CANCELLED, cancelled_runs, gate_open, next_open, run_for
 from app.market.participants import active
 from app.market.settlement import interval_amounts
 from app.market.state import suspended
@@ -200,12 +200,45 @@ def request_run(db: Session, feeder: Feeder, who: Principal | str, now: datetime
     if existing is not None:
         raise Conflict(f"interval {iso(t)} already has run {existing.id} ({existing.status})",
                        None, run_id=existing.id)
-    if not gate_open(db, feeder.id, t, now, lead_s):
+    cancelled = cancelled_runs(db, feeder.id, t)
+    if cancelled:  # a restart: its gate closed when the cancelled run began
+        if t + INTERVAL <= now:
+            raise GateClosed(f"interval {iso(t)} is over: the past is never solved",
+                             "/interval_start")
+    elif not gate_open(db, feeder.id, t, now, lead_s):
         raise GateClosed(f"the gate of interval {iso(t)} has closed", "/interval_start")
     if suspended(db, feeder.id):
         raise Conflict("the market is suspended: no run clears until it is resumed")
     run = new_run(db, feeder, who, now, lead_s, method, horizon, t)
-    audit(db, who, "run.request", f"run/{run.id}", now, {"interval_start": iso(t)})
+    for c in cancelled:
+        c.superseded_by = run.id
+    audit(db, who, "run.request", f"run/{run.id}", now, {"interval_start": iso(t)} | (
+        {"supersedes_run_ids": [c.id for c in cancelled]} if cancelled else {}))
+    return run
+
+
+def cancel_run(db: Session, who: Principal, run_id: int, reason: str, now: datetime) -> Run:
+    """The operator cancels a run that is stuck (queued or running): ``cancelled``, price
+    source none, the reason stored, announced and audited. Its solve, if one is still
+    under way, is dropped when it ends; its interval can be run again (``request_run``),
+    and that run supersedes it. Conflict for a run that has already ended."""
+    run = db.get(Run, run_id)
+    if run is None:
+        raise NotFound(f"no run {run_id}")
+    if run.status not in ("queued", "running"):
+        raise Conflict(f"run {run_id} is {run.status}: only a queued or running run can be "
+                       "cancelled", None, run_id=run_id)
+    run.status, run.price_source, run.finished_at = CANCELLED, NONE, now
+    run.late = now > run.interval_start
+    run.failure_reason = f"cancelled by {who.client_id}: {reason}"
+    run.attempts = json_safe(list(run.attempts or []) + [
+        {"step": "cancelled", "status": CANCELLED, "reason": reason}])
+    announce(db, run, now)
+    audit(db, who, "run.cancel", f"run/{run.id}", now,
+          {"interval_start": iso(run.interval_start), "reason": reason})
+    log.warning("run %d (%s) cancelled by %s: %s", run.id, iso(run.interval_start),
+                who.client_id, reason, extra={"run_id": run.id,
+                                              "interval_start": iso(run.interval_start)})
     return run
 
 

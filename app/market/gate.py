@@ -1,9 +1,10 @@
 """Gate closure: which intervals still take bids, and which interval a run clears.
 
 Interval t's gate closes at t - lead (``DEMPC_GATE_LEAD_SECONDS``) or when its run starts,
-whichever comes first; past intervals are closed. A run clears, by default, the next open
-interval (``next_open``): the first whose gate time is ahead of the clock and that has no run
-yet, at most DEMPC_MAX_DAYS_AHEAD ahead.
+whichever comes first; past intervals are closed. A run the operator cancelled does not
+count: its interval can be run again (until the interval ends), and that run supersedes it.
+A run clears, by default, the next open interval (``next_open``): the first whose gate time
+is ahead of the clock and that has no run yet, at most DEMPC_MAX_DAYS_AHEAD ahead.
 """
 
 from __future__ import annotations
@@ -21,8 +22,18 @@ def gate_time(t: datetime, lead_s: float) -> datetime:
     return t - timedelta(seconds=lead_s)
 
 
+CANCELLED = "cancelled"  # a run the operator cancelled: its interval can be run again
+
+
 def run_for(db: Session, feeder_id: str, t: datetime) -> Run | None:
-    return db.scalar(select(Run).where(Run.feeder_id == feeder_id, Run.interval_start == t))
+    """Interval t's run (a cancelled one does not count)."""
+    return db.scalar(select(Run).where(Run.feeder_id == feeder_id, Run.interval_start == t,
+                                       Run.status != CANCELLED))
+
+
+def cancelled_runs(db: Session, feeder_id: str, t: datetime) -> list[Run]:
+    return list(db.scalars(select(Run).where(
+        Run.feeder_id == feeder_id, Run.interval_start == t, Run.status == CANCELLED)))
 
 
 def gate_open(db: Session, feeder_id: str, t: datetime, now: datetime, lead_s: float) -> bool:
@@ -36,7 +47,8 @@ def closed(db: Session, feeder_id: str, ts: list[datetime], now: datetime, lead_
     rest = [t for t in ts if t not in out]
     if rest:
         out |= set(db.scalars(select(Run.interval_start).where(
-            Run.feeder_id == feeder_id, Run.interval_start.in_(rest))))
+            Run.feeder_id == feeder_id, Run.interval_start.in_(rest),
+            Run.status != CANCELLED)))
     return out
 
 
@@ -56,7 +68,8 @@ def next_open(db: Session, feeder_id: str, now: datetime, lead_s: float,
     every interval up to ``now + max_ahead`` has a run."""
     t = next_open_interval(now, lead_s)
     last = None if max_ahead is None else now + max_ahead
-    q = select(Run.interval_start).where(Run.feeder_id == feeder_id, Run.interval_start >= t)
+    q = select(Run.interval_start).where(Run.feeder_id == feeder_id, Run.interval_start >= t,
+                                         Run.status != CANCELLED)
     if last is not None:
         q = q.where(Run.interval_start <= last)
     taken = set(db.scalars(q))

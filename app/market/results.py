@@ -14,6 +14,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, load_only
 
 from app.clock import INTERVAL
+from app.market.announcements import FINAL
 from app.models import (
     BusResult,
     ClearedVirtualGeneration,
@@ -23,10 +24,9 @@ from app.models import (
 )
 
 MAX_HORIZON = 288
-# A run in any of these states for an interval that an earlier plan covers makes that
-# plan's numbers stale there (a newer run failed, or no run could clear it: missed,
-# abandoned, cancelled, or the market suspended).
-FINAL = ("succeeded", "failed", "missed", "abandoned", "suspended", "cancelled")
+# A run in any final state (announcements.FINAL) for an interval that an earlier plan covers
+# makes that plan's numbers stale there unless it succeeded (a newer run failed, or no run
+# could clear it: missed, abandoned, cancelled, or the market suspended).
 
 
 @dataclass(frozen=True)

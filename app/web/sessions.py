@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import hmac
 import secrets
-from datetime import datetime
 
 from sqlalchemy import update
 from sqlalchemy.orm import Session
@@ -43,11 +42,10 @@ def new_login_csrf() -> str:
     return secrets.token_urlsafe(24)
 
 
-def sign_in(db: Session, client_id: str, client_secret: str, market_now: datetime | None,
-            ttl_s: int) -> tuple[str, str]:
+def sign_in(db: Session, client_id: str, client_secret: str, ttl_s: int) -> tuple[str, str]:
     """Check the credentials (AuthError if wrong); returns (session token, scope). The
     session lasts ``ttl_s`` seconds of wall time (``app.auth.wall_now``), whatever the
-    market's clock does; ``market_now`` is not used (app/web/views.py still passes it)."""
+    market's clock does."""
     token, _, scope = issue_token(db, client_id, client_secret, ttl_s)
     return token, scope
 

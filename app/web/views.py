@@ -140,8 +140,7 @@ async def login(request: Request) -> Response:
 
     def check() -> tuple[str, str]:
         with transaction(m.factory) as db:
-            return sign_in(db, client_id, secret, m.clock.now(),
-                           m.settings.session_ttl_seconds)
+            return sign_in(db, client_id, secret, m.settings.session_ttl_seconds)
 
     try:
         token, scope = await run_in_threadpool(check)

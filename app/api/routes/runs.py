@@ -13,6 +13,7 @@ from app.api.common import AUTH_ERRORS, cursor_of, errors, idempotent, local, lo
 from app.api.deps import DbDep, MarketDep, OperatorDep, PrincipalDep
 from app.api.problems import problem
 from app.api.schemas import (
+    CancelIn,
     Id,
     Page,
     RunBody,
@@ -24,7 +25,7 @@ from app.api.schemas import (
 from app.clock import intervals
 from app.db import transaction
 from app.market.bounds import Bounds
-from app.market.clearing import request_run
+from app.market.clearing import cancel_run, request_run
 from app.market.errors import Conflict, NotFound
 from app.models import Run
 
@@ -43,7 +44,8 @@ def out(r: Run, tz: object) -> RunOut:
         solve_seconds=r.solve_seconds, build_seconds=r.build_seconds,
         failure_reason=r.failure_reason, solver_version=r.solver_version, settings=r.settings,
         fallback=r.price_source is not None and r.price_source != r.method,
-        attempts=r.attempts or [], centralized_check=r.centralized_check)
+        attempts=r.attempts or [], centralized_check=r.centralized_check,
+        superseded_by=r.superseded_by)
 
 
 @router.post(
@@ -106,8 +108,8 @@ def listing(db: DbDep, market: MarketDep, who: PrincipalDep,
             start: Annotated[Time | None, Query()] = None,
             end: Annotated[Time | None, Query()] = None,
             status: Annotated[str | None, Query(
-                pattern="^(queued|running|succeeded|failed|missed|abandoned|suspended)$")
-            ] = None,
+                pattern="^(queued|running|succeeded|failed|missed|abandoned|suspended|"
+                "cancelled)$")] = None,
             limit: Annotated[int, Query(ge=1, le=1000)] = 100,
             cursor: str | None = None) -> Page[RunOut]:
     q = select(Run).where(Run.feeder_id == market.feeder.id)
@@ -122,6 +124,21 @@ def listing(db: DbDep, market: MarketDep, who: PrincipalDep,
         q = q.where(Run.status == status)
     rows = list(db.scalars(q.order_by(Run.id.desc()).limit(limit)))
     return Page[RunOut](**page(rows, limit, lambda r: out(r, market.feeder.tz)))
+
+
+@router.post(
+    "/runs/{run_id}/cancel", response_model=RunOut, operation_id="cancel_run",
+    summary="Cancel a stuck run (operator)",
+    description="A queued or running run becomes `cancelled` (price source none; the reason "
+    "stored and audited); a solve still under way is dropped when it ends. Its interval can "
+    "then be run again, until the interval ends, with `POST /v1/runs` and its "
+    "`interval_start`: that run supersedes it (`superseded_by`), and is the interval's one "
+    "run that publishes. 409 for a run that has already ended.",
+    responses=errors(*AUTH_ERRORS, 404, 409, 413, 422))
+def cancel(run_id: Id, body: CancelIn, db: DbDep, market: MarketDep,
+           who: OperatorDep) -> RunOut:
+    _get(db, market, run_id)
+    return out(cancel_run(db, who, run_id, body.reason, market.clock.now()), market.feeder.tz)
 
 
 def _get(db: DbDep, market: MarketDep, run_id: int) -> Run:
