@@ -2,7 +2,9 @@
 
 Counted in the process that did the work (Prometheus sums replicas): the runs it executed
 and the intervals its scheduler recorded, the bids its API took or refused, its HTTP
-latencies, its webhook deliveries."""
+latencies, its webhook deliveries. The market's health is read from the database at each
+scrape (``market_health``), so every replica reports the same value (take its max, not its
+sum)."""
 
 from __future__ import annotations
 
@@ -48,6 +50,14 @@ class Metrics:
                               "route template", ["method", "route", "status"], registry=r,
                               buckets=(0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5,
                                        10))
+        self.degraded = Gauge("dempc_market_degraded", "1 while the market is degraded (a "
+                              "run of fallbacks: DEMPC_DEGRADED_AFTER_FALLBACKS runs in a row "
+                              "without the market method's own prices), else 0; from the "
+                              "database at scrape time", registry=r)
+        self.fallbacks_in_a_row = Gauge("dempc_fallbacks_in_a_row", "The latest runs in a "
+                                        "row without the market method's own prices (fell "
+                                        "back or failed); from the database at scrape time",
+                                        registry=r)
 
     def run_finished(self, run: Any, method: str, wall_seconds: float) -> None:
         """A run this process executed (its row after the last write), and the wall time
@@ -68,6 +78,11 @@ class Metrics:
             self.late.inc()
         if run.status == "succeeded":
             self.last_interval.set(run.interval_start.timestamp())
+
+    def market_health(self, health: Any) -> None:
+        """The market's health (``app.market.state.Health``) as the database has it now."""
+        self.degraded.set(1 if health.degraded else 0)
+        self.fallbacks_in_a_row.set(health.fallbacks_in_a_row)
 
     def interval_recorded(self, status: str) -> None:
         self.runs.labels(status, "none").inc()

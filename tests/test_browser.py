@@ -385,12 +385,11 @@ def test_a_participant_cannot_reach_another_participants_data(tab: Page, live: L
     assert req.get(live.url + f"/v1/participants/{other['id']}").status in (403, 404)
     assert [p["participant_id"] for p in req.get(live.url + "/v1/feeder").json()[
         "participants"]] == [me["id"]]
-    theirs = req.get(live.url + "/v1/bids", params={"participant_id": other["id"]})
-    assert theirs.status in (200, 403)
-    if theirs.status == 200:
-        assert all(b["participant_id"] == me["id"] for b in theirs.json()["items"])
-    st = req.get(live.url + "/v1/settlements", params={
-        "day": "2026-07-15", "participant_id": other["id"]}).json()
+    # Naming another participant in a query is 403 (not one's own data with 200).
+    assert req.get(live.url + "/v1/bids", params={"participant_id": other["id"]}).status == 403
+    assert req.get(live.url + "/v1/settlements", params={
+        "day": "2026-07-15", "participant_id": other["id"]}).status == 403
+    st = req.get(live.url + "/v1/settlements", params={"day": "2026-07-15"}).json()
     assert [p["participant_id"] for p in st["participants"]] in ([me["id"]], [])
     vg = req.get(live.url + "/v1/dispatch").json()["items"]
     assert all(v["participant_id"] == me["id"] for i in vg for v in i["virtual_generation"])
@@ -472,3 +471,44 @@ def test_signing_out_ends_the_session(tab: Page, live: Live) -> None:
     r = httpx.get(live.url + "/v1/runs", cookies={"dempc_session": cookie["value"]})
     assert r.status_code == 401
     assert live.api("/v1/runs", limit=1)["items"]
+
+
+def test_the_dashboard_shows_a_banner_while_the_market_is_degraded(
+        browser: Any, tmp_path: Path) -> None:
+    """A market of its own (centralized): three runs in a row fall back to the previous plan
+    (an infeasible forecast each), and the dashboard shows the banner with the reason; the
+    next good run takes it away, without a reload."""
+    with live_market(tmp_path, method="centralized", rate_limit_per_minute=0) as (url, m):
+        m.register(bus=2, name="Dartmouth dorm")  # a row in the participants' table
+        assert m.clear()["price_source"] == "centralized"
+        for k in range(1, 4):
+            r = m.client.post("/v1/forecasts", headers=m.operator(), json={
+                "interval_start": iso(T0 + k * STEP), "bus": 6, "load_p_mw": 20.0,
+                "load_q_mvar": 10.0})
+            assert r.status_code == 201, r.text
+        t = Page(browser, Live(url, m, [], [], Scheduler(m.app.state.market)), DESKTOP)
+        try:
+            page = _dashboard(t)
+            banner = page.locator("#market-degraded")
+            assert not banner.is_visible()  # healthy: nothing shown
+            for _ in range(2):
+                m.clock.advance(STEP)
+                assert m.clear()["price_source"] == "previous_plan"
+            page.wait_for_function("() => document.body.dataset.lastRun === '3'")
+            assert not banner.is_visible()  # two in a row: not yet
+            m.clock.advance(STEP)
+            assert m.clear()["price_source"] == "previous_plan"
+            banner.wait_for(state="visible", timeout=60_000)
+            text = banner.inner_text()
+            assert "Market degraded" in text and "3 runs in a row" in text
+            assert "prices from previous_plan" in text
+            assert banner.get_attribute("role") == "alert"
+            t.shot("dashboard-degraded.png", full=False)
+            page.evaluate("window.__same_page = true")
+            m.clock.advance(STEP)
+            assert m.clear()["price_source"] == "centralized"
+            banner.wait_for(state="hidden", timeout=60_000)
+            assert page.evaluate("window.__same_page") is True
+            assert page.inner_text("#market-degraded-reason") == ""
+        finally:
+            t.close()

@@ -1,12 +1,17 @@
 """``GET /v1/stream``: server-sent events of the market's new runs.
 
-The operator receives ``run`` (interval, status, source) for every run that reaches its
-final state; a participant receives ``prices`` (its bus's LMPs, binding and advisory) and
-``dispatch`` (its cleared virtual generation) for every run that published. Event ids are
-the outbox's (``app.market.announcements``): a client reconnecting with ``Last-Event-ID``
-gets everything after it, so nothing is lost across a dropped connection (a participant's
-``prices`` carry no id of their own: the ``dispatch`` that follows carries the run's, so a
-connection lost between the two repeats the prices rather than dropping the dispatch)."""
+The operator receives ``run`` (interval, status, source, and the market's health as the
+event is sent) for every run that reaches its final state, and ``market`` (the health, its
+reason, the fallbacks in a row, since when) whenever the health differs from what that
+connection last said: each connection starts at ``ok`` (one opened on a degraded market
+begins with a ``market`` event), and a change comes, with no id of its own, just before the
+``run`` it came with. A participant receives ``prices`` (its bus's LMPs, binding and
+advisory) and ``dispatch`` (its cleared virtual generation) for every run that published.
+Event ids are the outbox's (``app.market.announcements``): a client reconnecting with
+``Last-Event-ID`` gets everything after it, so nothing is lost across a dropped connection
+(a participant's ``prices`` carry no id of their own: the ``dispatch`` that follows carries
+the run's, so a connection lost between the two repeats the prices rather than dropping the
+dispatch; so with the operator's ``market`` and the ``run`` after it)."""
 
 from __future__ import annotations
 
@@ -19,12 +24,14 @@ from fastapi import APIRouter, Header, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 from sqlalchemy import select
+from sqlalchemy.orm import Session
 
 from app.api.common import AUTH_ERRORS, errors, local
 from app.api.deps import MarketDep, PrincipalDep, lookup_principal
 from app.auth import AuthError, Principal
 from app.clock import iso
 from app.market import announcements
+from app.market.state import Health, health
 from app.models import BusResult, ClearedVirtualGeneration, Participant, Run
 from app.service import Market
 
@@ -35,7 +42,15 @@ REAUTH_S = 30.0  # the token is checked again this often; the stream ends when i
 
 EXAMPLE = (
     "id: 17\nevent: run\ndata: {\"run_id\": 42, \"interval_start\": \"2026-07-15T15:00:00Z\","
-    " \"status\": \"succeeded\", \"price_source\": \"aladin\", \"late\": false, ...}\n\n"
+    " \"status\": \"succeeded\", \"price_source\": \"aladin\", \"late\": false, ..., "
+    "\"health\": \"ok\", \"health_reason\": null}\n\n"
+    "event: market\ndata: {\"health\": \"degraded\", \"reason\": \"3 runs in a row without "
+    "the aladin method's own prices since 2026-07-15T15:05:00Z; the latest, run 45 "
+    "(2026-07-15T15:15:00Z): prices from previous_plan\", \"fallbacks_in_a_row\": 3, "
+    "\"since\": \"2026-07-15T15:05:00Z\", \"since_local\": \"2026-07-15T11:05:00-04:00\"}\n\n"
+    "id: 20\nevent: run\ndata: {\"run_id\": 45, \"interval_start\": \"2026-07-15T15:15:00Z\","
+    " \"status\": \"succeeded\", \"price_source\": \"previous_plan\", \"fallback\": true, ..., "
+    "\"health\": \"degraded\", \"health_reason\": \"3 runs in a row ...\"}\n\n"
     "event: prices\ndata: {\"run_id\": 42, \"bus\": 3, \"prices\": [{\"interval_start\": "
     "\"2026-07-15T15:00:00Z\", \"binding\": true, \"lmp_usd_per_mwh\": 65.21}, ...]}\n\n"
     "id: 17\nevent: dispatch\ndata: {\"run_id\": 42, \"participant_id\": 7, \"intervals\": "
@@ -49,6 +64,7 @@ class Cursor:
     def __init__(self, last: int) -> None:
         self.last = last
         self.gap_since: float | None = None
+        self.health = "ok"  # the market's health as this stream last told it (operator)
 
     def take(self, ids: list[int]) -> list[int]:
         out = []
@@ -62,6 +78,18 @@ class Cursor:
             out.append(i)
             self.last = i
         return out
+
+
+def _health(market: Market, db: Session) -> Health:
+    return health(db, market.feeder.id, market.settings.degraded_after_fallbacks)
+
+
+def _market_event(h: Health, tz: Any) -> ServerSentEvent:
+    since = h.since if h.degraded else None
+    return ServerSentEvent(event="market", data={
+        "health": "degraded" if h.degraded else "ok", "reason": h.reason,
+        "fallbacks_in_a_row": h.fallbacks_in_a_row, "since": iso(since) if since else None,
+        "since_local": local(since, tz).isoformat() if since else None})
 
 
 def _run(r: Run, tz: Any) -> dict[str, Any]:
@@ -98,25 +126,42 @@ def _for_participant(market: Market, p: Participant, r: Run, eid: str
 
 
 def _next(market: Market, who: Principal, cursor: Cursor) -> list[ServerSentEvent]:
+    tz = market.feeder.tz
     with market.factory() as db:
         rows = announcements.after(db, market.feeder.id, cursor.last)
         p = db.get(Participant, who.participant_id) if who.participant_id else None
-    by_id = {e.id: (e, r) for e, r in rows}
+        by_id = {e.id: (e, r) for e, r in rows}
+        taken = cursor.take(sorted(by_id))
+        # The operator's: the health as these events are sent (one query for them all).
+        h = _health(market, db) if who.is_operator and taken else None
     out: list[ServerSentEvent] = []
-    for i in cursor.take(sorted(by_id)):
+    for i in taken:
         _, r = by_id[i]
-        if who.is_operator:
-            out.append(ServerSentEvent(event="run", id=str(i), data=_run(r, market.feeder.tz)))
+        if h is not None:
+            now = "degraded" if h.degraded else "ok"
+            if now != cursor.health:
+                out.append(_market_event(h, tz))
+                cursor.health = now
+            out.append(ServerSentEvent(event="run", id=str(i), data=_run(r, tz) | {
+                "health": now, "health_reason": h.reason}))
         elif p is not None and r.status == "succeeded":
             out.extend(_for_participant(market, p, r, str(i)))
     return out
 
 
-def _start(market: Market, last_event_id: str | None) -> int:
-    if last_event_id is not None and last_event_id.strip().isdigit():
-        return int(last_event_id.strip())
+def _start(market: Market, who: Principal, last_event_id: str | None
+           ) -> tuple[Cursor, list[ServerSentEvent]]:
+    """Where the stream starts, and (the operator's, on a degraded market) its first event."""
     with market.factory() as db:
-        return announcements.latest(db, market.feeder.id)
+        if last_event_id is not None and last_event_id.strip().isdigit():
+            cursor = Cursor(int(last_event_id.strip()))
+        else:
+            cursor = Cursor(announcements.latest(db, market.feeder.id))
+        h = _health(market, db) if who.is_operator else None
+    if h is None or not h.degraded:
+        return cursor, []
+    cursor.health = "degraded"
+    return cursor, [_market_event(h, market.feeder.tz)]
 
 
 def _still_valid(market: Market, token: str) -> bool:
@@ -131,7 +176,14 @@ def _still_valid(market: Market, token: str) -> bool:
     "/stream", response_class=EventSourceResponse, operation_id="stream_events",
     summary="Server-sent events of new runs",
     description="`text/event-stream`. The operator: `run` for each run that reaches its "
-    "final state (succeeded, failed, missed, suspended, abandoned). A participant: `prices` "
+    "final state (succeeded, failed, missed, suspended, abandoned), with the market's "
+    "`health` (`ok`, `degraded`) and `health_reason` as the event is sent; and `market` "
+    "(`health`, `reason`, `fallbacks_in_a_row`, `since`, `since_local`, as `GET /v1/market` "
+    "has them) whenever the health differs from what the stream last said: the stream "
+    "starts at `ok` (so one opened on a degraded market begins with a `market` event), and "
+    "a change comes before the `run` it came with, without an id of its own. The market is "
+    "degraded after `DEMPC_DEGRADED_AFTER_FALLBACKS` runs in a row without the market "
+    "method's own prices. A participant: `prices` "
     "(its bus's LMPs of the run's intervals, binding and advisory) and `dispatch` (its "
     "cleared virtual generation) for each run that published. Reconnect with "
     "`Last-Event-ID` to get every event after that id; without it the stream starts with "
@@ -146,10 +198,12 @@ async def stream(
         alias="Last-Event-ID", max_length=20, description="The id of the last event seen",
         examples=["17"])] = None,
 ) -> AsyncIterator[ServerSentEvent]:
-    cursor = Cursor(await run_in_threadpool(_start, market, last_event_id))
+    cursor, first = await run_in_threadpool(_start, market, who, last_event_id)
     token = request.state.token  # the bearer token or the pages' session
     checked = time.monotonic()
     yield ServerSentEvent(comment="dempc-market stream", retry=2000)
+    for ev in first:
+        yield ev
     while not market.closed:
         for ev in await run_in_threadpool(_next, market, who, cursor):
             yield ev

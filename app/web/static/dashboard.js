@@ -1,5 +1,6 @@
 /* The operator's dashboard: the one-line diagram, the day's charts, the runs and their
-   convergence, the participants; refreshed whenever the event stream announces a run. */
+   convergence, the participants; refreshed whenever the event stream announces a run. A
+   banner says when the market is degraded (a run of fallbacks), with the reason. */
 "use strict";
 
 (() => {
@@ -284,11 +285,24 @@
     setTimeout(poll, 500);
   }
 
+  /* The market's health: from GET /v1/market, the stream's `market` events and each `run`
+     event's health; the banner shows while degraded, with the reason, and is gone when ok. */
+  function showHealth(degraded, reason) {
+    const box = document.getElementById("market-degraded");
+    const was = !box.hidden;
+    document.getElementById("market-degraded-reason").textContent = degraded ? (reason || "") : "";
+    box.hidden = !degraded;
+    document.body.dataset.health = degraded ? "degraded" : "ok";
+    if (was && !degraded) M.announce("The market is healthy again");
+  }
+
   let refreshing = null;
   async function refresh() {
     const c = await M.showClock();
     const day = c ? c.now_local.slice(0, 10) : "";
-    const [o, runs] = await Promise.all([M.api(`/v1/overview${day ? "?day=" + day : ""}`), M.api("/v1/runs?limit=100")]);
+    const [o, runs, market] = await Promise.all([M.api(`/v1/overview${day ? "?day=" + day : ""}`),
+      M.api("/v1/runs?limit=100"), M.api("/v1/market")]);
+    showHealth(market.health === "degraded", market.health_reason);
     state.overview = o;
     state.runs = runs.items;
     colourDiagram();
@@ -314,8 +328,10 @@
     M.stream({
       run: (r) => {
         M.announce(`Run ${r.run_id} for ${M.span(r.interval_start)}: ${r.status}${r.price_source ? ", prices from " + r.price_source : ""}`);
+        if (r.health) showHealth(r.health === "degraded", r.health_reason);
         refreshSoon();
       },
+      market: (h) => showHealth(h.health === "degraded", h.reason),
     });
     setInterval(M.showClock, 5000);
   }
