@@ -2,7 +2,7 @@
 
 Each area agent solves its local NLP; the coordinator solves the coordination QP and
 updates the primal guesses z and the consensus multipliers lambda. What made it converge
-on lebanon13 and the meshed MATPOWER cases (``../shared/docs/aladin-notes.md`` and this
+on lebanon13 and the meshed MATPOWER cases (``docs/aladin.md`` and this
 project's measurements): the objective scaled to O(1) marginal costs; Hessians made
 positive definite per area only while the consensus violation is large; the limits
 (bounds, branch and angle limits) decided by the QP's own active set rather than by the
@@ -192,7 +192,7 @@ class AladinSettings:
     # iterations and 45 s on the 100-bus feeder at T = 5 ("flip": 7 and 26 s). On case300 at
     # T = 5 in 2 areas (blocks of up to 498 variables), the full QP: "dominant" 23
     # iterations and 115 s, "flip" 20 and 621 s (the interior-point coordinator, flipped:
-    # not done in 25 minutes). At T = 1 "dominant" is the less robust (README).
+    # not done in 25 minutes). At T = 1 "dominant" is the less robust (docs/aladin.md).
     convexify: str = "flip"
     interior_iter: int = 60  # "interior": the coordinator's interior-point iterations
     interior_sigma: float = 0.1  # ... centering

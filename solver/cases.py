@@ -141,7 +141,7 @@ class _Mat:
 
 def parse_matpower(text: str, where: str = "<case>") -> Network:
     """A MATPOWER version-2 case as a Network, as MATPOWER's ``loadcase`` and ``ext2int``
-    read it (plain ACOPF defaults, see README)."""
+    read it (plain ACOPF defaults, see docs/solver.md)."""
     mc = read_mfile(text, where)
     return _matpower_network(mc, where)
 

@@ -1,4 +1,4 @@
-"""The EMPC ACOPF formulation (docs: ../shared/docs/formulation.md), as CasADi expressions.
+"""The EMPC ACOPF formulation (docs/formulation.md), as CasADi expressions.
 
 ``build_model(net, T, dt_h, owned)`` writes the problem for the buses in ``owned``: their
 resources, their balance equations (the state equation for P, the Q balance), the limits of

@@ -683,13 +683,13 @@ def test_case2869pegase_in_sixteen_graph_areas_meets_the_centralized_solve():
     ``_qp_active_set``): before them its coordination QP ran 7.4 minutes unsettled there and
     consensus went back to 2e-3. With the exact QP from consensus 1e-3 (``flip_until``,
     2026-12-18; 1e-5 before): 34, gap 4.9e-9, 226 s, its objective within 1e-5 by
-    iteration 14 and then swinging along a nearly flat face (README). The swing was the
+    iteration 14 and then swinging along a nearly flat face (docs/aladin.md). The swing was the
     exact QP's steps leaving the areas' constraints behind (their curvature): with its
     second-order correction (``second_order``, 2026-12-18), 22 iterations (gap 1.9e-7,
     consensus 3.5e-8, 206 s beside another run), within the issue's 30. That is one
     trajectory, not a margin: a process-executor solve parted from it at iteration 14
-    (round-off, presumably) and took 39 (README, the T = 1 scale figure). Where the exact
-    QP's active-set methods do not settle, the proximal QP's step (``_proximal``, instead
+    (round-off, presumably) and took 39 (docs/benchmarks.md, the T = 1 scale figure). Where the
+    exact QP's active-set methods do not settle, the proximal QP's step (``_proximal``, instead
     of the convexified QP's) and the primal method stopped where it cycles: 16 iterations
     on both executors (gap 4.9e-9, consensus 2.8e-8; 132 s serial beside another run)."""
     ref, res, _ = _matpower_in_graph_areas("case2869pegase", 16)

@@ -1,4 +1,4 @@
-"""The market's rules (shared/docs/market.md) through HTTP only: gate closure, bid
+"""The market's rules (docs/market.md) through HTTP only: gate closure, bid
 replacement and standing bids, withdrawal, Idempotency-Key, batch atomicity, privacy between
 participants, OAuth2 client credentials and scopes, the rate limit, registration and the
 forecast precedence. Every answer is checked for its status and body (RFC 9457 problems)."""

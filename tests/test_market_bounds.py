@@ -29,8 +29,21 @@ def market(tmp_path, database_url):
         yield m
 
 
-def test_the_bus_peaks_come_from_the_case_and_its_profiles(market):
-    f = market.app.state.market.feeder
+@pytest.fixture(scope="module")
+def shared(tmp_path_factory, module_database_url):
+    """One market for the refusals (each stores nothing: they count rows before and after)."""
+    with market_client(tmp_path_factory.mktemp("bounds"), database_url=module_database_url,
+                       rate_limit_per_minute=0) as m:
+        yield m
+
+
+def _count(m, model) -> int:
+    with m.app.state.market.factory() as db:
+        return db.query(model).count()
+
+
+def test_the_bus_peaks_come_from_the_case_and_its_profiles(shared):
+    f = shared.app.state.market.feeder
     assert f.peaks.load_p_mw[2] == pytest.approx(0.692441)  # the case's (profiles' max lower)
     assert f.peaks.load_p_mw[6] == pytest.approx(2.396503)  # the profiles' max (case 2.3456)
     assert f.peaks.pv_p_mw == {4: pytest.approx(0.3), 6: pytest.approx(0.3)}
@@ -53,9 +66,11 @@ BAD_BIDS = [  # (field changed, value, pointer): each broke a run before the bou
 
 @pytest.mark.parametrize(("field", "value", "pointer"), BAD_BIDS,
                          ids=[f"{f}={v:g}" for f, v, _ in BAD_BIDS])
-def test_a_bid_outside_the_offer_bounds_is_refused(market, field, value, pointer):
+def test_a_bid_outside_the_offer_bounds_is_refused(shared, field, value, pointer):
     """As a function on the database session, and through HTTP: 422 naming the field,
     nothing stored."""
+    market = shared
+    before = _count(market, Bid)
     p = market.register(bus=2)
     body = bid(T0) | {{"a": "a_usd_per_mw2h", "b": "b_usd_per_mwh", "c": "c_usd_per_h",
                        "p_flex_mw": "p_flex_mw"}[field]: value}
@@ -70,8 +85,7 @@ def test_a_bid_outside_the_offer_bounds_is_refused(market, field, value, pointer
                            headers=market.login(p))
     assert r.status_code == 422, r.text
     assert r.json()["errors"][0]["pointer"] == "/bids/1" + pointer
-    with mk.factory() as db:
-        assert db.query(Bid).count() == 0  # the batch is all-or-nothing
+    assert _count(market, Bid) == before  # the batch is all-or-nothing
 
 
 def test_a_bid_on_the_bounds_is_accepted_and_clears(market):
@@ -131,7 +145,9 @@ BAD_FORECASTS = [  # (who, quantity, value)
 
 @pytest.mark.parametrize(("who", "quantity", "value"), BAD_FORECASTS,
                          ids=[f"{w}-{q}={v:g}" for w, q, v in BAD_FORECASTS])
-def test_a_forecast_outside_the_physical_range_is_refused(market, who, quantity, value):
+def test_a_forecast_outside_the_physical_range_is_refused(shared, who, quantity, value):
+    market = shared
+    before = _count(market, Forecast)
     bus = 6 if quantity == "pv_p_mw" else 2
     p = market.register(bus=bus)
     h = market.login(p) if who == "participant" else market.operator()
@@ -146,19 +162,19 @@ def test_a_forecast_outside_the_physical_range_is_refused(market, who, quantity,
     r = market.client.post("/v1/forecasts", json=body, headers=h)
     assert r.status_code == 422, r.text
     assert r.json()["errors"][0]["pointer"] == "/" + quantity
-    with mk.factory() as db:
-        assert db.query(Forecast).count() == 0
+    assert _count(market, Forecast) == before
 
 
 @pytest.mark.parametrize("price", [1e300, -1e300, 10_000.01, -1000.01])
-def test_a_wholesale_price_outside_the_sanity_range_is_refused(market, price):
+def test_a_wholesale_price_outside_the_sanity_range_is_refused(shared, price):
+    market = shared
+    before = _count(market, WholesalePrice)
     r = market.client.post("/v1/prices/wholesale", headers=market.operator(), json={
         "prices": [{"interval_start": iso(T0), "price_usd_per_mwh": 40.0},
                    {"interval_start": iso(T0 + STEP), "price_usd_per_mwh": price}]})
     assert r.status_code == 422, r.text
     assert r.json()["errors"][0]["pointer"] == "/prices/1/price_usd_per_mwh"
-    with market.app.state.market.factory() as db:
-        assert db.query(WholesalePrice).count() == 0
+    assert _count(market, WholesalePrice) == before
     for ok in (10_000.0, -1000.0):  # shortage pricing and negative prices are real
         r = market.client.post("/v1/prices/wholesale", headers=market.operator(), json={
             "interval_start": iso(T0), "price_usd_per_mwh": ok})
@@ -181,12 +197,13 @@ def _measurement(t, x=0.0001, p=4.0, bus=None, gen=None):
     (_measurement(T0 - 2 * STEP, p=10 + 1.31), "/generators/0/p_mw"),  # pmax + 10 % of 13
     (_measurement(T0 - timedelta(days=1, minutes=10)), "/interval_start"),
 ], ids=["energy-1e300", "energy-above", "energy-below", "p-1e300", "p-above", "two-days-old"])
-def test_a_measurement_outside_its_limits_or_a_day_old_is_refused(market, body, pointer):
+def test_a_measurement_outside_its_limits_or_a_day_old_is_refused(shared, body, pointer):
+    market = shared
+    before = _count(market, Measurement)
     r = market.client.post("/v1/measurements", json=body, headers=market.operator())
     assert r.status_code == 422, r.text
     assert r.json()["errors"][0]["pointer"] == pointer
-    with market.app.state.market.factory() as db:
-        assert db.query(Measurement).count() == 0
+    assert _count(market, Measurement) == before
     ok = _measurement(T0 - 2 * STEP, x=0.0002 * 1.09, p=-3 - 1.29, bus=1)  # within tolerance
     r = market.client.post("/v1/measurements", json=ok, headers=market.operator())
     assert r.status_code == 201, r.text

@@ -24,7 +24,7 @@ def opf_pair(request, networks):
     assert ref["success"], f"pypower failed on {name}"
     net = networks(name)
     inp = window(net, constant_profiles(net, 1), 0, 1)
-    # The plain-ACOPF defaults of a MATPOWER case (README): x limits 0, no ramp limits.
+    # The plain-ACOPF defaults of a MATPOWER case (docs/solver.md): x limits 0, no ramp limits.
     assert np.all(net.buses.energy_min_pu_h == 0) and np.all(net.buses.energy_max_pu_h == 0)
     assert not np.any(np.isfinite(net.gens.ramp_up_mw_per_h))
     res = CentralizedSolver(net, 1, inp.dt_h).solve(inp)

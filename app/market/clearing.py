@@ -284,7 +284,7 @@ def execute_run(factory: sessionmaker[Session], engine: ClearingEngine, run_id: 
     """Resolve the inputs, solve, fall back if need be, and store the outcome; never raises
     but for a run that does not exist.
 
-    The fallback chain (market.md), each step recorded in ``attempts`` with its reason: the
+    The fallback chain (docs/market.md), each step recorded in ``attempts`` with its reason: the
     market's method (ALADIN) -> the centralized solve of the same inputs -> the previous
     run's plan shifted one interval (only as far as that plan reaches). A solve still
     waiting for the solver when interval t starts gives up (the next step is taken), so a

@@ -1,6 +1,6 @@
 """The inputs of a run, from the database, and back to the solver's ``EmpcInputs``.
 
-``resolve`` decides every number a run uses and where it came from (market.md):
+``resolve`` decides every number a run uses and where it came from (docs/market.md):
 - load (P, Q) and PV per bus and interval: the operator's latest posted value; else the
   participant's own for its bus; else the shipped profile; else the last value posted for an
   earlier interval (persistence); else the case's nominal value;

@@ -1,4 +1,4 @@
-"""Settlement of binding intervals (market.md), in exact decimals.
+"""Settlement of binding intervals (docs/market.md), in exact decimals.
 
 payment = LMP(bus, t) x VG x 5/60 h: what the CCA pays for the demand given up;
 cost = (A VG^2 + B VG + C) x 5/60 h from the participant's bid: its own valuation;

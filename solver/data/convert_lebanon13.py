@@ -1,9 +1,10 @@
-"""Convert the shared stand-in feeder (``shared/data/lebanon13/feeder.json``) to the project's
+"""Convert the stand-in feeder (``feeder.json``: a balanced 13-bus stand-in for Lebanon, NH
+derived from the IEEE 13-node test feeder; not part of this repository) to the project's
 case format, adding the market data the source file leaves out (documented in
-``lebanon13/README.md``). Run once; the output ``lebanon13/lebanon13.json`` is committed so the
-project never needs ``shared/`` at run time.
+``lebanon13/README.md``). Run once; the output ``lebanon13/lebanon13.json`` is committed, so
+the project never needs the source file at run time.
 
-    python solver/data/convert_lebanon13.py ../shared/data/lebanon13/feeder.json
+    python solver/data/convert_lebanon13.py PATH/TO/feeder.json
 """
 
 from __future__ import annotations
