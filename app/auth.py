@@ -92,7 +92,7 @@ def ensure_operator(db: Session, client_id: str, secret: str, now: datetime) -> 
     """The first operator, from the settings: created, or its secret brought up to date when
     the setting changed since it was last applied (a secret rotated through the API stays
     until DEMPC_OPERATOR_CLIENT_SECRET itself changes). (Processes starting together: the
-    one whose insert loses fails with IntegrityError; ``app.service.open_market`` tries
+    one whose insert loses fails with IntegrityError; ``app.runtime.open_market`` tries
     again and finds it.)"""
     c = db.scalar(select(Client).where(Client.client_id == client_id))
     applied = digest(secret)

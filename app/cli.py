@@ -582,7 +582,7 @@ def serve(
     DEMPC_OPERATOR_CLIENT_ID, ... (README)."""
     import uvicorn
 
-    from app.service import create_app
+    from app.main import create_app
 
     _service_logging()
     s, clock = _market_setup(replay, start, speed, not no_scheduler)
@@ -604,8 +604,8 @@ def scheduler(
     import signal
     import threading
 
+    from app.runtime import open_market
     from app.scheduler import Scheduler
-    from app.service import open_market
 
     _service_logging()
     s, clock = _market_setup(replay, start, speed, True)

@@ -32,7 +32,7 @@ from app.market.gate import gate_time
 from app.market.participants import active
 from app.market.state import suspended
 from app.models import Forecast, Measurement, Run, WholesalePrice
-from app.service import Market
+from app.runtime import Market
 
 log = logging.getLogger("dempc.scheduler")
 MAX_MISSED = 288  # at most a day of missed intervals is recorded after a long outage

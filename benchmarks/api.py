@@ -98,7 +98,7 @@ def bench_app() -> Any:
     """The service's app (``create_app()``, settings from the environment) on a set clock
     (``BENCH_CLOCK``, ISO 8601; default the benchmark's start), plus ``GET /bench/bare``."""
     from app.clock import SetClock
-    from app.service import create_app
+    from app.main import create_app
 
     clock = SetClock(datetime.fromisoformat(os.environ.get("BENCH_CLOCK", iso(START))
                                             .replace("Z", "+00:00")))

@@ -1,6 +1,6 @@
 # The dempc-market service in a container: the REST API under /v1 and the 5-minute market
 # clock (`dempc serve`), listening on port 8000. Start-up applies the database migrations
-# (app.service.open_market) and creates the first operator from DEMPC_OPERATOR_CLIENT_ID /
+# (app.runtime.open_market) and creates the first operator from DEMPC_OPERATOR_CLIENT_ID /
 # DEMPC_OPERATOR_CLIENT_SECRET.
 #
 # Build, from the repository root:

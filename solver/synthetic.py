@@ -48,7 +48,8 @@ from pathlib import Path
 
 import numpy as np
 
-from solver.inputs import Profiles, profile_columns
+from solver.case_json import SHIPPED, profiles_named, read_case_json
+from solver.inputs import Profiles, profile_columns, read_profiles
 from solver.network import (
     Branches,
     Buses,
@@ -104,11 +105,9 @@ class _Template:
 @cache
 def _template() -> _Template:
     """lebanon13 and its shipped day (read once)."""
-    from solver.cases import case_profiles_path, load_case
-    from solver.inputs import read_profiles
-
-    net = load_case("lebanon13")
-    prof = read_profiles(case_profiles_path("lebanon13"), net)
+    path = SHIPPED["lebanon13"]
+    net = read_case_json(path)
+    prof = read_profiles(profiles_named(path), net)
     br = net.branches
     line = br.b_pu > 0  # the transformer and the switch have no charging
     rx, bx = br.r_pu / br.x_pu, br.b_pu / br.x_pu

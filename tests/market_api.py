@@ -31,7 +31,7 @@ from typing import Any
 from fastapi.testclient import TestClient
 
 from app.clock import SetClock, iso
-from app.service import create_app
+from app.main import create_app
 from app.settings import Settings
 
 OPERATOR_ID, OPERATOR_SECRET = "operator", "operator-secret-for-tests-0001"

@@ -557,7 +557,7 @@ def test_installed_package_imports_from_the_venv_only(installed: Installed,
     for f in out["files"]:
         assert Path(f).resolve().is_relative_to(venv), f"{f} is not inside {venv}"
         assert not Path(f).resolve().is_relative_to(REPO), f
-    assert "app.cli" in out["modules"] and "app.service" in out["modules"], out["modules"]
+    assert {"app.cli", "app.main", "app.runtime"} <= set(out["modules"]), out["modules"]
 
 
 # ----------------------------------------------------------------------------- running it

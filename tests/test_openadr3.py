@@ -270,7 +270,7 @@ def test_callbacks_into_private_networks_are_refused_by_default(tmp_path):
 
 
 def test_a_callback_host_is_checked_again_at_delivery():
-    from app.openadr3.notify import refusal
+    from app.openadr3.callbacks import refusal
 
     assert refusal("http://93.184.216.34/notify", private_ok=False) is None  # a public IP
     assert "private network" in refusal("http://192.168.0.10/x", private_ok=False)

@@ -289,7 +289,7 @@ def test_the_service_clears_through_the_cluster(head, driver_env, tmp_path):
 
 
 def test_an_address_where_no_cluster_answers_is_refused_at_start_up(tmp_path, monkeypatch):
-    from app.service import create_app
+    from app.main import create_app
 
     monkeypatch.setattr("app.settings.find_spec", lambda name: object())  # Ray "installed"
     monkeypatch.delenv("DEMPC_EXECUTOR", raising=False)

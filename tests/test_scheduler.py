@@ -10,8 +10,8 @@ from datetime import timedelta
 from market_api import STEP, T0, market_client
 
 from app.clock import ReplayClock, iso
+from app.runtime import open_market
 from app.scheduler import Scheduler
-from app.service import open_market
 
 GATE = timedelta(seconds=60)
 

@@ -14,7 +14,7 @@ from market_api import OPERATOR_ID, OPERATOR_SECRET, START, MarketClient, market
 
 from app import auth
 from app.clock import ReplayClock, SetClock
-from app.web.sessions import LOGIN_CSRF_COOKIE, SESSION_COOKIE, sign_in
+from app.sessions import LOGIN_CSRF_COOKIE, SESSION_COOKIE, sign_in
 
 TTL = 60  # the shortest token lifetime the settings allow
 FAST = {"method": "centralized", "token_ttl_seconds": TTL, "session_ttl_seconds": TTL}

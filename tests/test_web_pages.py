@@ -29,7 +29,7 @@ from market_api import (
 from app import auth
 from app.clock import SetClock, iso
 from app.feeder import load_feeder
-from app.web.sessions import csrf_token
+from app.sessions import csrf_token
 
 SESSION, LOGIN_CSRF = "dempc_session", "dempc_login_csrf"
 HTTPS = "https://testserver"

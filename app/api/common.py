@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import threading
-from collections import OrderedDict
 from collections.abc import Callable
 from datetime import datetime
 from typing import Any
@@ -129,29 +127,6 @@ def tidy_openapi(app: Any) -> None:
     app.openapi = openapi
 
 
-class ResponseCache:
-    """Serialized answers of read-only queries, keyed by everything they depend on (the
-    caller puts the newest announcement of the outbox in the key: results change only when
-    a run reaches its final state). Least recently used entries go first."""
-
-    def __init__(self, size: int = 256) -> None:
-        self.size = size
-        self._items: OrderedDict[Any, bytes] = OrderedDict()
-        self._lock = threading.Lock()
-
-    def get(self, key: Any) -> bytes | None:
-        with self._lock:
-            body = self._items.get(key)
-            if body is not None:
-                self._items.move_to_end(key)
-            return body
-
-    def put(self, key: Any, body: bytes) -> None:
-        with self._lock:
-            self._items[key] = body
-            self._items.move_to_end(key)
-            while len(self._items) > self.size:
-                self._items.popitem(last=False)
 
 
 class UnsupportedMediaType(MarketError):

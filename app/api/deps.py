@@ -13,8 +13,8 @@ from sqlalchemy.orm import Session
 
 from app.auth import AuthError, Principal, authenticate
 from app.market.errors import Forbidden, MarketError
-from app.service import Market
-from app.web.sessions import CSRF_HEADER, SAFE_METHODS, SESSION_COOKIE, csrf_ok
+from app.runtime import Market
+from app.sessions import CSRF_HEADER, SAFE_METHODS, SESSION_COOKIE, csrf_ok
 
 oauth2 = OAuth2(
     flows=OAuthFlows(clientCredentials=OAuthFlowClientCredentials(
@@ -64,7 +64,7 @@ def cached_principal(market: Market, token: str) -> Principal:
 
 def caller_token(request: Request, authorization: str | None) -> str:
     """The caller's access token: the bearer token, else the pages' session cookie (then a
-    state-changing request must carry the session's CSRF token, ``app.web.sessions``)."""
+    state-changing request must carry the session's CSRF token, ``app.sessions``)."""
     if not authorization:
         session = request.cookies.get(SESSION_COOKIE)
         if not session:

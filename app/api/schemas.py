@@ -4,7 +4,6 @@ ISO 8601 times with an offset, interval starts on the 5-minute grid."""
 from __future__ import annotations
 
 import base64
-import re
 from datetime import date, datetime
 from decimal import Decimal
 from typing import Annotated, Any, Generic, Literal, TypeVar
@@ -12,7 +11,6 @@ from typing import Annotated, Any, Generic, Literal, TypeVar
 from pydantic import (
     AfterValidator,
     BaseModel,
-    BeforeValidator,
     ConfigDict,
     Discriminator,
     Field,
@@ -23,26 +21,8 @@ from pydantic import (
 from pydantic.fields import FieldInfo
 
 from app.auth import MIN_SECRET_LENGTH
-from app.clock import on_grid, to_utc
-
-_ISO = re.compile(r"^\d{4}-\d{2}-\d{2}[T ]\d{2}:\d{2}")
-MIN_YEAR, MAX_YEAR = 1900, 9000  # far from datetime's limits, so no shift can overflow
-
-
-def _iso_text(v: Any) -> Any:
-    if isinstance(v, datetime):
-        return v
-    if not isinstance(v, str) or not _ISO.match(v):
-        raise ValueError("expected an ISO 8601 date-time string, e.g. 2026-07-15T15:00:00Z")
-    return v
-
-
-def _aware(v: datetime) -> datetime:
-    if v.tzinfo is None:
-        raise ValueError("the time needs a UTC offset (Z or +HH:MM)")
-    if not MIN_YEAR <= v.year <= MAX_YEAR:
-        raise ValueError(f"the year must be within {MIN_YEAR}..{MAX_YEAR}")
-    return to_utc(v)
+from app.clock import on_grid
+from app.timestamps import MAX_YEAR, MIN_YEAR, Time
 
 
 def _day(v: date) -> date:
@@ -57,7 +37,6 @@ def _grid(v: datetime) -> datetime:
     return v
 
 
-Time = Annotated[datetime, BeforeValidator(_iso_text), AfterValidator(_aware)]
 # Exact decimal amounts as JSON strings in fixed-point notation ("0.000000000000", not "0E-12").
 Amount = Annotated[Decimal, PlainSerializer(lambda d: format(d, "f"), return_type=str,
                                             when_used="json")]

@@ -12,7 +12,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
-from app.api.schemas import Time
+from app.timestamps import Time
 
 # objectID in the specification: 1-128 characters of letters, digits, '_' and '-'.
 ObjectID = Annotated[str, Field(pattern=r"^[a-zA-Z0-9_-]+$", min_length=1, max_length=128,

@@ -42,6 +42,7 @@ from app.models import (
     Run,
     UsageMeasurement,
 )
+from app.openadr3.callbacks import refusal
 from app.openadr3.schemas import (
     Event,
     EventPayloadDescriptor,
@@ -430,8 +431,6 @@ def _sub_out(s: OadrSubscription, client_id: str) -> Subscription:
 
 
 def _sub_fields(feeder: Feeder, body: SubscriptionIn, private_ok: bool) -> dict[str, Any]:
-    from app.openadr3.notify import refusal
-
     if body.programID is not None and body.programID != program_id(feeder):
         raise Invalid(f"no program {body.programID!r}", "/programID")
     for i, op in enumerate(body.objectOperations):

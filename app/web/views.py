@@ -1,6 +1,6 @@
 """The pages: sign in and out, the operator's dashboard, the participant's portal.
 
-Handlers only translate HTTP: credentials go to ``app.web.sessions``, and the pages'
+Handlers only translate HTTP: credentials go to ``app.sessions``, and the pages'
 scripts read and write through the same ``/v1`` API as every other client (signed in by
 the session cookie, with the CSRF header on what they post). Pages are HTML with no
 inline script (the Content-Security-Policy forbids it), so what a script needs to know
@@ -22,8 +22,8 @@ from app.api.deps import cached_principal
 from app.auth import AuthError, Principal
 from app.db import transaction
 from app.models import Participant
-from app.service import Market
-from app.web.sessions import (
+from app.runtime import Market
+from app.sessions import (
     CSRF_FIELD,
     LOGIN_CSRF_COOKIE,
     SESSION_COOKIE,

@@ -1,6 +1,6 @@
 """One router per resource; ``include`` mounts them under /v1 (health and metrics at the
-root, the OpenADR 3 view under /openadr3, the pages and their static files at the root, the
-API's documentation pages at /docs and /redoc). Every operation of /v1 and /openadr3 with a
+root, the OpenADR 3 view under /openadr3, the API's documentation pages at /docs and /redoc;
+``app.main`` mounts the pages of ``app.web``). Every operation of /v1 and /openadr3 with a
 body refuses content of another media type (415, ``app.api.common.body_media_type``)."""
 
 from __future__ import annotations
@@ -28,16 +28,10 @@ from app.api.routes import (
 
 
 def include(app: FastAPI) -> None:
-    from fastapi.staticfiles import StaticFiles
-
-    from app.web import views
-
     app.include_router(health.router)
     app.include_router(metrics.router)
     for r in (auth, participants, bids, feed, runs, results, settlements, market, audit,
               stream, feeder):
         app.include_router(r.router, prefix="/v1", dependencies=[BODY_MEDIA_TYPE])
     app.include_router(openadr3.router, dependencies=[BODY_MEDIA_TYPE])
-    app.include_router(views.router)  # the pages (not in the OpenAPI document)
-    app.include_router(docs.router)  # /docs and /redoc on the vendored assets (neither)
-    app.mount("/static", StaticFiles(directory=views.STATIC), name="static")
+    app.include_router(docs.router)  # /docs and /redoc on the vendored assets (not in it)

@@ -14,10 +14,10 @@ from pydantic import BaseModel, ConfigDict, Field
 from app.api.common import AUTH_ERRORS, errors
 from app.api.deps import DbDep, MarketDep, OperatorDep, PrincipalDep
 from app.api.schemas import Day
+from app.layout import one_line
 from app.market.overview import day_overview
 from app.market.participants import active
-from app.service import Market
-from app.web.layout import one_line
+from app.runtime import Market
 
 router = APIRouter(tags=["feeder"])
 

@@ -17,7 +17,7 @@ from app.clock import ReplayClock, SetClock
 from app.market import state as svc
 from app.market.bounds import Bounds
 from app.market.gate import next_open
-from app.service import Market
+from app.runtime import Market
 
 router = APIRouter(tags=["market"])
 

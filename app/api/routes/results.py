@@ -26,7 +26,7 @@ from app.clock import INTERVAL, floor_grid, iso
 from app.market import results as svc
 from app.market.errors import Invalid
 from app.models import Run
-from app.service import Market
+from app.runtime import Market
 
 router = APIRouter(tags=["prices and dispatch"])
 MAX_WINDOW_H = 7 * 24

@@ -33,7 +33,7 @@ from app.clock import iso
 from app.market import announcements
 from app.market.state import Health, health
 from app.models import BusResult, ClearedVirtualGeneration, Participant, Run
-from app.service import Market
+from app.runtime import Market
 
 router = APIRouter(tags=["stream"])
 POLL_S = 0.5  # how often the outbox is read (any process may have written it)

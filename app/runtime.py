@@ -1,20 +1,21 @@
-"""The service: one feeder, its database, its clock, its clearing engine, and the FastAPI
-application that exposes them (``create_app``)."""
+"""What a running market is, shared by the API, the pages and the scheduler: ``Market`` (one
+feeder, its database, its clock, its clearing engine, its webhooks and metrics, and the
+caches of answers and of principals) and ``open_market``, which migrates the database and
+builds it. The FastAPI application is built in ``app.main``."""
 
 from __future__ import annotations
 
 import logging
+import threading
 import time
-from collections.abc import AsyncIterator
+from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
-from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
+from typing import Any
 
-from fastapi import FastAPI
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.api.common import ResponseCache
 from app.auth import PrincipalCache, RateLimiter, ensure_operator
 from app.clock import Clock, WallClock
 from app.db import make_engine, session_factory, transaction, upgrade
@@ -26,6 +27,31 @@ from app.openadr3.notify import Notifier
 from app.settings import Settings
 
 log = logging.getLogger("dempc.service")
+
+
+class ResponseCache:
+    """Serialized answers of read-only queries, keyed by everything they depend on (the
+    caller puts the newest announcement of the outbox in the key: results change only when
+    a run reaches its final state). Least recently used entries go first."""
+
+    def __init__(self, size: int = 256) -> None:
+        self.size = size
+        self._items: OrderedDict[Any, bytes] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key: Any) -> bytes | None:
+        with self._lock:
+            body = self._items.get(key)
+            if body is not None:
+                self._items.move_to_end(key)
+            return body
+
+    def put(self, key: Any, body: bytes) -> None:
+        with self._lock:
+            self._items[key] = body
+            self._items.move_to_end(key)
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
 
 
 @dataclass
@@ -128,61 +154,3 @@ def open_market(settings: Settings, clock: Clock | None = None) -> Market:
         "delivered" if ok else "failed").inc(), private_ok=settings.webhook_private_networks)
     return Market(settings, feeder, clock, factory, engine,
                   RateLimiter(settings.rate_limit_per_minute), metrics, notifier)
-
-
-def create_app(settings: Settings | None = None, clock: Clock | None = None) -> FastAPI:
-    from app.api import routes
-    from app.api.common import tidy_openapi
-    from app.api.limits import Admission, BodyLimits
-    from app.api.observe import Observe
-    from app.api.problems import install
-
-    settings = settings or Settings()
-    market = open_market(settings, clock)
-
-    scheduler = None
-    if settings.scheduler:
-        from app.scheduler import Scheduler
-
-        wait = tuple(w.strip() for w in settings.replay_wait_for.split(",") if w.strip())
-        scheduler = Scheduler(market, wait_for=wait)
-
-    @asynccontextmanager
-    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        if scheduler is not None:
-            scheduler.start()
-        yield
-        if scheduler is not None:
-            scheduler.stop()
-        market.close()
-
-    app = FastAPI(
-        title="dempc-market",
-        version="0.1.0",
-        summary="A transactive energy market for a Community Choice Aggregator",
-        description=(
-            "Participants' devices bid flexible demand (virtual generation) per 5-minute "
-            "interval; each run solves the feeder's multi-period AC optimal power flow "
-            "(economic MPC, distributed with ALADIN) and publishes dispatch, locational "
-            "marginal prices and each participant's cleared demand response. Interval t of "
-            "a run is **binding** (dispatched and settled); t+1 .. t+T-1 are **advisory**.\n\n"
-            "Authenticate with OAuth2 client credentials at `POST /v1/auth/token` and send "
-            "`Authorization: Bearer <access_token>`. Errors are RFC 9457 "
-            "`application/problem+json`; `errors[].pointer` names the field. Times are ISO "
-            "8601 in UTC (responses add the feeder's local time in `*_local`)."
-        ),
-        lifespan=lifespan,
-        docs_url=None,  # app.api.routes.docs serves /docs and /redoc without a CDN
-        redoc_url=None,
-    )
-    app.state.market = market
-    app.state.scheduler = scheduler
-    install(app)
-    routes.include(app)
-    tidy_openapi(app)
-    app.add_middleware(BodyLimits, max_bytes=settings.max_body_bytes,
-                       max_depth=settings.max_json_depth)
-    app.add_middleware(Admission, limit=settings.max_concurrent_requests)
-    app.add_middleware(Observe, metrics=market.metrics,
-                       paths=lambda: list(app.openapi()["paths"]))
-    return app
