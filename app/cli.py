@@ -18,6 +18,7 @@ import click
 import numpy as np
 import typer
 
+from app.settings import DEFAULT_TIMEZONE
 from solver.cases import case_profiles_path, load_case
 from solver.inputs import Profiles, constant_profiles, read_profiles, window
 from solver.network import CaseError, Network
@@ -41,7 +42,7 @@ app = typer.Typer(
 )
 log = logging.getLogger("dempc")
 T = TypeVar("T")
-LOCAL_TZ = ZoneInfo("America/New_York")
+LOCAL_TZ = ZoneInfo(DEFAULT_TIMEZONE)  # the shipped profiles' day
 
 
 @app.callback()
@@ -70,7 +71,7 @@ def _fail(message: str, code: int) -> NoReturn:
 
 
 def _start_index(start: str | None, prof: Profiles) -> int:
-    """Interval index of HH:MM (default: now, America/New_York) within the profile day."""
+    """Interval index of HH:MM (default: now, the shipped feeder's time) in the profile day."""
     if start is None:
         now = datetime.now(LOCAL_TZ)
         minutes = now.hour * 60 + now.minute
@@ -643,7 +644,7 @@ def demo(
 
     if intervals < 1:
         _fail("--intervals: at least 1", 2)
-    _replay_clock(date, start, speed, "America/New_York", 60.0)  # checks the options
+    _replay_clock(date, start, speed, DEFAULT_TIMEZONE, 60.0)  # checks the options
     # The service's other settings come from the environment: check them here (its own
     # failure to start would be its log), all but those run_demo sets itself.
     _check_market(_settings(database_url="sqlite://", feeder="lebanon13",

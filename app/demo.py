@@ -31,6 +31,7 @@ import numpy as np
 from app.clock import INTERVAL, iso
 from app.feeder import Feeder, load_feeder
 from app.market.inputs import to_empc
+from app.settings import DEFAULT_TIMEZONE
 from solver.inputs import Profiles
 from solver.plant import Plant, PlantSettings
 from solver.results import EmpcResult
@@ -297,7 +298,7 @@ def run_demo(intervals: int, start: str, speed: float, day: str = "2026-07-15",
         "DEMPC_OPERATOR_CLIENT_ID": op_id, "DEMPC_OPERATOR_CLIENT_SECRET": op_secret,
         "DEMPC_CENTRALIZED_CHECK": "true", "DEMPC_RATE_LIMIT_PER_MINUTE": "0",
         "DEMPC_REPLAY_WAIT_FOR": "bids,prices,forecasts,measurements"}
-    feeder = load_feeder(feeder_name, "America/New_York")
+    feeder = load_feeder(feeder_name, DEFAULT_TIMEZONE)
     svc = start_service(env, ["--replay", day, "--start", start, "--speed", f"{speed:g}"])
     stop = threading.Event()
     devices: list[threading.Thread] = []

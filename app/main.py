@@ -20,6 +20,7 @@ from app.clock import Clock
 from app.runtime import open_market
 from app.scheduler import Scheduler
 from app.settings import Settings
+from app.version import package_version
 from app.web import views
 
 
@@ -45,7 +46,7 @@ def create_app(settings: Settings | None = None, clock: Clock | None = None) -> 
 
     app = FastAPI(
         title="dempc-market",
-        version="0.1.0",
+        version=package_version(),
         summary="A transactive energy market for a Community Choice Aggregator",
         description=(
             "Participants' devices bid flexible demand (virtual generation) per 5-minute "

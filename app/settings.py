@@ -19,6 +19,8 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
 
+DEFAULT_TIMEZONE = "America/New_York"  # the shipped feeder's (lebanon13's) local time
+
 
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="DEMPC_", extra="ignore")
@@ -33,7 +35,7 @@ class Settings(BaseSettings):
         description="The feeder: a shipped case name, or a MATPOWER .m / project JSON file",
     )
     timezone: str = Field(
-        "America/New_York", description="The feeder's local time (settlement days, *_local)"
+        DEFAULT_TIMEZONE, description="The feeder's local time (settlement days, *_local)"
     )
     method: Literal["aladin", "centralized"] = Field(
         "aladin", description="How runs solve: aladin or centralized")

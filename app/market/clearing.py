@@ -16,7 +16,6 @@ import threading
 import time
 from dataclasses import dataclass
 from datetime import datetime, timedelta
-from importlib.metadata import version
 from typing import Any
 
 import casadi as ca
@@ -44,6 +43,7 @@ from app.models import (
     Run,
     Settlement,
 )
+from app.version import package_version
 from solver.inputs import EmpcInputs
 from solver.mpc import make_solver
 from solver.network import Network
@@ -55,11 +55,7 @@ MAX_PLAN = 288  # the longest horizon a plan can have (a day of intervals)
 
 
 def solver_version() -> str:
-    try:
-        own = version("dempc-market")
-    except Exception:  # running from a source tree that is not installed
-        own = "unknown"
-    return f"dempc-market {own}; casadi {ca.__version__}; numpy {np.__version__}"
+    return f"dempc-market {package_version()}; casadi {ca.__version__}; numpy {np.__version__}"
 
 
 @dataclass
