@@ -12,6 +12,8 @@ from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, disable_created_metrics
 
+from app.status import PriceSource, RunStatus
+
 disable_created_metrics()  # no *_created series: they double what is exported
 
 
@@ -62,7 +64,7 @@ class Metrics:
     def run_finished(self, run: Any, method: str, wall_seconds: float) -> None:
         """A run this process executed (its row after the last write), and the wall time
         from its start to its publication."""
-        self.runs.labels(run.status, run.price_source or "none").inc()
+        self.runs.labels(run.status, run.price_source or PriceSource.NONE).inc()
         self.run_seconds.observe(wall_seconds)
         if run.solve_seconds is not None:
             self.solve_seconds.observe(run.solve_seconds)
@@ -72,11 +74,11 @@ class Metrics:
                 self.consensus.set(run.consensus_violation)
         if run.price_source is not None and run.price_source != method:
             self.fallbacks.labels(run.price_source).inc()
-        elif run.status == "failed":
-            self.fallbacks.labels("none").inc()
+        elif run.status == RunStatus.FAILED:
+            self.fallbacks.labels(PriceSource.NONE).inc()
         if run.late:
             self.late.inc()
-        if run.status == "succeeded":
+        if run.status == RunStatus.SUCCEEDED:
             self.last_interval.set(run.interval_start.timestamp())
 
     def market_health(self, health: Any) -> None:
@@ -85,5 +87,5 @@ class Metrics:
         self.fallbacks_in_a_row.set(health.fallbacks_in_a_row)
 
     def interval_recorded(self, status: str) -> None:
-        self.runs.labels(status, "none").inc()
+        self.runs.labels(status, PriceSource.NONE).inc()
         self.missed.labels(status).inc()

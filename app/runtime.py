@@ -25,6 +25,7 @@ from app.metrics import Metrics
 from app.models import Run
 from app.openadr3.notify import Notifier
 from app.settings import Settings
+from app.status import RunStatus
 
 log = logging.getLogger("dempc.service")
 
@@ -105,10 +106,10 @@ class Market:
         if future.cancelled() or future.exception() is not None:
             return
         run, seconds = future.result()
-        if run.status not in ("succeeded", "failed"):  # abandoned meanwhile
+        if run.status not in (RunStatus.SUCCEEDED, RunStatus.FAILED):  # abandoned meanwhile
             return
         self.metrics.run_finished(run, self.engine.method, seconds)
-        if run.status == "succeeded" and not self.closed:
+        if run.status == RunStatus.SUCCEEDED and not self.closed:
             self.notifier.run_published(run.id)
 
     closed: bool = False

@@ -33,6 +33,7 @@ from app.market.participants import active
 from app.market.state import suspended
 from app.models import Forecast, Measurement, Run, WholesalePrice
 from app.runtime import Market
+from app.status import RunStatus
 
 log = logging.getLogger("dempc.scheduler")
 MAX_MISSED = 288  # at most a day of missed intervals is recorded after a long outage
@@ -88,18 +89,18 @@ class Scheduler:
         try:
             with transaction(m.factory) as db:
                 if t <= now:
-                    status, reason = "missed", "no run before the interval started"
+                    status, reason = RunStatus.MISSED, "no run before the interval started"
                 elif suspended(db, m.feeder.id):
-                    status, reason = "suspended", "the operator suspended the market"
+                    status, reason = RunStatus.SUSPENDED, "the operator suspended the market"
                 else:
-                    status, reason = "queued", None
+                    status, reason = RunStatus.QUEUED, None
                 run = new_run(db, m.feeder, "scheduler", now, s.gate_lead_seconds, s.method,
                               s.horizon, t, status, reason)
                 run_id = run.id
         except IntegrityError:  # another process has this interval
             return None
         ctx = {"run_id": run_id, "interval_start": iso(t)}
-        if status != "queued":
+        if status != RunStatus.QUEUED:
             log.warning("interval %s %s: %s", iso(t), status, reason, extra=ctx)
             m.metrics.interval_recorded(status)
             return None
@@ -191,7 +192,7 @@ class Scheduler:
                 s = t - 2 * INTERVAL  # the latest interval that has ended at t's gate
                 ran = db.scalar(select(Run.id).where(
                     Run.feeder_id == m.feeder.id, Run.interval_start == s,
-                    Run.status == "succeeded"))
+                    Run.status == RunStatus.SUCCEEDED))
                 if ran is not None and db.scalar(select(Measurement.id).where(
                         Measurement.feeder_id == m.feeder.id,
                         Measurement.interval_start == s).limit(1)) is None:

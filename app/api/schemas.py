@@ -22,6 +22,7 @@ from pydantic.fields import FieldInfo
 
 from app.auth import MIN_SECRET_LENGTH
 from app.clock import on_grid
+from app.status import RunStatus
 from app.timestamps import MAX_YEAR, MIN_YEAR, Time
 
 
@@ -442,8 +443,7 @@ class RunOut(BaseModel):
     binding_interval: datetime
     advisory_intervals: list[datetime]
     horizon: int
-    status: Literal["queued", "running", "succeeded", "failed", "missed", "abandoned",
-                    "suspended", "cancelled"] = Field(
+    status: RunStatus = Field(
         description="queued, running; succeeded (prices published, see price_source), failed "
         "(none: the fallback chain ran out), missed (no run before the interval began), "
         "abandoned (still open when its interval ended), suspended (the market was), "

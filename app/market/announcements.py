@@ -13,8 +13,7 @@ from sqlalchemy import Select, func, select
 from sqlalchemy.orm import Session
 
 from app.models import MarketEvent, Run
-
-FINAL = ("succeeded", "failed", "missed", "suspended", "abandoned", "cancelled")
+from app.status import FINAL
 
 
 def announce(db: Session, run: Run, now: datetime) -> None:

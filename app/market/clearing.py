@@ -31,7 +31,7 @@ from app.market.announcements import announce
 from app.market.audit import audit
 from app.market.bounds import Bounds, check_ahead
 from app.market.errors import Conflict, GateClosed, NotFound
-from app.market.gate import CANCELLED, cancelled_runs, gate_open, next_open, run_for
+from app.market.gate import cancelled_runs, gate_open, next_open, run_for
 from app.market.participants import active
 from app.market.settlement import interval_amounts
 from app.market.state import suspended
@@ -43,6 +43,7 @@ from app.models import (
     Run,
     Settlement,
 )
+from app.status import PriceSource, RunStatus
 from app.version import package_version
 from solver.inputs import EmpcInputs
 from solver.mpc import make_solver
@@ -50,7 +51,6 @@ from solver.network import Network
 from solver.results import EmpcResult, json_safe
 
 log = logging.getLogger("dempc.clearing")
-NONE = "none"  # the price source of a run that published no prices
 MAX_PLAN = 288  # the longest horizon a plan can have (a day of intervals)
 
 
@@ -221,14 +221,14 @@ def cancel_run(db: Session, who: Principal, run_id: int, reason: str, now: datet
     run = db.get(Run, run_id)
     if run is None:
         raise NotFound(f"no run {run_id}")
-    if run.status not in ("queued", "running"):
+    if run.status not in (RunStatus.QUEUED, RunStatus.RUNNING):
         raise Conflict(f"run {run_id} is {run.status}: only a queued or running run can be "
                        "cancelled", None, run_id=run_id)
-    run.status, run.price_source, run.finished_at = CANCELLED, NONE, now
+    run.status, run.price_source, run.finished_at = RunStatus.CANCELLED, PriceSource.NONE, now
     run.late = now > run.interval_start
     run.failure_reason = f"cancelled by {who.client_id}: {reason}"
     run.attempts = json_safe(list(run.attempts or []) + [
-        {"step": "cancelled", "status": CANCELLED, "reason": reason}])
+        {"step": "cancelled", "status": RunStatus.CANCELLED, "reason": reason}])
     announce(db, run, now)
     audit(db, who, "run.cancel", f"run/{run.id}", now,
           {"interval_start": iso(run.interval_start), "reason": reason})
@@ -239,7 +239,7 @@ def cancel_run(db: Session, who: Principal, run_id: int, reason: str, now: datet
 
 
 def new_run(db: Session, feeder: Feeder, who: Principal | str, now: datetime, lead_s: float,
-            method: str, horizon: int, t: datetime, status: str = "queued",
+            method: str, horizon: int, t: datetime, status: RunStatus = RunStatus.QUEUED,
             reason: str | None = None) -> Run:
     """The run row of interval t: unique per feeder and interval, so of two processes
     creating it one fails here (IntegrityError) and the interval is cleared once."""
@@ -247,11 +247,11 @@ def new_run(db: Session, feeder: Feeder, who: Principal | str, now: datetime, le
               method=method, late=False, created_at=now,
               requested_by=who if isinstance(who, str) else who.client_id,
               solver_version=solver_version(), failure_reason=reason,
-              finished_at=None if status == "queued" else now,
+              finished_at=None if status == RunStatus.QUEUED else now,
               settings={"method": method, "horizon": horizon, "gate_lead_seconds": lead_s})
     db.add(run)
     db.flush()
-    if status != "queued":  # missed or suspended: final at once
+    if status != RunStatus.QUEUED:  # missed or suspended: final at once
         announce(db, run, now)
     return run
 
@@ -264,11 +264,11 @@ def abandon_interrupted(db: Session, feeder_id: str, now: datetime,
     begun: a live process (another replica) gives up on a run at its interval's start, so
     a run still open after that has lost its process; younger ones may be another's."""
     left = list(db.scalars(select(Run).where(Run.feeder_id == feeder_id,
-                                             Run.status.in_(("queued", "running")),
+                                             Run.status.in_((RunStatus.QUEUED, RunStatus.RUNNING)),
                                              Run.interval_start <= now)))
     for r in left:
-        r.status, r.finished_at = "abandoned", now
-        r.failure_reason, r.price_source = reason, NONE
+        r.status, r.finished_at = RunStatus.ABANDONED, now
+        r.failure_reason, r.price_source = reason, PriceSource.NONE
         announce(db, r, now)
         log.warning("run %d (%s) abandoned: %s", r.id, iso(r.interval_start), reason,
                     extra={"run_id": r.id, "interval_start": iso(r.interval_start)})
@@ -306,8 +306,8 @@ def fail_run(factory: sessionmaker[Session], run_id: int, now: datetime, reason:
         run = db.get(Run, run_id)
         if run is None:
             raise NotFound(f"no run {run_id}")
-        if run.status in ("queued", "running"):
-            run.status, run.price_source, run.finished_at = "failed", NONE, now
+        if run.status in (RunStatus.QUEUED, RunStatus.RUNNING):
+            run.status, run.price_source, run.finished_at = RunStatus.FAILED, PriceSource.NONE, now
             run.late = now > run.interval_start
             run.failure_reason = reason[:2000]
             run.attempts = json_safe(list(run.attempts or []) + [
@@ -315,7 +315,7 @@ def fail_run(factory: sessionmaker[Session], run_id: int, now: datetime, reason:
             announce(db, run, now)
             log.error("run %d (%s) failed: %s", run_id, iso(run.interval_start), reason,
                       extra={"run_id": run_id, "interval_start": iso(run.interval_start),
-                             "status": "failed", "price_source": NONE})
+                             "status": RunStatus.FAILED, "price_source": PriceSource.NONE})
     return run
 
 
@@ -326,12 +326,12 @@ def _execute_run(factory: sessionmaker[Session], engine: ClearingEngine, run_id:
         run = db.get(Run, run_id)
         if run is None:
             raise NotFound(f"no run {run_id}")
-        if run.status != "queued":  # cancelled or ended by the clock before it began
+        if run.status != RunStatus.QUEUED:  # cancelled or ended by the clock before it began
             log.warning("run %d is %s: not started", run_id, run.status,
                         extra={"run_id": run_id})
             return run
         started = clock.now()
-        run.status, run.started_at = "running", started
+        run.status, run.started_at = RunStatus.RUNNING, started
         participants = active(db, feeder)
         run.inputs = run_inputs.resolve(db, feeder, participants, run.interval_start,
                                         run.horizon, started)
@@ -380,7 +380,7 @@ def _execute_run(factory: sessionmaker[Session], engine: ClearingEngine, run_id:
     with factory() as db, db.begin():
         run = db.get(Run, run_id)
         assert run is not None
-        if run.status != "running":  # abandoned meanwhile (its process was taken for dead)
+        if run.status != RunStatus.RUNNING:  # abandoned meanwhile (its process was taken for dead)
             log.warning("run %d (%s) was marked %s while it solved: its result is dropped",
                         run_id, iso(t), run.status, extra=ctx)
             return run
@@ -395,17 +395,17 @@ def _execute_run(factory: sessionmaker[Session], engine: ClearingEngine, run_id:
             run.history = json_safe(list(result.history))
         if result is not None and result.ok:
             persist_results(db, feeder, run, rec, net, result)
-            run.status, run.price_source = "succeeded", result.method
+            run.status, run.price_source = RunStatus.SUCCEEDED, result.method
         else:
             prev = shift_previous_plan(db, feeder, run, rec)
             if prev is not None:
                 attempts.append({"step": "previous_plan", "status": "optimal",
                                  "reason": None, "from_run_id": prev.id})
-                run.status, run.price_source = "succeeded", "previous_plan"
+                run.status, run.price_source = RunStatus.SUCCEEDED, PriceSource.PREVIOUS_PLAN
             else:
                 attempts.append({"step": "previous_plan", "status": "unavailable",
                                  "reason": "no earlier run's plan covers this interval"})
-                run.status, run.price_source = "failed", NONE
+                run.status, run.price_source = RunStatus.FAILED, PriceSource.NONE
                 run.failure_reason = "; ".join(a["reason"] for a in attempts if a["reason"])
         run.attempts = json_safe(attempts)
         finished = clock.now()
@@ -452,7 +452,7 @@ def shift_previous_plan(db: Session, feeder: Feeder, run: Run, rec: dict[str, An
     no binding price) once the last solved plan runs out. None if no plan covers t."""
     t0 = run.interval_start
     prev = db.scalar(select(Run).join(BusResult, BusResult.run_id == Run.id).where(
-        Run.feeder_id == feeder.id, Run.status == "succeeded", Run.interval_start < t0,
+        Run.feeder_id == feeder.id, Run.status == RunStatus.SUCCEEDED, Run.interval_start < t0,
         Run.interval_start > t0 - MAX_PLAN * INTERVAL, BusResult.interval_start == t0,
     ).order_by(Run.interval_start.desc()).limit(1))
     if prev is None:

@@ -16,24 +16,22 @@ from sqlalchemy.orm import Session
 
 from app.clock import INTERVAL, floor_grid
 from app.models import Run
+from app.status import RunStatus
 
 
 def gate_time(t: datetime, lead_s: float) -> datetime:
     return t - timedelta(seconds=lead_s)
 
 
-CANCELLED = "cancelled"  # a run the operator cancelled: its interval can be run again
-
-
 def run_for(db: Session, feeder_id: str, t: datetime) -> Run | None:
     """Interval t's run (a cancelled one does not count)."""
     return db.scalar(select(Run).where(Run.feeder_id == feeder_id, Run.interval_start == t,
-                                       Run.status != CANCELLED))
+                                       Run.status != RunStatus.CANCELLED))
 
 
 def cancelled_runs(db: Session, feeder_id: str, t: datetime) -> list[Run]:
     return list(db.scalars(select(Run).where(
-        Run.feeder_id == feeder_id, Run.interval_start == t, Run.status == CANCELLED)))
+        Run.feeder_id == feeder_id, Run.interval_start == t, Run.status == RunStatus.CANCELLED)))
 
 
 def gate_open(db: Session, feeder_id: str, t: datetime, now: datetime, lead_s: float) -> bool:
@@ -48,7 +46,7 @@ def closed(db: Session, feeder_id: str, ts: list[datetime], now: datetime, lead_
     if rest:
         out |= set(db.scalars(select(Run.interval_start).where(
             Run.feeder_id == feeder_id, Run.interval_start.in_(rest),
-            Run.status != CANCELLED)))
+            Run.status != RunStatus.CANCELLED)))
     return out
 
 
@@ -69,7 +67,7 @@ def next_open(db: Session, feeder_id: str, now: datetime, lead_s: float,
     t = next_open_interval(now, lead_s)
     last = None if max_ahead is None else now + max_ahead
     q = select(Run.interval_start).where(Run.feeder_id == feeder_id, Run.interval_start >= t,
-                                         Run.status != CANCELLED)
+                                         Run.status != RunStatus.CANCELLED)
     if last is not None:
         q = q.where(Run.interval_start <= last)
     taken = set(db.scalars(q))

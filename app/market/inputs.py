@@ -35,6 +35,7 @@ from app.models import (
     Run,
     WholesalePrice,
 )
+from app.status import RunStatus
 from solver.inputs import EmpcInputs
 from solver.network import Network
 
@@ -154,7 +155,7 @@ def _state(db: Session, feeder: Feeder, t: datetime, as_of: datetime) -> dict[st
         Measurement.feeder_id == feeder.id, Measurement.interval_start <= prev,
         Measurement.created_at <= as_of,
     ).order_by(Measurement.interval_start.desc(), Measurement.id.desc()).limit(1))
-    runs_q = select(Run).where(Run.feeder_id == feeder.id, Run.status == "succeeded",
+    runs_q = select(Run).where(Run.feeder_id == feeder.id, Run.status == RunStatus.SUCCEEDED,
                                Run.interval_start <= prev)
     if m is not None:
         x = {b: float(m.energy_state_pu_h[str(b)]) for b in buses}

@@ -19,6 +19,7 @@ from app.feeder import Feeder
 from app.market import inputs as run_inputs
 from app.market.errors import Invalid, NotFound
 from app.models import BusResult, ClearedVirtualGeneration, Run
+from app.status import PriceSource, RunStatus
 from solver.mpc import make_solver
 
 
@@ -31,9 +32,9 @@ def rerun(db: Session, feeder: Feeder, run_id: int, method: str | None = None
     run = db.get(Run, run_id)
     if run is None or run.feeder_id != feeder.id:
         raise NotFound(f"no run {run_id}")
-    if run.status != "succeeded":
+    if run.status != RunStatus.SUCCEEDED:
         raise Invalid(f"run {run_id} ({run.status}) has no stored prices to compare with")
-    if run.price_source == "previous_plan":
+    if run.price_source == PriceSource.PREVIOUS_PLAN:
         raise Invalid(f"run {run_id}'s prices are the previous run's plan shifted "
                       "(price_source previous_plan), not a solve of its inputs: there is "
                       "nothing to reproduce")

@@ -14,7 +14,6 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, load_only
 
 from app.clock import INTERVAL
-from app.market.announcements import FINAL
 from app.models import (
     BusResult,
     ClearedVirtualGeneration,
@@ -22,9 +21,10 @@ from app.models import (
     IntervalResult,
     Run,
 )
+from app.status import FINAL, RunStatus
 
 MAX_HORIZON = 288
-# A run in any final state (announcements.FINAL) for an interval that an earlier plan covers
+# A run in any final state (app.status.FINAL) for an interval that an earlier plan covers
 # makes that plan's numbers stale there unless it succeeded (a newer run failed, or no run
 # could clear it: missed, abandoned, cancelled, or the market suspended).
 
@@ -42,7 +42,7 @@ def sources(db: Session, feeder_id: str, start: datetime, end: datetime,
     run's own numbers for each interval it solved)."""
     if run_id is not None:
         r = db.get(Run, run_id)
-        if r is None or r.feeder_id != feeder_id or r.status != "succeeded":
+        if r is None or r.feeder_id != feeder_id or r.status != RunStatus.SUCCEEDED:
             return {}
         ts = [r.interval_start + k * INTERVAL for k in range(r.horizon)]
         return {t: Source(r, k == 0, False) for k, t in enumerate(ts) if start <= t < end}
@@ -61,7 +61,7 @@ def sources(db: Session, feeder_id: str, start: datetime, end: datetime,
             if not start <= t < end:
                 continue
             newest_any[t] = r
-            if r.status == "succeeded":
+            if r.status == RunStatus.SUCCEEDED:
                 out[t] = Source(r, k == 0, False)
     for t, s in list(out.items()):
         newer = newest_any[t]

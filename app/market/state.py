@@ -15,10 +15,11 @@ from app.clock import iso
 from app.market.audit import audit
 from app.market.errors import Conflict
 from app.models import MarketState, Run
+from app.status import RunStatus
 
 # The runs that were meant to publish prices: each either did so by its own method, or fell
 # back (a centralized solve, the previous plan) or failed (no prices).
-_CLEARING = ("succeeded", "failed", "abandoned")
+_CLEARING = (RunStatus.SUCCEEDED, RunStatus.FAILED, RunStatus.ABANDONED)
 HEALTH_WINDOW = 288  # at most a day of runs is looked back over
 
 
@@ -56,7 +57,7 @@ class Health:
 
 
 def _fell_back(r: Run) -> bool:
-    return r.status != "succeeded" or r.price_source != r.method
+    return r.status != RunStatus.SUCCEEDED or r.price_source != r.method
 
 
 def health(db: Session, feeder_id: str, threshold: int) -> Health:
@@ -75,7 +76,7 @@ def health(db: Session, feeder_id: str, threshold: int) -> Health:
     if len(row) < threshold or not row:
         return Health(False, len(row), row[-1].interval_start if row else None, None)
     last = row[0]
-    what = (f"prices from {last.price_source}" if last.status == "succeeded"
+    what = (f"prices from {last.price_source}" if last.status == RunStatus.SUCCEEDED
             else f"{last.status}, no prices")
     reason = (f"{len(row)} runs in a row without the {last.method} method's own prices "
               f"since {iso(row[-1].interval_start)}; the latest, run {last.id} "

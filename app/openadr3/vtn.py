@@ -58,6 +58,7 @@ from app.openadr3.schemas import (
     ValuesMap,
     Ven,
 )
+from app.status import RunStatus
 
 MARKET_INTERVAL = "x-DEMPC_MARKET_INTERVAL"  # BINDING | ADVISORY
 PT5M = "PT5M"
@@ -173,7 +174,7 @@ def events(db: Session, feeder: Feeder, who: Principal, program: str | None,
     if wanted is not None:
         buses = wanted if buses is None else buses & wanted
     q = (select(BusResult.run_id, BusResult.bus).join(Run, Run.id == BusResult.run_id)
-         .where(Run.feeder_id == feeder.id, Run.status == "succeeded").distinct())
+         .where(Run.feeder_id == feeder.id, Run.status == RunStatus.SUCCEEDED).distinct())
     if buses is not None:
         q = q.where(BusResult.bus.in_(sorted(buses)))
     q = q.order_by(BusResult.run_id.desc(), BusResult.bus).offset(skip).limit(limit)
@@ -188,7 +189,7 @@ def event(db: Session, feeder: Feeder, who: Principal, eid: str) -> Event:
     buses = visible_buses(db, who)
     run = db.get(Run, run_id)
     visible = (buses is None or bus in buses) and run is not None and \
-        run.feeder_id == feeder.id and run.status == "succeeded"
+        run.feeder_id == feeder.id and run.status == RunStatus.SUCCEEDED
     found = _events_of(db, feeder, [(run_id, bus)]) if visible else []
     if not found:
         raise NotFound(f"no event {eid!r}")

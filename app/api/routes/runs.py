@@ -28,6 +28,7 @@ from app.market.bounds import Bounds
 from app.market.clearing import cancel_run, request_run
 from app.market.errors import Conflict, NotFound
 from app.models import Run
+from app.status import RunStatus
 
 router = APIRouter(tags=["runs"])
 
@@ -107,9 +108,7 @@ def _conflict(market: MarketDep, run_id: int | None, exc: Conflict) -> JSONRespo
 def listing(db: DbDep, market: MarketDep, who: PrincipalDep,
             start: Annotated[Time | None, Query()] = None,
             end: Annotated[Time | None, Query()] = None,
-            status: Annotated[str | None, Query(
-                pattern="^(queued|running|succeeded|failed|missed|abandoned|suspended|"
-                "cancelled)$")] = None,
+            status: RunStatus | None = None,
             limit: Annotated[int, Query(ge=1, le=1000)] = 100,
             cursor: str | None = None) -> Page[RunOut]:
     q = select(Run).where(Run.feeder_id == market.feeder.id)

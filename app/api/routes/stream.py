@@ -34,6 +34,7 @@ from app.market import announcements
 from app.market.state import Health, health
 from app.models import BusResult, ClearedVirtualGeneration, Participant, Run
 from app.runtime import Market
+from app.status import RunStatus
 
 router = APIRouter(tags=["stream"])
 POLL_S = 0.5  # how often the outbox is read (any process may have written it)
@@ -144,7 +145,7 @@ def _next(market: Market, who: Principal, cursor: Cursor) -> list[ServerSentEven
                 cursor.health = now
             out.append(ServerSentEvent(event="run", id=str(i), data=_run(r, tz) | {
                 "health": now, "health_reason": h.reason}))
-        elif p is not None and r.status == "succeeded":
+        elif p is not None and r.status == RunStatus.SUCCEEDED:
             out.extend(_for_participant(market, p, r, str(i)))
     return out
 

@@ -1,0 +1,29 @@
+"""A run's status and where its prices came from: one definition each (docs/market.md, "Run
+status"). String enums: stored, compared and serialized as their values."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+
+class RunStatus(StrEnum):
+    QUEUED = "queued"  # created at its gate, waiting for the solver thread
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"  # prices published (see its price source)
+    FAILED = "failed"  # the fallback chain ran out, or the run raised: no prices
+    MISSED = "missed"  # no run before the interval began (the service was down)
+    ABANDONED = "abandoned"  # still open when its interval ended
+    SUSPENDED = "suspended"  # the operator had suspended the market
+    CANCELLED = "cancelled"  # by the operator; a later run of its interval supersedes it
+
+
+OPEN = (RunStatus.QUEUED, RunStatus.RUNNING)
+FINAL = tuple(s for s in RunStatus if s not in OPEN)
+
+
+class PriceSource(StrEnum):
+    ALADIN = "aladin"  # the market's method (DEMPC_METHOD), or a fallback to ...
+    CENTRALIZED = "centralized"
+    ADMM = "admm"
+    PREVIOUS_PLAN = "previous_plan"  # the previous run's plan, shifted one interval
+    NONE = "none"  # the run published no prices
