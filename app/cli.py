@@ -415,12 +415,13 @@ def _settings(**fixed: Any) -> Settings:
 def _check_market(s: Settings) -> None:
     """Check first what ``open_market`` refuses only after migrating the database (and
     logging that), so a bad setting is the only line on stderr."""
+    from app.auth import MIN_SECRET_LENGTH
     from app.market.clearing import ClearingEngine
 
     secret = s.operator_client_secret
-    if s.operator_client_id and secret and len(secret) < 16:
-        _bad_setting(f"DEMPC_OPERATOR_CLIENT_SECRET: needs at least 16 characters (it has "
-                     f"{len(secret)})")
+    if s.operator_client_id and secret and len(secret) < MIN_SECRET_LENGTH:
+        _bad_setting(f"DEMPC_OPERATOR_CLIENT_SECRET: needs at least {MIN_SECRET_LENGTH} "
+                     f"characters (it has {len(secret)})")
     if s.ray_address and s.method != "centralized":  # where ClearingEngine would connect
         try:
             ClearingEngine._check_reachable(s.ray_address)

@@ -16,7 +16,7 @@ from typing import Any
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.auth import PrincipalCache, RateLimiter, ensure_operator
+from app.auth import MIN_SECRET_LENGTH, PrincipalCache, RateLimiter, ensure_operator
 from app.clock import Clock, WallClock
 from app.db import make_engine, session_factory, transaction, upgrade
 from app.feeder import Feeder, load_feeder
@@ -131,8 +131,9 @@ def open_market(settings: Settings, clock: Clock | None = None) -> Market:
                                           settings.max_concurrent_requests + 12))
     clock = clock or WallClock()
     if settings.operator_client_id and settings.operator_client_secret:
-        if len(settings.operator_client_secret) < 16:
-            raise ValueError("DEMPC_OPERATOR_CLIENT_SECRET needs at least 16 characters")
+        if len(settings.operator_client_secret) < MIN_SECRET_LENGTH:
+            raise ValueError(f"DEMPC_OPERATOR_CLIENT_SECRET needs at least {MIN_SECRET_LENGTH} "
+                             "characters")
         for k in range(3):  # another process starting now may create it first
             try:
                 with transaction(factory) as db:

@@ -33,6 +33,7 @@ from app.market.bounds import Bounds, check_ahead
 from app.market.errors import Conflict, GateClosed, NotFound
 from app.market.gate import cancelled_runs, gate_open, next_open, run_for
 from app.market.participants import active
+from app.market.results import MAX_HORIZON
 from app.market.settlement import interval_amounts
 from app.market.state import suspended
 from app.models import (
@@ -43,7 +44,7 @@ from app.models import (
     Run,
     Settlement,
 )
-from app.status import PriceSource, RunStatus
+from app.status import OPEN, PriceSource, RunStatus
 from app.version import package_version
 from solver.inputs import EmpcInputs
 from solver.mpc import make_solver
@@ -51,7 +52,6 @@ from solver.network import Network
 from solver.results import EmpcResult, json_safe
 
 log = logging.getLogger("dempc.clearing")
-MAX_PLAN = 288  # the longest horizon a plan can have (a day of intervals)
 
 
 def solver_version() -> str:
@@ -221,21 +221,28 @@ def cancel_run(db: Session, who: Principal, run_id: int, reason: str, now: datet
     run = db.get(Run, run_id)
     if run is None:
         raise NotFound(f"no run {run_id}")
-    if run.status not in (RunStatus.QUEUED, RunStatus.RUNNING):
+    if run.status not in OPEN:
         raise Conflict(f"run {run_id} is {run.status}: only a queued or running run can be "
                        "cancelled", None, run_id=run_id)
-    run.status, run.price_source, run.finished_at = RunStatus.CANCELLED, PriceSource.NONE, now
-    run.late = now > run.interval_start
-    run.failure_reason = f"cancelled by {who.client_id}: {reason}"
-    run.attempts = json_safe(list(run.attempts or []) + [
-        {"step": "cancelled", "status": RunStatus.CANCELLED, "reason": reason}])
-    announce(db, run, now)
+    _end_open(db, run, RunStatus.CANCELLED, f"cancelled by {who.client_id}: {reason}", now,
+              {"step": "cancelled", "status": RunStatus.CANCELLED, "reason": reason})
     audit(db, who, "run.cancel", f"run/{run.id}", now,
           {"interval_start": iso(run.interval_start), "reason": reason})
     log.warning("run %d (%s) cancelled by %s: %s", run.id, iso(run.interval_start),
                 who.client_id, reason, extra={"run_id": run.id,
                                               "interval_start": iso(run.interval_start)})
     return run
+
+
+def _end_open(db: Session, run: Run, status: RunStatus, reason: str, now: datetime,
+              attempt: dict[str, Any]) -> None:
+    """End an open run without prices: ``status``, price source none, ``reason`` stored,
+    ``attempt`` the last step of its chain, announced."""
+    run.status, run.price_source, run.finished_at = status, PriceSource.NONE, now
+    run.late = now > run.interval_start
+    run.failure_reason = reason
+    run.attempts = json_safe(list(run.attempts or []) + [attempt])
+    announce(db, run, now)
 
 
 def new_run(db: Session, feeder: Feeder, who: Principal | str, now: datetime, lead_s: float,
@@ -264,7 +271,7 @@ def abandon_interrupted(db: Session, feeder_id: str, now: datetime,
     begun: a live process (another replica) gives up on a run at its interval's start, so
     a run still open after that has lost its process; younger ones may be another's."""
     left = list(db.scalars(select(Run).where(Run.feeder_id == feeder_id,
-                                             Run.status.in_((RunStatus.QUEUED, RunStatus.RUNNING)),
+                                             Run.status.in_(OPEN),
                                              Run.interval_start <= now)))
     for r in left:
         r.status, r.finished_at = RunStatus.ABANDONED, now
@@ -306,13 +313,9 @@ def fail_run(factory: sessionmaker[Session], run_id: int, now: datetime, reason:
         run = db.get(Run, run_id)
         if run is None:
             raise NotFound(f"no run {run_id}")
-        if run.status in (RunStatus.QUEUED, RunStatus.RUNNING):
-            run.status, run.price_source, run.finished_at = RunStatus.FAILED, PriceSource.NONE, now
-            run.late = now > run.interval_start
-            run.failure_reason = reason[:2000]
-            run.attempts = json_safe(list(run.attempts or []) + [
-                {"step": "error", "status": "error", "reason": reason[:2000]}])
-            announce(db, run, now)
+        if run.status in OPEN:
+            _end_open(db, run, RunStatus.FAILED, reason[:2000], now,
+                      {"step": "error", "status": "error", "reason": reason[:2000]})
             log.error("run %d (%s) failed: %s", run_id, iso(run.interval_start), reason,
                       extra={"run_id": run_id, "interval_start": iso(run.interval_start),
                              "status": RunStatus.FAILED, "price_source": PriceSource.NONE})
@@ -453,15 +456,14 @@ def shift_previous_plan(db: Session, feeder: Feeder, run: Run, rec: dict[str, An
     t0 = run.interval_start
     prev = db.scalar(select(Run).join(BusResult, BusResult.run_id == Run.id).where(
         Run.feeder_id == feeder.id, Run.status == RunStatus.SUCCEEDED, Run.interval_start < t0,
-        Run.interval_start > t0 - MAX_PLAN * INTERVAL, BusResult.interval_start == t0,
+        Run.interval_start > t0 - MAX_HORIZON * INTERVAL, BusResult.interval_start == t0,
     ).order_by(Run.interval_start.desc()).limit(1))
     if prev is None:
         return None
-    covered = set(db.scalars(select(IntervalResult.interval_start).where(
-        IntervalResult.run_id == prev.id)))
     bids = {(b["interval_start"], b["participant_id"]): b for b in rec["bids"]}
     for k, t in enumerate(intervals(t0, run.horizon)):
-        if t not in covered:
+        tot = db.get(IntervalResult, (prev.id, t))
+        if tot is None:
             break  # the plan ends here: the rest of the horizon has no numbers
         binding = k == 0
         for r in db.scalars(select(BusResult).where(BusResult.run_id == prev.id,
@@ -475,11 +477,9 @@ def shift_previous_plan(db: Session, feeder: Feeder, run: Run, rec: dict[str, An
             db.add(GeneratorResult(run_id=run.id, interval_start=t, generator=g.generator,
                                    bus=g.bus, binding=binding, pg_mw=g.pg_mw,
                                    qg_mvar=g.qg_mvar))
-        tot = db.get(IntervalResult, (prev.id, t))
-        if tot is not None:
-            db.add(IntervalResult(run_id=run.id, interval_start=t, binding=binding,
-                                  losses_mw=tot.losses_mw, demand_mw=tot.demand_mw,
-                                  virtual_generation_mw=tot.virtual_generation_mw))
+        db.add(IntervalResult(run_id=run.id, interval_start=t, binding=binding,
+                              losses_mw=tot.losses_mw, demand_mw=tot.demand_mw,
+                              virtual_generation_mw=tot.virtual_generation_mw))
         for v in db.scalars(select(ClearedVirtualGeneration).where(
                 ClearedVirtualGeneration.run_id == prev.id,
                 ClearedVirtualGeneration.interval_start == t)):

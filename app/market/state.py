@@ -55,6 +55,15 @@ class Health:
     since: datetime | None  # the binding interval of the first of them
     reason: str | None  # why (null when healthy)
 
+    @property
+    def state(self) -> str:
+        return "degraded" if self.degraded else "ok"
+
+    @property
+    def degraded_since(self) -> datetime | None:
+        """``since`` while degraded (a shorter run of fallbacks has none to show)."""
+        return self.since if self.degraded else None
+
 
 def _fell_back(r: Run) -> bool:
     return r.status != RunStatus.SUCCEEDED or r.price_source != r.method

@@ -101,12 +101,12 @@ def _out(market: MarketDep, db: DbDep) -> MarketOut:
     s = svc.state(db, market.feeder.id)
     nxt = _next_open(market, db, market.clock.now())
     h = svc.health(db, market.feeder.id, market.settings.degraded_after_fallbacks)
-    since = h.since if h.degraded else None
+    since = h.degraded_since
     return MarketOut(feeder_id=market.feeder.id, suspended=bool(s and s.suspended),
                      reason=s.reason if s else None, changed_at=s.changed_at if s else None,
                      changed_by=s.changed_by if s else None, next_open_interval=nxt,
                      next_open_interval_local=local(nxt, market.feeder.tz),
-                     health="degraded" if h.degraded else "ok", health_reason=h.reason,
+                     health=h.state, health_reason=h.reason,
                      fallbacks_in_a_row=h.fallbacks_in_a_row, degraded_since=since,
                      degraded_since_local=local(since, market.feeder.tz))
 

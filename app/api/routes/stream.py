@@ -86,9 +86,9 @@ def _health(market: Market, db: Session) -> Health:
 
 
 def _market_event(h: Health, tz: Any) -> ServerSentEvent:
-    since = h.since if h.degraded else None
+    since = h.degraded_since
     return ServerSentEvent(event="market", data={
-        "health": "degraded" if h.degraded else "ok", "reason": h.reason,
+        "health": h.state, "reason": h.reason,
         "fallbacks_in_a_row": h.fallbacks_in_a_row, "since": iso(since) if since else None,
         "since_local": local(since, tz).isoformat() if since else None})
 
@@ -139,7 +139,7 @@ def _next(market: Market, who: Principal, cursor: Cursor) -> list[ServerSentEven
     for i in taken:
         _, r = by_id[i]
         if h is not None:
-            now = "degraded" if h.degraded else "ok"
+            now = h.state
             if now != cursor.health:
                 out.append(_market_event(h, tz))
                 cursor.health = now
@@ -161,7 +161,7 @@ def _start(market: Market, who: Principal, last_event_id: str | None
         h = _health(market, db) if who.is_operator else None
     if h is None or not h.degraded:
         return cursor, []
-    cursor.health = "degraded"
+    cursor.health = h.state
     return cursor, [_market_event(h, market.feeder.tz)]
 
 
