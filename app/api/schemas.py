@@ -91,7 +91,7 @@ def decode_cursor(cursor: str | None) -> int:
 # a participant at bus 6 bidding for 11:00 EDT on the shipped day, its run and settlement.
 # FastAPI leaves every null out of the document (examples included), so a field that an
 # example has as null must not be required, or the example would not fit its schema
-# (tests/test_openapi.py checks that every example fits).
+# (tests/app/api/test_openapi.py checks that every example fits).
 
 _T0, _T0_LOCAL = "2026-07-15T15:00:00Z", "2026-07-15T11:00:00-04:00"
 _NOW = "2026-07-15T14:52:03Z"

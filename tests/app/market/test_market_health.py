@@ -5,7 +5,7 @@ announces each change of health as a ``market`` event, and the dashboard has a b
 
 The fallbacks: a 20 MW forecast at bus 6 (more than the substation imports) makes the
 centralized method's interval infeasible, so each such run falls back to the previous plan
-(as in ``tests/test_run_integrity.py``)."""
+(as in ``tests/app/market/test_run_integrity.py``)."""
 
 from __future__ import annotations
 
@@ -211,7 +211,7 @@ def test_the_operators_stream_announces_degraded_and_healthy_again(tmp_path: Pat
 
 def test_the_dashboard_has_a_banner_for_a_degraded_market(tmp_path: Path) -> None:
     """The page has the (hidden) banner; its script fills it from GET /v1/market and the
-    stream's ``market`` and ``run`` events (tests/test_browser.py sees it shown)."""
+    stream's ``market`` and ``run`` events (tests/system/test_browser.py sees it shown)."""
     with market_client(tmp_path, **FAST) as m:
         m.client.cookies.clear()
         form = m.client.get("/login")

@@ -36,7 +36,7 @@ from pydantic import ValidationError
 from app.clock import SetClock, iso
 from app.settings import Settings
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 AREAS = 2  # lebanon13's control areas: one AreaAgent actor each
 
 

@@ -964,7 +964,7 @@ def api_schema(fuzz: Fuzz) -> Any:
 def _operations() -> list[tuple[str, str]]:
     """Every operation of the OpenAPI document (the routers on a bare app: no database),
     the ones that take the fuzzer's participant or the market away last. Not the event
-    stream: its answer never ends while the market runs (tests/test_stream_metrics.py
+    stream: its answer never ends while the market runs (tests/app/api/test_stream_metrics.py
     drives it over a real connection, bad tokens and headers included)."""
     from fastapi import FastAPI
 

@@ -45,7 +45,7 @@ from sqlalchemy.pool import NullPool
 
 from app.settings import Settings
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 DOCKERFILE = REPO / "docker" / "Dockerfile"
 COMPOSE = REPO / "docker" / "compose.yaml"
 OPERATOR_ID, OPERATOR_SECRET = "operator", "container-test-secret-0123456789"
