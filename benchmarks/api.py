@@ -115,9 +115,9 @@ def bench_app() -> Any:
 # included) and uvicorn.run with log_config=None and uvicorn's defaults otherwise.
 SERVE = """
 import uvicorn
-from app.cli import _service_logging
+from app.cli.service import service_logging
 from benchmarks.api import bench_app
-_service_logging()
+service_logging()
 uvicorn.run(bench_app(), host="127.0.0.1", port=0, log_config=None)
 """
 

@@ -330,7 +330,7 @@ def test_a_ray_address_alone_means_executor_ray(monkeypatch):
 def test_executor_ray_without_ray_is_refused_at_start_up(monkeypatch, capsys):
     import typer
 
-    from app.cli import _settings
+    from app.cli.service import settings_from_env as _settings
 
     monkeypatch.setattr("app.settings.find_spec", lambda name: None)  # Ray not installed
     monkeypatch.delenv("DEMPC_RAY_ADDRESS", raising=False)
