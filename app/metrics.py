@@ -12,7 +12,7 @@ from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, disable_created_metrics
 
-from app.status import PriceSource, RunStatus
+from app.enums import PriceSource, RunStatus
 
 disable_created_metrics()  # no *_created series: they double what is exported
 

@@ -30,6 +30,8 @@ from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.types import TypeDecorator
 
+from app.enums import ParticipantKind
+
 
 class UtcDateTime(TypeDecorator[datetime]):
     """Aware UTC datetimes on every backend (SQLite keeps no offset)."""
@@ -86,7 +88,7 @@ class Participant(Base):
     feeder_id: Mapped[str] = mapped_column(String(100), index=True)
     name: Mapped[str] = mapped_column(String(200))
     bus: Mapped[int] = mapped_column(Integer)  # the case's bus number
-    kind: Mapped[str] = mapped_column(String(40), default="flexible_load")
+    kind: Mapped[str] = mapped_column(String(40), default=ParticipantKind.FLEXIBLE_LOAD)
     enabled: Mapped[bool] = mapped_column(Boolean, default=True)
     created_at: Mapped[datetime] = mapped_column(UtcDateTime)
     disabled_at: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)

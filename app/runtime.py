@@ -19,13 +19,13 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.auth import MIN_SECRET_LENGTH, PrincipalCache, RateLimiter, ensure_operator
 from app.clock import Clock, WallClock
 from app.db import make_engine, session_factory, transaction, upgrade
+from app.enums import RunStatus
 from app.feeder import Feeder, load_feeder
 from app.market.clearing import ClearingEngine, abandon_interrupted, execute_run
 from app.metrics import Metrics
 from app.models import Run
 from app.openadr3.notify import Notifier
 from app.settings import Settings
-from app.status import RunStatus
 
 log = logging.getLogger("dempc.service")
 

@@ -26,6 +26,7 @@ from sqlalchemy.exc import IntegrityError
 
 from app.clock import INTERVAL, ReplayClock, SetClock, floor_grid, iso
 from app.db import transaction
+from app.enums import RunStatus
 from app.market.bids import bid_for
 from app.market.clearing import abandon_interrupted, new_run
 from app.market.gate import gate_time
@@ -33,7 +34,6 @@ from app.market.participants import active
 from app.market.state import suspended
 from app.models import Forecast, Measurement, Run, WholesalePrice
 from app.runtime import Market
-from app.status import RunStatus
 
 log = logging.getLogger("dempc.scheduler")
 MAX_MISSED = 288  # at most a day of missed intervals is recorded after a long outage

@@ -22,7 +22,7 @@ from pydantic.fields import FieldInfo
 
 from app.auth import MIN_SECRET_LENGTH
 from app.clock import on_grid
-from app.status import RunStatus
+from app.enums import ParticipantKind, RunStatus
 from app.timestamps import MAX_YEAR, MIN_YEAR, Time
 
 
@@ -163,7 +163,7 @@ class ParticipantIn(Strict):
     name: str = Field(min_length=1, max_length=200, pattern=r"^[^\x00-\x1f\x7f]+$",
                       examples=["Lebanon High School"], description="No control characters")
     bus: BodyId = Field(description="The case's bus number; it must have load", examples=[2])
-    kind: Literal["flexible_load"] = "flexible_load"
+    kind: ParticipantKind = ParticipantKind.FLEXIBLE_LOAD
 
     model_config = ConfigDict(extra="forbid", json_schema_extra={
         "examples": [{"name": "Lebanon High School", "bus": 2, "kind": "flexible_load"}]})
@@ -178,7 +178,7 @@ class ParticipantOut(BaseModel):
     id: int
     name: str
     bus: int
-    kind: Literal["flexible_load"]
+    kind: ParticipantKind
     enabled: bool
     client_id: str
     created_at: datetime

@@ -12,8 +12,8 @@ from datetime import datetime
 from sqlalchemy import Select, func, select
 from sqlalchemy.orm import Session
 
+from app.enums import FINAL
 from app.models import MarketEvent, Run
-from app.status import FINAL
 
 
 def announce(db: Session, run: Run, now: datetime) -> None:

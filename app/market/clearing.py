@@ -25,6 +25,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.auth import Principal
 from app.clock import INTERVAL, Clock, intervals, iso
+from app.enums import OPEN, PriceSource, RunStatus
 from app.feeder import Feeder
 from app.market import inputs as run_inputs
 from app.market.announcements import announce
@@ -44,7 +45,6 @@ from app.models import (
     Run,
     Settlement,
 )
-from app.status import OPEN, PriceSource, RunStatus
 from app.version import package_version
 from solver.inputs import EmpcInputs
 from solver.mpc import make_solver

@@ -15,8 +15,8 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.clock import INTERVAL, floor_grid
+from app.enums import RunStatus
 from app.models import Run
-from app.status import RunStatus
 
 
 def gate_time(t: datetime, lead_s: float) -> datetime:

@@ -24,6 +24,7 @@ from sqlalchemy import or_, select
 from sqlalchemy.orm import Session
 
 from app.clock import DT_H, INTERVAL, intervals, iso
+from app.enums import RunStatus
 from app.feeder import Feeder
 from app.market.bids import bid_for
 from app.models import (
@@ -35,7 +36,6 @@ from app.models import (
     Run,
     WholesalePrice,
 )
-from app.status import RunStatus
 from solver.inputs import EmpcInputs
 from solver.network import Network
 

@@ -17,20 +17,20 @@ from app.auth import (
     rotate_secret,
     secret_matches,
 )
+from app.enums import ParticipantKind
 from app.feeder import Feeder
 from app.market.audit import audit
 from app.market.errors import Forbidden, Invalid, NotFound
 from app.models import Client, Participant
-
-KINDS = ("flexible_load",)
 
 
 def register(db: Session, feeder: Feeder, actor: Principal, name: str, bus: int, kind: str,
              now: datetime) -> tuple[Participant, Client, str]:
     """A new participant with its client credentials; returns the secret (shown once)."""
     check_bus(feeder, bus)
-    if kind not in KINDS:
-        raise Invalid(f"kind must be one of {', '.join(KINDS)}", "/kind")
+    kinds = [k.value for k in ParticipantKind]
+    if kind not in kinds:
+        raise Invalid(f"kind must be one of {', '.join(kinds)}", "/kind")
     p = Participant(feeder_id=feeder.id, name=name, bus=bus, kind=kind, enabled=True,
                     created_at=now)
     db.add(p)

@@ -15,11 +15,11 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.clock import intervals, iso
+from app.enums import PriceSource, RunStatus
 from app.feeder import Feeder
 from app.market import inputs as run_inputs
 from app.market.errors import Invalid, NotFound
 from app.models import BusResult, ClearedVirtualGeneration, Run
-from app.status import PriceSource, RunStatus
 from solver.mpc import make_solver
 
 

@@ -14,6 +14,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, load_only
 
 from app.clock import INTERVAL
+from app.enums import FINAL, RunStatus
 from app.models import (
     BusResult,
     ClearedVirtualGeneration,
@@ -21,10 +22,9 @@ from app.models import (
     IntervalResult,
     Run,
 )
-from app.status import FINAL, RunStatus
 
 MAX_HORIZON = 288
-# A run in any final state (app.status.FINAL) for an interval that an earlier plan covers
+# A run in any final state (app.enums.FINAL) for an interval that an earlier plan covers
 # makes that plan's numbers stale there unless it succeeded (a newer run failed, or no run
 # could clear it: missed, abandoned, cancelled, or the market suspended).
 

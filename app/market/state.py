@@ -12,10 +12,10 @@ from sqlalchemy.orm import Session, load_only
 
 from app.auth import Principal
 from app.clock import iso
+from app.enums import RunStatus
 from app.market.audit import audit
 from app.market.errors import Conflict
 from app.models import MarketState, Run
-from app.status import RunStatus
 
 # The runs that were meant to publish prices: each either did so by its own method, or fell
 # back (a centralized solve, the previous plan) or failed (no prices).

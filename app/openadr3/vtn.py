@@ -30,6 +30,7 @@ from sqlalchemy.orm import Session
 
 from app.auth import Principal
 from app.clock import INTERVAL, on_grid
+from app.enums import RunStatus
 from app.feeder import Feeder
 from app.market.bounds import Bounds, check_usage
 from app.market.errors import Forbidden, Invalid, NotFound
@@ -58,7 +59,6 @@ from app.openadr3.schemas import (
     ValuesMap,
     Ven,
 )
-from app.status import RunStatus
 
 MARKET_INTERVAL = "x-DEMPC_MARKET_INTERVAL"  # BINDING | ADVISORY
 PT5M = "PT5M"

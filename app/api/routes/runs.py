@@ -24,11 +24,11 @@ from app.api.schemas import (
 )
 from app.clock import intervals
 from app.db import transaction
+from app.enums import RunStatus
 from app.market.bounds import Bounds
 from app.market.clearing import cancel_run, request_run
 from app.market.errors import Conflict, NotFound
 from app.models import Run
-from app.status import RunStatus
 
 router = APIRouter(tags=["runs"])
 

@@ -30,11 +30,11 @@ from app.api.common import AUTH_ERRORS, errors, local
 from app.api.deps import MarketDep, PrincipalDep, lookup_principal
 from app.auth import AuthError, Principal
 from app.clock import iso
+from app.enums import RunStatus
 from app.market import announcements
 from app.market.state import Health, health
 from app.models import BusResult, ClearedVirtualGeneration, Participant, Run
 from app.runtime import Market
-from app.status import RunStatus
 
 router = APIRouter(tags=["stream"])
 POLL_S = 0.5  # how often the outbox is read (any process may have written it)

@@ -1,5 +1,6 @@
-"""A run's status and where its prices came from: one definition each (docs/market.md, "Run
-status"). String enums: stored, compared and serialized as their values."""
+"""The market's named values, one definition each: a run's status and where its prices came
+from (docs/market.md, "Run status"), a participant's kind. String enums: stored, compared and
+serialized as their values."""
 
 from __future__ import annotations
 
@@ -27,3 +28,7 @@ class PriceSource(StrEnum):
     ADMM = "admm"
     PREVIOUS_PLAN = "previous_plan"  # the previous run's plan, shifted one interval
     NONE = "none"  # the run published no prices
+
+
+class ParticipantKind(StrEnum):
+    FLEXIBLE_LOAD = "flexible_load"  # a load at a bus that bids to reduce (docs/market.md)
