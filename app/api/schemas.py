@@ -688,3 +688,188 @@ ForecastBody = Annotated[Annotated[ForecastIn, Tag("One")]
 WholesalePriceBody = Annotated[Annotated[WholesalePriceIn, Tag("One")]
                                | Annotated[WholesalePriceBatchIn, Tag("Batch")],
                                _one_or_batch("prices")]
+
+
+# ------------------------------------------------------------------------ feeder and overview
+
+class BusOut(BaseModel):
+    bus: int
+    area: int = Field(description="The control area (an ALADIN agent) the bus belongs to")
+    x: float = Field(description="One-line diagram column, from the topology (tidy tree)")
+    y: int = Field(description="One-line diagram row: branches from the substation")
+    parent: int | None = Field(None, description="The bus it hangs from in the diagram's tree")
+    substation: bool
+    load_mw: float = Field(description="The case's nominal load at the bus")
+    pv_mw: float = Field(description="The PV capacity at the bus")
+
+
+class BranchOut(BaseModel):
+    from_bus: int
+    to_bus: int
+    tie_line: bool = Field(description="It joins two control areas")
+
+
+class FeederParticipantOut(BaseModel):
+    participant_id: int
+    name: str
+    bus: int
+
+
+class FeederOut(BaseModel):
+    feeder_id: str
+    base_mva: float
+    areas: list[int]
+    buses: list[BusOut]
+    branches: list[BranchOut]
+    participants: list[FeederParticipantOut] = Field(
+        description="Enabled participants (a participant sees only itself)")
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "feeder_id": "lebanon13", "base_mva": 10.0, "areas": [1, 2],
+        "buses": [{"bus": 0, "area": 1, "x": 1.75, "y": 0, "parent": None,
+                   "substation": True, "load_mw": 0.0, "pv_mw": 0.0},
+                  {"bus": 4, "area": 1, "x": 1.75, "y": 1, "parent": 0,
+                   "substation": False, "load_mw": 0.0, "pv_mw": 0.3}],
+        "branches": [{"from_bus": 0, "to_bus": 4, "tie_line": False},
+                     {"from_bus": 4, "to_bus": 5, "tie_line": True}],
+        "participants": [{"participant_id": 3, "name": "Lebanon High School", "bus": 6}]}]})
+
+
+Series = list[float | None]
+
+
+class OverviewOut(BaseModel):
+    day: date
+    timezone: str
+    start: str = Field(description="The local day's first interval, UTC")
+    end: str = Field(description="The end of the local day, UTC (23 or 25 hours on DST days)")
+    intervals: list[str] = Field(description="Every interval of the day; the series align")
+    run_id: list[int | None] = Field(description="The run published for each (None: none)")
+    binding: list[bool | None] = Field(description="Cleared by its run (else advisory)")
+    stale: list[bool | None] = Field(description="A newer run for the interval failed")
+    buses: list[int]
+    lmp_usd_per_mwh: dict[str, Series] = Field(description="Per bus")
+    vm_pu: dict[str, Series] = Field(description="|V| per bus")
+    demand_mw: Series = Field(description="Load forecast used, before virtual generation")
+    pv_mw: Series = Field(description="PV forecast used")
+    virtual_generation_mw: Series = Field(description="Cleared, all participants")
+    offered_mw: Series = Field(description="Offered by the bids, after the bus share")
+    net_load_mw: Series = Field(description="demand - PV - virtual generation")
+    import_mw: Series = Field(description="The substation's import")
+    other_generation_mw: Series = Field(description="Every generator but the substation")
+    losses_mw: Series
+    storage_mw: Series = Field(description="Taken in by the buses' energy states (the P state "
+                               "equation's (x[k+1] - x[k]) / dT); import + other generation = "
+                               "net load + losses + storage")
+    wholesale_usd_per_mwh: Series = Field(description="The substation's price used")
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "day": "2026-07-15", "timezone": "America/New_York", "start": "2026-07-15T04:00:00Z",
+        "end": "2026-07-16T04:00:00Z",
+        "intervals": ["2026-07-15T15:00:00Z", "2026-07-15T15:05:00Z"],
+        "run_id": [42, None], "binding": [True, None], "stale": [False, None],
+        "buses": [0, 6], "lmp_usd_per_mwh": {"0": [41.2, None], "6": [44.9, None]},
+        "vm_pu": {"0": [1.0, None], "6": [0.981, None]}, "demand_mw": [3.91, None],
+        "pv_mw": [0.62, None], "virtual_generation_mw": [0.12, None],
+        "offered_mw": [0.7, None], "net_load_mw": [3.17, None], "import_mw": [3.22, None],
+        "other_generation_mw": [0.0, None], "losses_mw": [0.05, None],
+        "storage_mw": [0.0, None],
+        "wholesale_usd_per_mwh": [41.2, None]}]})
+
+
+# ------------------------------------------------------------------------ audit
+
+class AuditOut(BaseModel):
+    id: int
+    at: datetime
+    actor: str
+    action: str
+    subject: str | None
+    detail: dict[str, Any] | None
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "id": 1, "at": "2026-07-15T14:40:12Z", "actor": "operator",
+        "action": "participant.register", "subject": "participant/3",
+        "detail": {"name": "Lebanon High School", "bus": 6,
+                   "client_id": "participant-3-3fa2c9d1"}}]})
+
+
+# ------------------------------------------------------------------------ market and clock
+
+class ReasonIn(Strict):
+    reason: str = Field(min_length=1, max_length=500, pattern=r"^[^\x00]*$",
+                        examples=["feeder maintenance at bus 6"])
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={
+        "examples": [{"reason": "feeder maintenance at bus 6"}]})
+
+
+NEXT_OPEN = ("The next open interval, the one a bodiless `POST /v1/runs` clears: the first "
+             "whose gate time is ahead and that has no run yet (still taking bids), UTC; "
+             "null if every interval up to `DEMPC_MAX_DAYS_AHEAD` days ahead has a run")
+
+
+NEXT_OPEN_LOCAL = "The same in the feeder's local time (`DEMPC_TIMEZONE`)"
+
+
+HEALTH = ("`degraded` once the latest `DEMPC_DEGRADED_AFTER_FALLBACKS` runs (default 3) in a "
+          "row all went without the market method's own prices (they fell back to a "
+          "centralized solve or the previous plan, or failed with no prices); `ok` again "
+          "with the next run priced by the market's method. Independent of `suspended`")
+
+
+HEALTH_REASON = ("Why the market is degraded: how many runs in a row, since when, and the "
+                 "latest run's price source or failure; null when `ok`")
+
+
+FALLBACKS_IN_A_ROW = ("The latest runs in a row without the market method's own prices "
+                      "(may be above 0 while still `ok`, below the threshold); 0 after a "
+                      "good run")
+
+
+DEGRADED_SINCE = ("The binding interval of the first run of the fallbacks that degraded "
+                  "the market, UTC; null when `ok`")
+
+
+class MarketOut(BaseModel):
+    feeder_id: str
+    suspended: bool
+    reason: str | None
+    changed_at: datetime | None
+    changed_by: str | None
+    next_open_interval: datetime | None = Field(description=NEXT_OPEN)
+    next_open_interval_local: datetime | None = Field(description=NEXT_OPEN_LOCAL)
+    health: Literal["ok", "degraded"] = Field(description=HEALTH)
+    health_reason: str | None = Field(description=HEALTH_REASON)
+    fallbacks_in_a_row: int = Field(ge=0, description=FALLBACKS_IN_A_ROW)
+    degraded_since: datetime | None = Field(description=DEGRADED_SINCE)
+    degraded_since_local: datetime | None = Field(description=NEXT_OPEN_LOCAL)
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "feeder_id": "lebanon13", "suspended": True, "reason": "feeder maintenance at bus 6",
+        "changed_at": "2026-07-15T14:50:00Z", "changed_by": "operator",
+        "next_open_interval": "2026-07-15T15:00:00Z",
+        "next_open_interval_local": "2026-07-15T11:00:00-04:00",
+        "health": "degraded", "health_reason": "3 runs in a row without the aladin method's "
+        "own prices since 2026-07-15T14:35:00Z; the latest, run 41 (2026-07-15T14:45:00Z): "
+        "prices from previous_plan", "fallbacks_in_a_row": 3,
+        "degraded_since": "2026-07-15T14:35:00Z",
+        "degraded_since_local": "2026-07-15T10:35:00-04:00"}]})
+
+
+class ClockOut(BaseModel):
+    now: datetime
+    now_local: datetime
+    kind: Literal["wall", "replay", "stepped"] = Field(
+        description="wall: real time; replay: simulated, `speed` x real time; stepped: "
+        "simulated, moved gate to gate as runs publish (replay at speed 0)")
+    speed: float | None
+    gate_lead_seconds: float
+    next_open_interval: datetime | None = Field(description=NEXT_OPEN)
+    next_open_interval_local: datetime | None = Field(description=NEXT_OPEN_LOCAL)
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "now": "2026-07-15T14:58:30Z", "now_local": "2026-07-15T10:58:30-04:00",
+        "kind": "replay", "speed": 60.0, "gate_lead_seconds": 60.0,
+        "next_open_interval": "2026-07-15T15:00:00Z",
+        "next_open_interval_local": "2026-07-15T11:00:00-04:00"}]})

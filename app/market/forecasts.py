@@ -20,7 +20,7 @@ from app.market.bounds import (
     check_measurement,
     check_wholesale_price,
 )
-from app.market.errors import Conflict, Forbidden, Invalid
+from app.market.errors import Conflict, Forbidden, Invalid, NotFound
 from app.models import Forecast, Measurement, Participant, WholesalePrice
 
 QUANTITIES = ("load_p_mw", "load_q_mvar", "pv_p_mw")
@@ -140,6 +140,31 @@ def post_measurement(db: Session, feeder: Feeder, who: Principal, t: datetime,
     db.flush()
     audit(db, who, "measurement.post", f"measurement/{m.id}", now,
           {"interval_start": iso(t)})
+    return m
+
+
+def get_forecast(db: Session, feeder: Feeder, who: Principal, forecast_id: int) -> Forecast:
+    """One posted forecast of the feeder; a participant sees only its own (NotFound else)."""
+    f = db.get(Forecast, forecast_id)
+    if f is None or f.feeder_id != feeder.id or (
+            not who.is_operator and f.participant_id != who.participant_id):
+        raise NotFound(f"no forecast {forecast_id}")
+    return f
+
+
+def get_price(db: Session, feeder: Feeder, price_id: int) -> WholesalePrice:
+    """One posted wholesale price of the feeder (NotFound otherwise)."""
+    r = db.get(WholesalePrice, price_id)
+    if r is None or r.feeder_id != feeder.id:
+        raise NotFound(f"no wholesale price {price_id}")
+    return r
+
+
+def get_measurement(db: Session, feeder: Feeder, measurement_id: int) -> Measurement:
+    """One posted measurement of the feeder (NotFound otherwise)."""
+    m = db.get(Measurement, measurement_id)
+    if m is None or m.feeder_id != feeder.id:
+        raise NotFound(f"no measurement {measurement_id}")
     return m
 
 

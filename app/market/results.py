@@ -2,7 +2,7 @@
 latest succeeded run that covers it (binding if that run cleared it, else advisory), and
 whether a newer run for it failed or could not clear it (``stale``: the last good run's
 numbers still served: after a failed, missed, abandoned or cancelled run, or while the
-market is suspended)."""
+market is suspended); and one run's prices and dispatch for one participant."""
 
 from __future__ import annotations
 
@@ -20,6 +20,7 @@ from app.models import (
     ClearedVirtualGeneration,
     GeneratorResult,
     IntervalResult,
+    Participant,
     Run,
 )
 
@@ -133,3 +134,17 @@ def default_window(now: datetime) -> tuple[datetime, datetime]:
 
     t = floor_grid(now)
     return t, t + timedelta(hours=2)
+
+
+def of_participant(db: Session, run_id: int, participant: Participant
+                   ) -> tuple[list[BusResult], list[ClearedVirtualGeneration]]:
+    """A run's prices at the participant's bus and its cleared virtual generation, by
+    interval (what the participant's event stream sends of each run)."""
+    prices = list(db.scalars(select(BusResult).where(
+        BusResult.run_id == run_id, BusResult.bus == participant.bus
+    ).order_by(BusResult.interval_start)))
+    vg = list(db.scalars(select(ClearedVirtualGeneration).where(
+        ClearedVirtualGeneration.run_id == run_id,
+        ClearedVirtualGeneration.participant_id == participant.id,
+    ).order_by(ClearedVirtualGeneration.interval_start)))
+    return prices, vg

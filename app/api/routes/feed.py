@@ -3,7 +3,7 @@ wholesale price, measurements; each created one readable at its ``Location``."""
 
 from __future__ import annotations
 
-from typing import Annotated, TypeVar
+from typing import Annotated
 
 from fastapi import APIRouter, Body, Header, Query
 from fastapi.responses import JSONResponse
@@ -38,19 +38,10 @@ from app.api.schemas import (
 )
 from app.market import forecasts as svc
 from app.market.bounds import Bounds
-from app.market.errors import Invalid, NotFound
+from app.market.errors import Invalid
 from app.models import Forecast, Measurement, WholesalePrice
 
 router = APIRouter(tags=["forecasts, prices and measurements"])
-Row = TypeVar("Row", Forecast, WholesalePrice, Measurement)
-
-
-def _row(db: DbDep, market: MarketDep, model: type[Row], row_id: int, what: str) -> Row:
-    """One posted row of this feeder (NotFound otherwise)."""
-    row = db.get(model, row_id)
-    if row is None or row.feeder_id != market.feeder.id:
-        raise NotFound(f"no {what} {row_id}")
-    return row
 
 
 def _fout(f: Forecast, tz: object) -> ForecastOut:
@@ -107,10 +98,7 @@ def list_forecasts(db: DbDep, market: MarketDep, who: PrincipalDep,
             responses=errors(*AUTH_ERRORS, 404))
 def one_forecast(forecast_id: Id, db: DbDep, market: MarketDep, who: PrincipalDep
                  ) -> ForecastOut:
-    f = _row(db, market, Forecast, forecast_id, "forecast")
-    if not who.is_operator and f.participant_id != who.participant_id:
-        raise NotFound(f"no forecast {forecast_id}")
-    return _fout(f, market.feeder.tz)
+    return _fout(svc.get_forecast(db, market.feeder, who, forecast_id), market.feeder.tz)
 
 
 def _pout(r: WholesalePrice, tz: object) -> WholesalePriceOut:
@@ -143,7 +131,7 @@ def list_prices(db: DbDep, market: MarketDep, who: PrincipalDep,
             responses=errors(*AUTH_ERRORS, 404))
 def one_price(price_id: Id, db: DbDep, market: MarketDep, who: PrincipalDep
               ) -> WholesalePriceOut:
-    return _pout(_row(db, market, WholesalePrice, price_id, "wholesale price"),
+    return _pout(svc.get_price(db, market.feeder, price_id),
                  market.feeder.tz)
 
 
@@ -164,7 +152,7 @@ def list_measurements(db: DbDep, market: MarketDep, who: OperatorDep,
             responses=errors(*AUTH_ERRORS, 404))
 def one_measurement(measurement_id: Id, db: DbDep, market: MarketDep, who: OperatorDep
                     ) -> MeasurementOut:
-    return _mout(_row(db, market, Measurement, measurement_id, "measurement"),
+    return _mout(svc.get_measurement(db, market.feeder, measurement_id),
                  market.feeder.tz)
 
 

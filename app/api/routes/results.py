@@ -24,8 +24,8 @@ from app.api.schemas import (
 )
 from app.clock import INTERVAL, floor_grid, iso
 from app.market import results as svc
+from app.market import runs
 from app.market.errors import Invalid
-from app.models import Run
 from app.runtime import Market
 
 router = APIRouter(tags=["prices and dispatch"])
@@ -37,7 +37,7 @@ def _window(market: MarketDep, start: datetime | None, end: datetime | None,
     """The window asked for; without one, the run's horizon (with ``run_id``) or the
     current interval through the next two hours."""
     if run_id is not None and start is None and end is None and db is not None:
-        run = db.get(Run, run_id)
+        run = runs.find(db, market.feeder.id, run_id)
         if run is not None:
             return run.interval_start, run.interval_start + run.horizon * INTERVAL
     d0, d1 = svc.default_window(market.clock.now())

@@ -6,7 +6,6 @@ from typing import Annotated
 
 from fastapi import APIRouter, Body, Header, Query
 from fastapi.responses import JSONResponse
-from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
 from app.api.common import AUTH_ERRORS, cursor_of, errors, idempotent, local, located, page
@@ -25,9 +24,10 @@ from app.api.schemas import (
 from app.clock import intervals
 from app.db import transaction
 from app.enums import RunStatus
+from app.market import runs
 from app.market.bounds import Bounds
 from app.market.clearing import cancel_run, request_run
-from app.market.errors import Conflict, NotFound
+from app.market.errors import Conflict
 from app.models import Run
 
 router = APIRouter(tags=["runs"])
@@ -95,8 +95,8 @@ def _conflict(market: MarketDep, run_id: int | None, exc: Conflict) -> JSONRespo
     """409 with the existing run of the interval."""
     existing = None
     with market.factory() as db:
-        r = db.get(Run, run_id) if run_id is not None else db.scalar(
-            select(Run).where(Run.feeder_id == market.feeder.id).order_by(Run.id.desc()))
+        fid = market.feeder.id
+        r = runs.find(db, fid, run_id) if run_id is not None else runs.latest(db, fid)
         existing = out(r, market.feeder.tz).model_dump(mode="json") if r else None
     return problem(409, exc.title, exc.detail, "conflict", errors=exc.errors or None,
                    run=existing)
@@ -111,17 +111,7 @@ def listing(db: DbDep, market: MarketDep, who: PrincipalDep,
             status: RunStatus | None = None,
             limit: Annotated[int, Query(ge=1, le=1000)] = 100,
             cursor: str | None = None) -> Page[RunOut]:
-    q = select(Run).where(Run.feeder_id == market.feeder.id)
-    after = cursor_of(cursor)
-    if after:
-        q = q.where(Run.id < after)
-    if start is not None:
-        q = q.where(Run.interval_start >= start)
-    if end is not None:
-        q = q.where(Run.interval_start < end)
-    if status is not None:
-        q = q.where(Run.status == status)
-    rows = list(db.scalars(q.order_by(Run.id.desc()).limit(limit)))
+    rows = runs.listing(db, market.feeder.id, cursor_of(cursor), limit, start, end, status)
     return Page[RunOut](**page(rows, limit, lambda r: out(r, market.feeder.tz)))
 
 
@@ -136,21 +126,14 @@ def listing(db: DbDep, market: MarketDep, who: PrincipalDep,
     responses=errors(*AUTH_ERRORS, 404, 409, 413, 422))
 def cancel(run_id: Id, body: CancelIn, db: DbDep, market: MarketDep,
            who: OperatorDep) -> RunOut:
-    _get(db, market, run_id)
+    runs.get(db, market.feeder.id, run_id)
     return out(cancel_run(db, who, run_id, body.reason, market.clock.now()), market.feeder.tz)
-
-
-def _get(db: DbDep, market: MarketDep, run_id: int) -> Run:
-    r = db.get(Run, run_id)
-    if r is None or r.feeder_id != market.feeder.id:
-        raise NotFound(f"no run {run_id}")
-    return r
 
 
 @router.get("/runs/{run_id}", response_model=RunOut, operation_id="get_run", summary="One run",
             responses=errors(*AUTH_ERRORS, 404))
 def one(run_id: Id, db: DbDep, market: MarketDep, who: PrincipalDep) -> RunOut:
-    return out(_get(db, market, run_id), market.feeder.tz)
+    return out(runs.get(db, market.feeder.id, run_id), market.feeder.tz)
 
 
 @router.get("/runs/{run_id}/inputs", response_model=RunInputsOut, operation_id="get_run_inputs",
@@ -160,7 +143,7 @@ def one(run_id: Id, db: DbDep, market: MarketDep, who: PrincipalDep) -> RunOut:
             "or case) and the measured state; `dempc rerun` solves them again.",
             responses=errors(*AUTH_ERRORS, 404))
 def inputs(run_id: Id, db: DbDep, market: MarketDep, who: OperatorDep) -> RunInputsOut:
-    return RunInputsOut(run_id=run_id, inputs=_get(db, market, run_id).inputs)
+    return RunInputsOut(run_id=run_id, inputs=runs.get(db, market.feeder.id, run_id).inputs)
 
 
 @router.get("/runs/{run_id}/history", response_model=RunHistoryOut,
@@ -168,5 +151,5 @@ def inputs(run_id: Id, db: DbDep, market: MarketDep, who: OperatorDep) -> RunInp
             summary="The solver's iterations (ALADIN: objective, consensus, step per "
             "iteration)", responses=errors(*AUTH_ERRORS, 404))
 def history(run_id: Id, db: DbDep, market: MarketDep, who: PrincipalDep) -> RunHistoryOut:
-    r = _get(db, market, run_id)
+    r = runs.get(db, market.feeder.id, run_id)
     return RunHistoryOut(run_id=r.id, method=r.method, iterations=r.history or [])

@@ -23,7 +23,6 @@ import anyio
 from fastapi import APIRouter, Header, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.sse import EventSourceResponse, ServerSentEvent
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.api.common import AUTH_ERRORS, errors, local
@@ -31,9 +30,9 @@ from app.api.deps import MarketDep, PrincipalDep, lookup_principal
 from app.auth import AuthError, Principal
 from app.clock import iso
 from app.enums import RunStatus
-from app.market import announcements
+from app.market import announcements, results
 from app.market.state import Health, health
-from app.models import BusResult, ClearedVirtualGeneration, Participant, Run
+from app.models import Participant, Run
 from app.runtime import Market
 
 router = APIRouter(tags=["stream"])
@@ -106,12 +105,7 @@ def _run(r: Run, tz: Any) -> dict[str, Any]:
 def _for_participant(market: Market, p: Participant, r: Run, eid: str
                      ) -> list[ServerSentEvent]:
     with market.factory() as db:
-        prices = list(db.scalars(select(BusResult).where(
-            BusResult.run_id == r.id, BusResult.bus == p.bus).order_by(BusResult.interval_start)))
-        vg = list(db.scalars(select(ClearedVirtualGeneration).where(
-            ClearedVirtualGeneration.run_id == r.id,
-            ClearedVirtualGeneration.participant_id == p.id,
-        ).order_by(ClearedVirtualGeneration.interval_start)))
+        prices, vg = results.of_participant(db, r.id, p)
     head = {"run_id": r.id, "interval_start": iso(r.interval_start),
             "price_source": r.price_source, "late": r.late}
     return [
