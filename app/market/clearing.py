@@ -322,73 +322,134 @@ def fail_run(factory: sessionmaker[Session], run_id: int, now: datetime, reason:
     return run
 
 
+@dataclass(frozen=True)
+class _Started:
+    """A run taken from queued to running, with the inputs it resolved."""
+
+    run_id: int
+    t: datetime  # the interval it clears
+    rec: dict[str, Any]  # its recorded inputs
+    lead_s: float  # the gate lead it was created with
+    n_participants: int
+
+    @property
+    def ctx(self) -> dict[str, Any]:  # the structured log's fields
+        return {"run_id": self.run_id, "interval_start": iso(self.t)}
+
+    @property
+    def key(self) -> tuple[int, ...]:  # the participants' buses: which compiled solver
+        return tuple(int(p["bus"]) for p in self.rec["participants"])
+
+
+@dataclass
+class _Solved:
+    """What the solver chain did: each step's attempt, and the result to record (the first
+    that succeeded, else the market method's own, also when it failed)."""
+
+    attempts: list[dict[str, Any]]
+    result: EmpcResult | None = None
+    warm_from: int | None = None
+    build_seconds: float = 0.0
+    problem: tuple[Network, EmpcInputs] | None = None  # the inputs as the solver took them
+
+
 def _execute_run(factory: sessionmaker[Session], engine: ClearingEngine, run_id: int,
                  clock: Clock) -> Run:
-    feeder = engine.feeder
+    started = _start(factory, engine, run_id, clock)
+    if isinstance(started, Run):
+        return started
+    log.info("run %d: clearing %s with %d participants", run_id, iso(started.t),
+             started.n_participants, extra=started.ctx)
+    solved = _solve_chain(engine, started, clock)
+    run = _record(factory, engine, started, solved, clock)
+    result = solved.result
+    if engine.check and result is not None and result.ok and result.method != "centralized" \
+            and run.status == RunStatus.SUCCEEDED and solved.problem is not None:
+        net, inp = solved.problem
+        _centralized_check(factory, engine, run_id, started.t, started.key, net, inp, result)
+    return run
+
+
+def _start(factory: sessionmaker[Session], engine: ClearingEngine, run_id: int, clock: Clock
+           ) -> _Started | Run:
+    """Mark a queued run running and resolve its inputs; the run itself if it is no longer
+    queued (cancelled, or ended by the clock before it began)."""
     with factory() as db, db.begin():
         run = db.get(Run, run_id)
         if run is None:
             raise NotFound(f"no run {run_id}")
-        if run.status != RunStatus.QUEUED:  # cancelled or ended by the clock before it began
+        if run.status != RunStatus.QUEUED:
             log.warning("run %d is %s: not started", run_id, run.status,
                         extra={"run_id": run_id})
             return run
-        started = clock.now()
-        run.status, run.started_at = RunStatus.RUNNING, started
-        participants = active(db, feeder)
-        run.inputs = run_inputs.resolve(db, feeder, participants, run.interval_start,
-                                        run.horizon, started)
-        rec, t = run.inputs, run.interval_start
-    ctx = {"run_id": run_id, "interval_start": iso(t)}
-    log.info("run %d: clearing %s with %d participants", run_id, iso(t), len(participants),
-             extra=ctx)
-    attempts: list[dict[str, Any]] = []
-    result: EmpcResult | None = None
-    build, warm_from = 0.0, None
-    key = tuple(int(p["bus"]) for p in rec["participants"])
-    steps = [engine.method] + (["centralized"] if engine.method != "centralized" else [])
+        now = clock.now()
+        run.status, run.started_at = RunStatus.RUNNING, now
+        participants = active(db, engine.feeder)
+        run.inputs = run_inputs.resolve(db, engine.feeder, participants, run.interval_start,
+                                        run.horizon, now)
+        return _Started(run_id=run_id, t=run.interval_start, rec=run.inputs,
+                        lead_s=run.settings.get("gate_lead_seconds", 60.0),
+                        n_participants=len(participants))
+
+
+def _solve_chain(engine: ClearingEngine, s: _Started, clock: Clock) -> _Solved:
+    """The market's method, then the centralized solve of the same inputs; each gives up a
+    quarter of the gate lead before the interval starts, so a fallback still publishes on
+    time. Inputs the solver cannot take go straight to the last fallback."""
+    solved = _Solved(attempts=[])
     try:
-        net, inp = run_inputs.to_empc(feeder, rec)
-    except Exception as exc:  # inputs the solver cannot take: straight to the last fallback
-        log.exception("run %d: its inputs cannot be solved", run_id, extra=ctx)
-        attempts.append({"step": "inputs", "status": "error", "reason": str(exc)})
-        steps = []
+        net, inp = run_inputs.to_empc(engine.feeder, s.rec)
+    except Exception as exc:
+        log.exception("run %d: its inputs cannot be solved", s.run_id, extra=s.ctx)
+        solved.attempts.append({"step": "inputs", "status": "error", "reason": str(exc)})
+        return solved
+    solved.problem = (net, inp)
+    steps = [engine.method] + (["centralized"] if engine.method != "centralized" else [])
+    margin = timedelta(seconds=s.lead_s / 4)
     for method in steps:
         t0 = time.perf_counter()
         try:
-            # Give up a quarter of the lead before t, so a fallback still publishes on time.
-            margin = timedelta(seconds=run.settings.get("gate_lead_seconds", 60.0) / 4)
-            res, b, w = engine.solve(run_id, t, key, net, inp, method,
-                                     clock.wall_seconds(t - margin - clock.now()))
+            res, b, w = engine.solve(s.run_id, s.t, s.key, net, inp, method,
+                                     clock.wall_seconds(s.t - margin - clock.now()))
         except EngineBusy as exc:
-            attempts.append({"step": method, "status": "busy", "reason": str(exc),
-                             "seconds": time.perf_counter() - t0})
+            solved.attempts.append({"step": method, "status": "busy", "reason": str(exc),
+                                    "seconds": time.perf_counter() - t0})
             continue
         except Exception as exc:  # a numerical breakdown is a failed step, not a crash
-            log.exception("run %d: the %s solve raised", run_id, method, extra=ctx)
-            attempts.append({"step": method, "status": "error", "seconds":
-                             time.perf_counter() - t0,
-                             "reason": f"the solve raised {type(exc).__name__}: {exc}"})
+            log.exception("run %d: the %s solve raised", s.run_id, method, extra=s.ctx)
+            solved.attempts.append({"step": method, "status": "error", "seconds":
+                                    time.perf_counter() - t0,
+                                    "reason": f"the solve raised {type(exc).__name__}: {exc}"})
             continue
-        build += b
-        attempts.append({"step": method, "status": res.status, "iterations": res.iterations,
-                         "seconds": time.perf_counter() - t0,
-                         "reason": None if res.ok else f"{method} solve ended {res.status}: "
-                         f"{res.message}".strip()})
-        if result is None or method == engine.method:
-            result, warm_from = res, w  # the market method's numbers, also when it failed
+        solved.build_seconds += b
+        solved.attempts.append({
+            "step": method, "status": res.status, "iterations": res.iterations,
+            "seconds": time.perf_counter() - t0,
+            "reason": None if res.ok else f"{method} solve ended {res.status}: "
+            f"{res.message}".strip()})
+        if solved.result is None or method == engine.method or res.ok:
+            solved.result, solved.warm_from = res, w
         if res.ok:
-            result, warm_from = res, w
             break
+    return solved
+
+
+def _record(factory: sessionmaker[Session], engine: ClearingEngine, s: _Started,
+            solved: _Solved, clock: Clock) -> Run:
+    """Store the outcome: the result's prices and dispatch if it succeeded, else the previous
+    run's plan shifted one interval, else failed with no prices; announced and logged. A run
+    marked otherwise while it solved (abandoned: its process taken for dead) is left as it
+    is, its result dropped."""
+    feeder, result, attempts = engine.feeder, solved.result, solved.attempts
     with factory() as db, db.begin():
-        run = db.get(Run, run_id)
+        run = db.get(Run, s.run_id)
         assert run is not None
-        if run.status != RunStatus.RUNNING:  # abandoned meanwhile (its process was taken for dead)
+        if run.status != RunStatus.RUNNING:
             log.warning("run %d (%s) was marked %s while it solved: its result is dropped",
-                        run_id, iso(t), run.status, extra=ctx)
+                        s.run_id, iso(s.t), run.status, extra=s.ctx)
             return run
-        run.build_seconds = build
-        run.settings = run.settings | {"warm_start_from_run_id": warm_from,
+        run.build_seconds = solved.build_seconds
+        run.settings = run.settings | {"warm_start_from_run_id": solved.warm_from,
                                        "centralized_check": engine.check}
         if result is not None:
             run.iterations = int(result.iterations)
@@ -396,11 +457,11 @@ def _execute_run(factory: sessionmaker[Session], engine: ClearingEngine, run_id:
             run.objective_usd_per_h = _finite(result.objective)
             run.solve_seconds = float(result.solve_seconds)
             run.history = json_safe(list(result.history))
-        if result is not None and result.ok:
-            persist_results(db, feeder, run, rec, net, result)
+        if result is not None and result.ok and solved.problem is not None:
+            persist_results(db, feeder, run, s.rec, solved.problem[0], result)
             run.status, run.price_source = RunStatus.SUCCEEDED, result.method
         else:
-            prev = shift_previous_plan(db, feeder, run, rec)
+            prev = shift_previous_plan(db, feeder, run, s.rec)
             if prev is not None:
                 attempts.append({"step": "previous_plan", "status": "optimal",
                                  "reason": None, "from_run_id": prev.id})
@@ -412,15 +473,13 @@ def _execute_run(factory: sessionmaker[Session], engine: ClearingEngine, run_id:
                 run.failure_reason = "; ".join(a["reason"] for a in attempts if a["reason"])
         run.attempts = json_safe(attempts)
         finished = clock.now()
-        run.finished_at, run.late = finished, finished > t
+        run.finished_at, run.late = finished, finished > s.t
         announce(db, run, finished)
         level = logging.INFO if run.price_source == engine.method else logging.WARNING
-        log.log(level, "run %d (%s): %s, prices from %s%s", run_id, iso(t), run.status,
-                run.price_source, " (late)" if run.late else "", extra=ctx | {
+        log.log(level, "run %d (%s): %s, prices from %s%s", s.run_id, iso(s.t), run.status,
+                run.price_source, " (late)" if run.late else "", extra=s.ctx | {
                     "status": run.status, "price_source": run.price_source,
                     "attempts": run.attempts})
-    if engine.check and result is not None and result.ok and result.method != "centralized":
-        _centralized_check(factory, engine, run_id, t, key, net, inp, result)
     return run
 
 
