@@ -76,10 +76,6 @@ class Base(DeclarativeBase):
     pass
 
 
-def utcnow() -> datetime:
-    return datetime.now(UTC)
-
-
 class Participant(Base):
     """Flexible demand at one bus: one controllable-demand resource of the EMPC."""
 

@@ -1,15 +1,14 @@
 """The service's settings, from the environment (pydantic-settings); the README lists each.
 
 Every variable is ``DEMPC_<NAME>`` except ``DATABASE_URL``, the name every deployment tool
-uses. Read once at start-up (``get_settings``); tests build their own ``Settings``. The
-validators refuse what the service cannot start with (a time zone that does not exist, a
-database URL SQLAlchemy cannot use, bounds out of order) with a message for ``dempc`` to
-report under the variable's name.
+uses. Read once at start-up (by the command, ``app.cli.service``, or ``create_app``); tests
+build their own. The validators refuse what the service cannot start with (a time zone that
+does not exist, a database URL SQLAlchemy cannot use, bounds out of order) with a message for
+``dempc`` to report under the variable's name.
 """
 
 from __future__ import annotations
 
-from functools import lru_cache
 from importlib.util import find_spec
 from typing import Any, Literal
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
@@ -189,7 +188,3 @@ class Settings(BaseSettings):
                              "head:6379, from a machine that is a node of the cluster)")
         return address
 
-
-@lru_cache
-def get_settings() -> Settings:
-    return Settings()

@@ -7,7 +7,6 @@ VTN-provisioned fields (``id``, ``createdDateTime``, ``modificationDateTime``,
 from __future__ import annotations
 
 import re
-from datetime import datetime
 from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
@@ -184,10 +183,6 @@ class Notification(BaseModel):
 
 class AuthServerInfo(BaseModel):
     tokenURL: str = Field(examples=["https://market.example/openadr3/auth/token"])
-
-
-def stamp(t: datetime) -> datetime:
-    return t.replace(microsecond=0)
 
 
 # Request bodies are the objects themselves (the VTN-provisioned fields are ignored).
