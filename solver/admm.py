@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse.linalg as spla
 
-from solver.aladin import AladinWarm, DistributedSolver
 from solver.centralized import IpoptSettings
+from solver.distributed import AladinWarm, DistributedSolver
 from solver.inputs import EmpcInputs
 from solver.network import Network
 from solver.results import EmpcResult
