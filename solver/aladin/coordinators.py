@@ -109,9 +109,10 @@ class Proximal:
 
 @dataclass(frozen=True)
 class Coordination:
-    """What one coordination took, beside its answer (``Step``): what ``AladinSolver.solve``
-    records in the iteration's history."""
+    """What one coordination did: its answer (``step``) and what ``AladinSolver.solve``
+    records of it in the iteration's history."""
 
+    step: Step
     # The QP's own step per area, before its second-order correction: what the model and
     # step stopping tests measure.
     qp_step: list[np.ndarray]
@@ -150,21 +151,14 @@ class Coordinator(DistributedSolver):
         # and the inequality rows of g it was over (the rows of M before the bounds).
         self._last_work: tuple[np.ndarray, np.ndarray] | None = None
         self._last_ineq: np.ndarray | None = None
-        self._last_coordination: Coordination | None = None  # what the last one took
-
-    @property
-    def _rounds(self) -> int:
-        """The last coordination's rounds (``Coordination.rounds``; test_condense reads it)."""
-        assert self._last_coordination is not None
-        return self._last_coordination.rounds
 
     # ------------------------------------------------------------------------------
     def _coordinate(
         self, steps: list[LocalStep], ys: list[np.ndarray], lam: np.ndarray, mu: float,
         cons_viol: float, loose: bool = False,
-    ) -> Step:
-        """The coordination QP, with its limits handled by active sets over sparse KKT solves.
-        Returns its answer (``Step``); what it took is ``_last_coordination`` then.
+    ) -> Coordination:
+        """The coordination QP, with its limits handled by active sets over sparse KKT solves:
+        its answer and what it took (``Coordination``).
 
         min sum 1/2 dy' H dy + g' dy + lam' s + 1/2 s' diag(mu w) s   (w: admittance weights)
         s.t. sum A (y + dy) = s                    (consensus, slack s)
@@ -196,10 +190,9 @@ class Coordinator(DistributedSolver):
             coupled = run(lam, mu, flip)
             areas, rounds = coupled.areas, coupled.rounds
             if coupled.step is not None:
-                self._last_coordination = Coordination(
-                    qp_step=coupled.step.dys, flipped=flip, corrected=False, prox=prox,
-                    rounds=rounds, areas=areas)
-                return coupled.step
+                return Coordination(
+                    step=coupled.step, qp_step=coupled.step.dys, flipped=flip,
+                    corrected=False, prox=prox, rounds=rounds, areas=areas)
             steps = self.pool.call("full_step", [() for _ in steps])
 
         h, u, took = self._hessians(steps, s.convexify if flip else None)
@@ -294,10 +287,9 @@ class Coordinator(DistributedSolver):
         kappa_x = np.zeros(n)  # the working bounds' multipliers (rows of M's identity)
         kappa_x[used[~in_g] - ineq.size] = k_act[~in_g]
         kappa_xs = [kappa_x[sizes[i] : sizes[i + 1]] for i in range(len(steps))]
-        self._last_coordination = Coordination(
-            qp_step=qp_step, flipped=flip, corrected=corrected, prox=prox, rounds=rounds,
-            areas=areas)
-        return Step(dys, lam_qp, kappa, kappa_xs)
+        return Coordination(
+            step=Step(dys, lam_qp, kappa, kappa_xs), qp_step=qp_step, flipped=flip,
+            corrected=corrected, prox=prox, rounds=rounds, areas=areas)
 
     def _hessians(
         self, steps: list[LocalStep], how: str | None

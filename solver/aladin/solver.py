@@ -81,9 +81,8 @@ class AladinSolver(Coordinator):
             dual = rho * max(float(np.max(np.abs(sig * (y - zi))))
                              for y, zi, sig in zip(ys, z, self.sigma, strict=True))
             t1 = time.perf_counter()
-            dy, lam_qp, kappa, kappa_x = self._coordinate(steps, ys, lam, mu, cons_viol, loose)
-            done = self._last_coordination  # what that coordination took
-            assert done is not None
+            done = self._coordinate(steps, ys, lam, mu, cons_viol, loose)
+            dy, lam_qp, kappa, kappa_x = done.step
             # The next local solves start from the QP's primal-dual point (where the
             # coordinator has the bounds' multipliers: the full QP).
             duals = ([None] * len(p.areas) if kappa_x is None

@@ -593,9 +593,11 @@ def test_the_auto_step_rule_damps_once_consensus_goes_back_above_its_first(monke
     coordinate, calls = AladinSolver._coordinate, []
 
     def thrown(self, steps, ys, lam, mu, cons_viol, loose=False):
-        dy, *rest = coordinate(self, steps, ys, lam, mu, cons_viol, loose)
+        done = coordinate(self, steps, ys, lam, mu, cons_viol, loose)
         calls.append(cons_viol)
-        return ([30.0 * d for d in dy] if len(calls) == 2 else dy), *rest
+        if len(calls) != 2:
+            return done
+        return replace(done, step=done.step._replace(dys=[30.0 * d for d in done.step.dys]))
 
     monkeypatch.setattr(AladinSolver, "_coordinate", thrown)
     res = solve("auto")

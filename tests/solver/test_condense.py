@@ -107,15 +107,16 @@ def test_interior_point_coordinator_solves_the_same_qp_as_the_active_set_one():
     net, inp = _case30()
     full, steps, lam = _first_steps(net, inp)
     mu = 1e3
-    dy_full, lam_full, _, _ = full._coordinate(steps, [st.y for st in steps], lam, mu, 1.0)
+    dy_full, lam_full, _, _ = full._coordinate(steps, [st.y for st in steps], lam, mu, 1.0).step
     settings = AladinSettings(coordinator="interior", convexify="flip")
     interior = AladinSolver(net, inp.T, inp.dt_h, settings)
     interior._begin(inp)
     for mine, theirs, st in zip(interior.pool.agents, full.pool.agents, steps, strict=True):
         mine._full, mine._last = st, theirs._last  # the same local solutions
     full.close()
-    dy_int, lam_int, _, _ = interior._coordinate(steps, [st.y for st in steps], lam, mu, 1.0)
-    assert interior._rounds < settings.interior_iter  # converged, no fall-back
+    done = interior._coordinate(steps, [st.y for st in steps], lam, mu, 1.0)
+    dy_int, lam_int, _, _ = done.step
+    assert done.rounds < settings.interior_iter  # converged, no fall-back
     interior.close()
     for a, b in zip(dy_full, dy_int, strict=True):
         assert np.max(np.abs(a - b)) <= 1e-6
@@ -132,11 +133,11 @@ def test_an_exact_qp_that_does_not_settle_takes_the_convexified_qps_step(caplog,
     net, inp = _case118()
     full, steps, lam = _first_steps(net, inp)
     mu, ys = 1e3, [st.y for st in steps]
-    flipped = full._coordinate(steps, ys, lam, mu, 1.0)
+    flipped = full._coordinate(steps, ys, lam, mu, 1.0).step
     full._last_work = None
     full.settings = replace(full.settings, qp_max_rounds=1, qp_guess_rounds=1)
     with caplog.at_level("INFO", logger="dempc.aladin"):
-        exact = full._coordinate(steps, ys, lam, mu, 0.1 * full.settings.flip_until)
+        exact = full._coordinate(steps, ys, lam, mu, 0.1 * full.settings.flip_until).step
     full.close()
     assert "the exact QP did not settle" in caplog.text
     for a, b in zip(flipped[0], exact[0], strict=True):
@@ -172,11 +173,11 @@ def test_a_convexified_qp_that_does_not_settle_takes_piqps_working_set(caplog, m
     net, inp = _case118()
     full, steps, lam = _first_steps(net, inp)
     mu, ys = 1e3, [st.y for st in steps]
-    solved = full._coordinate(steps, ys, lam, mu, 1.0)
+    solved = full._coordinate(steps, ys, lam, mu, 1.0).step
     _no_working_set_settles(monkeypatch)
     full._last_work = None
     with caplog.at_level("INFO", logger="dempc.aladin"):
-        fallback = full._coordinate(steps, ys, lam, mu, 1.0)
+        fallback = full._coordinate(steps, ys, lam, mu, 1.0).step
     full.close()
     assert "the convexified QP did not settle" in caplog.text
     for a, b in zip(solved[0], fallback[0], strict=True):
@@ -194,7 +195,7 @@ def test_a_held_working_set_that_breaks_limits_gives_way_to_piqps_point(caplog, 
     net, inp = _case118()
     full, steps, lam = _first_steps(net, inp)
     mu, ys = 1e3, [st.y for st in steps]
-    solved = full._coordinate(steps, ys, lam, mu, 1.0)
+    solved = full._coordinate(steps, ys, lam, mu, 1.0).step
     _no_working_set_settles(monkeypatch)
     interior = AladinSolver._qp_interior
 
@@ -205,7 +206,7 @@ def test_a_held_working_set_that_breaks_limits_gives_way_to_piqps_point(caplog, 
     monkeypatch.setattr(AladinSolver, "_qp_interior", only_fixed_held)
     full._last_work = None
     with caplog.at_level("INFO", logger="dempc.aladin"):
-        fallback = full._coordinate(steps, ys, lam, mu, 1.0)
+        fallback = full._coordinate(steps, ys, lam, mu, 1.0).step
     full.close()
     broken = [r.getMessage() for r in caplog.records if "working set held: limits" in r.message]
     assert broken and float(broken[0].split("broken by ")[1].split(",")[0]) > 1e-3
