@@ -10,7 +10,9 @@ its parser) is :mod:`solver.case_json`; the synthetic feeders are :mod:`solver.s
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -143,34 +145,77 @@ def parse_matpower(text: str, where: str = "<case>") -> Network:
 
 
 def _matpower_network(mc: MCase, where: str) -> Network:
-    fields = mc.fields
-    version = fields.get("version", "2")
+    """The Network of an evaluated MATPOWER case: the struct's fields and matrices checked,
+    then what ext2int keeps of them (the buses that are not isolated, the branches and
+    generators in service between them, the generators' costs) and notes on what is not
+    used."""
+    _check_fields(mc, where)
+    base_mva = _base_mva(mc.fields, where)
+    bus, gen, branch, gencost = _matrices(mc, where)
+    notes = _unused_field_notes(mc.fields, where)
+    numbers = _bus_numbers(bus, where)
+    buses, loads, refs = _read_buses(bus, numbers, where)
+    branches = _read_branches(branch, numbers)
+    gens, concave_lines = _read_generators(gen, gencost, numbers)
+    notes += _concave_cost_notes(concave_lines, where)
+    return Network(
+        name=Path(where).stem if where != "<case>" else "case",
+        base_mva=base_mva,
+        ref_bus=int(refs[0]),
+        buses=buses,
+        branches=branches,
+        gens=gens,
+        loads=loads,
+        solar=_no_solar(),
+        demand=_no_demand(),
+        source=where,
+        ref_buses=refs,
+        notes=tuple(notes),
+    )
+
+
+def _check_fields(mc: MCase, where: str) -> None:
+    """The case is of format version 2 and has no field that changes MATPOWER's OPF."""
+    version = mc.fields.get("version", "2")
     if isinstance(version, np.ndarray) and version.size == 1:
         version = f"{float(version.reshape(-1)[0]):g}"
     if version != "2":
         raise CaseError(f"{where}: MATPOWER case format version {version!r}; only '2' is read")
-    refused = sorted(_OPF_FIELDS & set(fields))
+    refused = sorted(_OPF_FIELDS & set(mc.fields))
     if refused:
         f = refused[0]
         raise CaseError(
             f"{where}:{mc.field_lines.get(f, 1)}: mpc.{f}: user-defined OPF constraints, costs "
             "or reserves are not modelled"
         )
+
+
+def _base_mva(fields: dict[str, Any], where: str) -> float:
+    """mpc.baseMVA, a positive finite number."""
     base = fields.get("baseMVA")
     if not isinstance(base, np.ndarray) or base.size != 1:
         raise CaseError(f"{where}: no numeric mpc.baseMVA")
     base_mva = float(base.reshape(-1)[0])
     if not (math.isfinite(base_mva) and base_mva > 0):
         raise CaseError(f"{where}: mpc.baseMVA must be a positive finite number")
+    return base_mva
+
+
+def _matrices(mc: MCase, where: str) -> tuple[_Mat, _Mat, _Mat, _Mat]:
+    """mpc.bus, mpc.gen, mpc.branch and mpc.gencost, each with its minimum columns."""
     bus = _Mat(mc, "bus", where, _MIN_COLS["bus"])
     gen = _Mat(mc, "gen", where, _MIN_COLS["gen"])
     branch = _Mat(mc, "branch", where, _MIN_COLS["branch"])
-    if "gencost" not in fields:
+    if "gencost" not in mc.fields:
         raise CaseError(
             f"{where}: no mpc.gencost: a power-flow case without generator costs, which an "
             "optimal power flow cannot use (MATPOWER's runopf cannot run it either)"
         )
-    gencost = _Mat(mc, "gencost", where, 4)
+    return bus, gen, branch, _Mat(mc, "gencost", where, 4)
+
+
+def _unused_field_notes(fields: dict[str, Any], where: str) -> list[str]:
+    """A note for each field of the case that is neither used nor informational."""
     notes = []
     for f in sorted(set(fields) - _USED_FIELDS - _INFO_FIELDS):
         if f == "dcline":
@@ -180,39 +225,65 @@ def _matpower_network(mc: MCase, where: str) -> Network:
             )
         else:
             notes.append(f"{where}: mpc.{f} is not used")
+    return notes
 
-    # Buses (ext2int: isolated buses, type 4, are removed with what connects to them).
+
+@dataclass(frozen=True)
+class _BusNumbers:
+    """The rows of mpc.bus by number: every number the case has, and the position in the
+    Network of each bus kept (ext2int removes isolated buses, type 4)."""
+
+    ids: np.ndarray  # the bus number of each row
+    types: np.ndarray  # the bus type of each row
+    kept: np.ndarray  # the rows of the buses that are not isolated
+    known: frozenset[int]  # every bus number of the case
+    position: dict[int, int]  # bus number -> position in the Network, for kept buses
+
+    def at(self, m: _Mat, row: int, value: float, what: str) -> int | None:
+        """The position of the bus that row ``row`` of ``m`` names (``value``), None for an
+        isolated bus; an unknown bus is an error."""
+        if not math.isfinite(value) or value != int(value) or int(value) not in self.known:
+            raise m.error(row, f"{what} refers to unknown bus {value:g}")
+        return self.position.get(int(value))
+
+
+def _bus_numbers(bus: _Mat, where: str) -> _BusNumbers:
+    """The bus numbers (positive, each once) and types of mpc.bus, and the buses kept."""
     ids = bus.integers(0, "the bus number")
     for k in np.flatnonzero(ids <= 0)[:1]:
         raise bus.error(int(k), "bus number must be a positive integer")
-    seen: dict[int, int] = {}
+    seen: set[int] = set()
     for k, i in enumerate(ids):
         if int(i) in seen:
             raise bus.error(k, f"bus {i} appears twice")
-        seen[int(i)] = k
+        seen.add(int(i))
     btype = bus.integers(1, "the bus type")
     for k in np.flatnonzero(~np.isin(btype, (1, 2, 3, 4)))[:1]:
         raise bus.error(int(k), f"bus type {btype[k]} is not 1 (PQ), 2 (PV), 3 (ref) or 4 "
                                 "(isolated)")
-    keep_bus = np.flatnonzero(btype != 4)
-    if keep_bus.size == 0:
+    kept = np.flatnonzero(btype != 4)
+    if kept.size == 0:
         raise CaseError(f"{where}: every bus is isolated (type 4)")
-    index = {int(ids[k]): j for j, k in enumerate(keep_bus)}
+    return _BusNumbers(
+        ids=ids,
+        types=btype,
+        kept=kept,
+        known=frozenset(seen),
+        position={int(ids[k]): j for j, k in enumerate(kept)},
+    )
 
-    def bus_idx(m: _Mat, row: int, value: float, what: str) -> int | None:
-        if not math.isfinite(value) or value != int(value) or int(value) not in seen:
-            raise m.error(row, f"{what} refers to unknown bus {value:g}")
-        return index.get(int(value))
 
-    cols = {c: bus.column(c, rows=keep_bus) for c in (2, 3, 4, 5, 7, 8, 9)}
-    area = bus.integers(6, "the area", rows=keep_bus)
-    vmax, vmin = (bus.column(c, allow_inf=True, rows=keep_bus) for c in (11, 12))
-    b = keep_bus
-    refs = np.flatnonzero(btype[b] == 3)
+def _read_buses(bus: _Mat, numbers: _BusNumbers, where: str) -> tuple[Buses, Loads, np.ndarray]:
+    """The kept buses, their loads and the positions of the reference buses (type 3)."""
+    b = numbers.kept
+    cols = {c: bus.column(c, rows=b) for c in (2, 3, 4, 5, 7, 8, 9)}
+    area = bus.integers(6, "the area", rows=b)
+    vmax, vmin = (bus.column(c, allow_inf=True, rows=b) for c in (11, 12))
+    refs = np.flatnonzero(numbers.types[b] == 3)
     if refs.size == 0:
         raise CaseError(f"{where}: no reference bus (bus type 3) in mpc.bus")
     buses = Buses(
-        ids=ids[b].astype(int),
+        ids=numbers.ids[b].astype(int),
         area=area[b].astype(int),
         vmin_pu=vmin[b],
         vmax_pu=vmax[b],
@@ -224,14 +295,28 @@ def _matpower_network(mc: MCase, where: str) -> Network:
         va_deg=cols[8][b],
         vm_pu=cols[7][b],
     )
+    return buses, _loads(buses, cols[2][b], cols[3][b]), refs
 
-    # Branches: in service (status non-zero) between buses that are not isolated.
+
+def _loads(buses: Buses, pd: np.ndarray, qd: np.ndarray) -> Loads:
+    """A load at each bus with a non-zero PD or QD, named after the bus number."""
+    load_bus = np.flatnonzero((pd != 0) | (qd != 0))
+    return Loads(
+        ids=tuple(f"bus{buses.ids[i]}" for i in load_bus),
+        bus=load_bus,
+        p_mw=pd[load_bus].copy(),
+        q_mvar=qd[load_bus].copy(),
+    )
+
+
+def _read_branches(branch: _Mat, numbers: _BusNumbers) -> Branches:
+    """The branches in service (status non-zero) between buses that are not isolated."""
     a = branch.a
     branch.column(10)  # the status: a number
     f_idx, t_idx, keep_br = [], [], []
     for k in range(a.shape[0]):
-        fi = bus_idx(branch, k, a[k, 0], "branch 'from'")
-        ti = bus_idx(branch, k, a[k, 1], "branch 'to'")
+        fi = numbers.at(branch, k, a[k, 0], "branch 'from'")
+        ti = numbers.at(branch, k, a[k, 1], "branch 'to'")
         if a[k, 10] != 0 and fi is not None and ti is not None:
             f_idx.append(fi)
             t_idx.append(ti)
@@ -248,7 +333,7 @@ def _matpower_network(mc: MCase, where: str) -> Network:
                                        branch.column(12, allow_inf=True, rows=kb)[kb])
     else:
         angmin, angmax = np.full(kb.size, -360.0), np.full(kb.size, 360.0)
-    branches = Branches(
+    return Branches(
         f=np.array(f_idx, dtype=int),
         t=np.array(t_idx, dtype=int),
         r_pu=r,
@@ -261,42 +346,20 @@ def _matpower_network(mc: MCase, where: str) -> Network:
         angmax_deg=angmax,
     )
 
-    # Generators in service at buses that are not isolated, with their costs.
-    ga = gen.a
-    ng_all = ga.shape[0]
-    status = gen.column(7)
-    g_keep, g_bus = [], []
-    for k in range(ng_all):
-        bi = bus_idx(gen, k, ga[k, 0], "generator")
-        if status[k] > 0 and bi is not None:
-            g_keep.append(k)
-            g_bus.append(bi)
-    gk = np.array(g_keep, dtype=int)
-    if gencost.a.shape[0] not in (ng_all, 2 * ng_all):
-        raise gencost.error(0, f"{gencost.a.shape[0]} rows for {ng_all} generators (one per "
-                               "generator, or two with reactive power costs)")
-    p_costs = [_read_cost(gencost, int(k), "P") for k in gk]
-    reactive = gencost.a.shape[0] == 2 * ng_all
-    q_costs = [_read_cost(gencost, ng_all + int(k), "Q") for k in gk] if reactive else []
-    poly = np.array([c if isinstance(c, np.ndarray) else np.zeros(3) for c in p_costs])
-    poly = poly.reshape(-1, 3)
-    qpoly = np.array([c if isinstance(c, np.ndarray) else np.zeros(3) for c in q_costs])
-    qpoly = qpoly.reshape(-1, 3)
-    pwl = _pwl_terms(p_costs, q_costs)
-    concave = [gencost.lines[int(k)] for k, c in zip(np.r_[gk, ng_all + gk], p_costs + q_costs,
-                                                      strict=False)
-               if isinstance(c, tuple) and np.any(np.diff(c[0]) < -1e-9 * np.abs(c[0][1:]))]
-    if concave:
-        notes.append(
-            f"{where}:{concave[0]}: {len(concave)} piecewise-linear costs are not convex; each "
-            "is read as MATPOWER's OPF does, as the largest of its segments' lines"
-        )
+
+def _read_generators(gen: _Mat, gencost: _Mat, numbers: _BusNumbers
+                     ) -> tuple[Generators, list[int]]:
+    """The generators in service at buses that are not isolated, with their costs, and the
+    file lines of their piecewise-linear costs that are not convex."""
+    gk, g_bus = _generators_in_service(gen, numbers)
+    costs = _generator_costs(gencost, gk, gen.a.shape[0])
     qmax, qmin, pmax, pmin = (gen.column(c, allow_inf=True, rows=gk)[gk] for c in (3, 4, 8, 9))
-    if ga.shape[1] >= 19:
+    if gen.a.shape[1] >= 19:
         ramp30 = np.abs(gen.column(18, allow_inf=True, rows=gk)[gk])
     else:
         ramp30 = np.zeros(gk.size)
     ramp = np.where((ramp30 > 0) & np.isfinite(ramp30), 2.0 * ramp30, np.inf)
+    poly, qpoly = costs.poly, costs.qpoly
     gens = Generators(
         ids=tuple(f"gen{k + 1}" for k in gk),
         bus=np.array(g_bus, dtype=int),
@@ -310,35 +373,67 @@ def _matpower_network(mc: MCase, where: str) -> Network:
         ramp_down_mw_per_h=-ramp,
         ramp_up_mw_per_h=ramp,
         price_following=np.zeros(gk.size, dtype=bool),
-        qc2=qpoly[:, 2].copy() if reactive else None,
-        qc1=qpoly[:, 1].copy() if reactive else None,
-        qc0=qpoly[:, 0].copy() if reactive else None,
-        pwl=pwl,
+        qc2=qpoly[:, 2].copy() if qpoly is not None else None,
+        qc1=qpoly[:, 1].copy() if qpoly is not None else None,
+        qc0=qpoly[:, 0].copy() if qpoly is not None else None,
+        pwl=costs.pwl,
+    )
+    return gens, costs.concave_lines
+
+
+def _generators_in_service(gen: _Mat, numbers: _BusNumbers) -> tuple[np.ndarray, list[int]]:
+    """The rows of mpc.gen in service (status > 0) at buses that are not isolated, and the
+    position of each one's bus."""
+    status = gen.column(7)
+    g_keep, g_bus = [], []
+    for k in range(gen.a.shape[0]):
+        bi = numbers.at(gen, k, gen.a[k, 0], "generator")
+        if status[k] > 0 and bi is not None:
+            g_keep.append(k)
+            g_bus.append(bi)
+    return np.array(g_keep, dtype=int), g_bus
+
+
+@dataclass(frozen=True)
+class _GenCosts:
+    """The costs of the generators kept, in their order."""
+
+    poly: np.ndarray  # (n, 3): c0, c1, c2 of the P cost (zeros for a piecewise-linear one)
+    qpoly: np.ndarray | None  # (n, 3): the same of the Q cost; None without reactive costs
+    pwl: PiecewiseCosts | None  # the piecewise-linear P and Q costs
+    concave_lines: list[int]  # file line of each piecewise-linear cost that is not convex
+
+
+def _generator_costs(gencost: _Mat, gk: np.ndarray, ng_all: int) -> _GenCosts:
+    """The mpc.gencost rows of the generators kept (rows ``gk`` of the ``ng_all`` in mpc.gen):
+    one row per generator, then one more per generator for reactive power costs."""
+    if gencost.a.shape[0] not in (ng_all, 2 * ng_all):
+        raise gencost.error(0, f"{gencost.a.shape[0]} rows for {ng_all} generators (one per "
+                               "generator, or two with reactive power costs)")
+    p_costs = [_read_cost(gencost, int(k), "P") for k in gk]
+    reactive = gencost.a.shape[0] == 2 * ng_all
+    q_costs = [_read_cost(gencost, ng_all + int(k), "Q") for k in gk] if reactive else []
+    poly = np.array([c if isinstance(c, np.ndarray) else np.zeros(3) for c in p_costs])
+    qpoly = np.array([c if isinstance(c, np.ndarray) else np.zeros(3) for c in q_costs])
+    concave = [gencost.lines[int(k)] for k, c in zip(np.r_[gk, ng_all + gk], p_costs + q_costs,
+                                                      strict=False)
+               if isinstance(c, tuple) and np.any(np.diff(c[0]) < -1e-9 * np.abs(c[0][1:]))]
+    return _GenCosts(
+        poly=poly.reshape(-1, 3),
+        qpoly=qpoly.reshape(-1, 3) if reactive else None,
+        pwl=_pwl_terms(p_costs, q_costs),
+        concave_lines=concave,
     )
 
-    pd, qd = cols[2][b], cols[3][b]
-    load_bus = np.flatnonzero((pd != 0) | (qd != 0))
-    loads = Loads(
-        ids=tuple(f"bus{buses.ids[i]}" for i in load_bus),
-        bus=load_bus,
-        p_mw=pd[load_bus].copy(),
-        q_mvar=qd[load_bus].copy(),
-    )
-    name = Path(where).stem if where != "<case>" else "case"
-    return Network(
-        name=name,
-        base_mva=base_mva,
-        ref_bus=int(refs[0]),
-        buses=buses,
-        branches=branches,
-        gens=gens,
-        loads=loads,
-        solar=_no_solar(),
-        demand=_no_demand(),
-        source=where,
-        ref_buses=refs,
-        notes=tuple(notes),
-    )
+
+def _concave_cost_notes(lines: list[int], where: str) -> list[str]:
+    """A note on the piecewise-linear costs that are not convex (at file ``lines``), if any."""
+    if not lines:
+        return []
+    return [
+        f"{where}:{lines[0]}: {len(lines)} piecewise-linear costs are not convex; each "
+        "is read as MATPOWER's OPF does, as the largest of its segments' lines"
+    ]
 
 
 def _angle_limits(angmin: np.ndarray, angmax: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

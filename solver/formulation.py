@@ -303,7 +303,74 @@ def build_model(
     owned: np.ndarray | None = None,
     cost_scale: float = 1.0,
 ) -> EmpcModel:
-    """Build the EMPC problem for ``owned`` buses (default: all, the centralized problem)."""
+    """Build the EMPC problem for ``owned`` buses (default: all, the centralized problem):
+    what they hold, the decision vector and parameter layouts, the constraint families in
+    the order of g (P state equations, Q balances, ramps, flow limits, angle limits,
+    piecewise-linear cost rows) and the objective."""
+    scope = _scope(net, owned)
+    layout = _layout(T, scope)
+    y = ca.SX.sym("y", layout.n)
+    par = _parameters(T, scope)
+    ends = _branch_ends(net, scope)
+    angles = _angle_limited(net, scope)
+    pwl = _pwl_segments(net, scope, layout)
+    powers = [_end_powers(y, layout, ends, k) for k in range(T)]
+    p_bal, q_bal = _balances(y, layout, par, _injections(net, scope), ends, powers, dt_h)
+    ramp = _ramps(y, layout, par, scope.ramp_gens, dt_h)
+    flow = _flows(powers, ends.limited)
+    angle = _angle_differences(y, layout, angles)
+    pwl_rows = _pwl_rows(y, layout, pwl, net.base_mva)
+    cost = _objective(y, layout, par, _costs(net, scope.gens), pwl, net.base_mva)
+    g, rows = _stacked(
+        [p_bal, q_bal, ramp, flow, angle, pwl_rows],
+        [scope.owned.size, scope.owned.size, scope.ramp_gens.size, ends.limited.size,
+         angles.from_loc.size, pwl.term.size],
+        T,
+    )
+    return EmpcModel(
+        net=net,
+        T=T,
+        dt_h=dt_h,
+        cost_scale=cost_scale,
+        owned=scope.owned,
+        local_buses=scope.local,
+        gens=scope.gens,
+        dcs=scope.dcs,
+        ramp_gens=scope.ramp_gens,
+        layout=layout,
+        rows=rows,
+        y=y,
+        p=par.p,
+        f=cost / cost_scale,
+        g=g,
+        n_p=par.n,
+        flow_rate_pu=ends.rate[ends.limited],
+        angle_limits_rad=angles.limits_rad,
+        pwl_seg_term=pwl.term,
+        pwl_seg_x=pwl.x,
+        pwl_seg_slope=pwl.slope,
+        pwl_seg_lb=pwl.lb,
+    )
+
+
+@dataclass(frozen=True)
+class _Scope:
+    """What a model for a set of owned buses holds (global indices, in order)."""
+
+    owned: np.ndarray  # the owned buses
+    is_owned: np.ndarray  # (n_bus,) bool
+    touch: np.ndarray  # the branches with an end at an owned bus
+    local: np.ndarray  # the local buses: owned, then copies of the foreign buses they reach
+    loc: np.ndarray  # (n_bus,) position of each bus in ``local``, -1 for none
+    gens: np.ndarray  # the owned generators
+    dcs: np.ndarray  # the owned participants (controllable demand)
+    ramp_gens: np.ndarray  # positions in ``gens`` with a finite ramp limit
+    pwl_terms: np.ndarray  # the owned generators' piecewise-linear cost terms
+    pwl_segments: np.ndarray  # the segments of those terms
+
+
+def _scope(net: Network, owned: np.ndarray | None) -> _Scope:
+    """The local buses, resources and cost terms of ``owned`` buses (None: every bus)."""
     n = net.n_bus
     owned = np.arange(n) if owned is None else np.asarray(owned, dtype=int)
     is_owned = np.zeros(n, bool)
@@ -315,152 +382,362 @@ def build_model(
     local = np.r_[owned, copies].astype(int)
     loc = -np.ones(n, dtype=int)
     loc[local] = np.arange(local.size)
-    n_loc, n_own = local.size, owned.size
-
     gens = np.flatnonzero(is_owned[net.gens.bus])
-    dcs = np.flatnonzero(is_owned[net.demand.bus])
-    ng, nd = gens.size, dcs.size
     finite_ramp = np.isfinite(net.gens.ramp_up_mw_per_h[gens]) | np.isfinite(
         net.gens.ramp_down_mw_per_h[gens]
     )
-    ramp_gens = np.flatnonzero(finite_ramp)
-    # Piecewise-linear cost terms of the owned generators and their segments.
     pwl = net.gens.pwl
     if pwl is not None and pwl.n:
         pwl_terms = np.flatnonzero(is_owned[net.gens.bus[pwl.gen]])
         pwl_segments = np.flatnonzero(np.isin(pwl.term, pwl_terms))
     else:
         pwl_terms = pwl_segments = np.zeros(0, dtype=int)
-    nc = pwl_terms.size
+    return _Scope(
+        owned=owned,
+        is_owned=is_owned,
+        touch=touch,
+        local=local,
+        loc=loc,
+        gens=gens,
+        dcs=np.flatnonzero(is_owned[net.demand.bus]),
+        ramp_gens=np.flatnonzero(finite_ramp),
+        pwl_terms=pwl_terms,
+        pwl_segments=pwl_segments,
+    )
 
-    # Decision vector layout: per interval [Vm, Va, Pg, Qg, Pvg], then x[1..T].
+
+def _layout(T: int, scope: _Scope) -> Layout:
+    """The decision vector's layout: per interval [Vm, Va, Pg, Qg, Pvg, cost variables],
+    then x[1..T]."""
+    n_loc, n_own = scope.local.size, scope.owned.size
+    ng, nd, nc = scope.gens.size, scope.dcs.size, scope.pwl_terms.size
     per_k = 2 * n_loc + 2 * ng + nd + nc
     base_k = np.arange(T)[:, None] * per_k
-    vm = base_k + np.arange(n_loc)
-    va = base_k + n_loc + np.arange(n_loc)
-    pg = base_k + 2 * n_loc + np.arange(ng)
-    qg = base_k + 2 * n_loc + ng + np.arange(ng)
-    pvg = base_k + 2 * n_loc + 2 * ng + np.arange(nd)
-    x = T * per_k + np.arange(T)[:, None] * n_own + np.arange(n_own)
-    cc = base_k + 2 * n_loc + 2 * ng + nd + np.arange(nc)
-    layout = Layout(vm=vm, va=va, pg=pg, qg=qg, pvg=pvg, cc=cc, x=x, n=T * per_k + T * n_own)
+    return Layout(
+        vm=base_k + np.arange(n_loc),
+        va=base_k + n_loc + np.arange(n_loc),
+        pg=base_k + 2 * n_loc + np.arange(ng),
+        qg=base_k + 2 * n_loc + ng + np.arange(ng),
+        pvg=base_k + 2 * n_loc + 2 * ng + np.arange(nd),
+        cc=base_k + 2 * n_loc + 2 * ng + nd + np.arange(nc),
+        x=T * per_k + np.arange(T)[:, None] * n_own + np.arange(n_own),
+        n=T * per_k + T * n_own,
+    )
 
-    # Parameters: Pfix, Qfix (T x n_own), c1 (T x ng), bids A, B, C (T x nd), x0, pg_prev.
+
+@dataclass(frozen=True)
+class _Params:
+    """The parameter vector p and its blocks (the order of ``EmpcModel.params``)."""
+
+    p: ca.SX
+    n: int
+    pfix: ca.SX  # (T, n_own) fixed P injection, p.u.
+    qfix: ca.SX  # (T, n_own) fixed Q injection, p.u.
+    c1: ca.SX  # (T, ng) linear cost coefficients
+    bid_a: ca.SX  # (T, nd) participants' bids
+    bid_b: ca.SX
+    bid_c: ca.SX
+    x0: ca.SX  # (n_own,) the energy state at k = 0
+    pg_prev: ca.SX  # (ng,) the last applied set-points, p.u.
+
+
+def _parameters(T: int, scope: _Scope) -> _Params:
+    """p: Pfix, Qfix (T x n_own), c1 (T x ng), bids A, B, C (T x nd), x0, pg_prev."""
+    n_own, ng, nd = scope.owned.size, scope.gens.size, scope.dcs.size
     n_p = 2 * T * n_own + T * ng + 3 * T * nd + n_own + ng
-    y = ca.SX.sym("y", layout.n)
     p = ca.SX.sym("p", n_p)
     offs = np.cumsum([0, T * n_own, T * n_own, T * ng, T * nd, T * nd, T * nd, n_own, ng])
 
-    def pblock(i: int, shape: tuple[int, int]) -> ca.SX:
-        return ca.reshape(p[int(offs[i]) : int(offs[i + 1])], shape[1], shape[0]).T
+    def block(i: int, cols: int) -> ca.SX:
+        """Block i as a (T, cols) matrix (stored row by row)."""
+        return ca.reshape(p[int(offs[i]) : int(offs[i + 1])], cols, T).T
 
-    pfix, qfix = pblock(0, (T, n_own)), pblock(1, (T, n_own))
-    c1, bid_a, bid_b, bid_c = (pblock(i, (T, m)) for i, m in ((2, ng), (3, nd), (4, nd), (5, nd)))
-    x0 = p[int(offs[6]) : int(offs[7])]
-    pg_prev = p[int(offs[7]) : int(offs[8])]
+    return _Params(
+        p=p,
+        n=n_p,
+        pfix=block(0, n_own),
+        qfix=block(1, n_own),
+        c1=block(2, ng),
+        bid_a=block(3, nd),
+        bid_b=block(4, nd),
+        bid_c=block(5, nd),
+        x0=p[int(offs[6]) : int(offs[7])],
+        pg_prev=p[int(offs[7]) : int(offs[8])],
+    )
 
-    # Branch ends at owned buses: (branch, side) with side 0 = from, 1 = to.
+
+@dataclass(frozen=True)
+class _Ends:
+    """The branch ends at owned buses (end at bus a, far end at bus b): from ends, then to
+    ends. S_a = Vm_a^2 conj(Yaa) + Vm_a Vm_b conj(Yab) e^{j(th_a - th_b)}."""
+
+    ia: np.ndarray  # local position of bus a
+    ib: np.ndarray  # local position of bus b
+    ys_re: ca.DM  # Yaa
+    ys_im: ca.DM
+    ym_re: ca.DM  # Yab
+    ym_im: ca.DM
+    inc: ca.DM  # (n_own, n_ends) incidence: owned bus <- end
+    rate: np.ndarray  # (n_ends,) rating, p.u. (0: none)
+    limited: np.ndarray  # the ends with a rating
+
+
+def _branch_ends(net: Network, scope: _Scope) -> _Ends:
+    """The admittances, buses and ratings of the branch ends at owned buses."""
+    br, touch, is_owned = net.branches, scope.touch, scope.is_owned
     yff, yft, ytf, ytt = branch_admittances(br)
     ends_from = touch[is_owned[br.f[touch]]]
     ends_to = touch[is_owned[br.t[touch]]]
     end_br = np.r_[ends_from, ends_to]
     end_side = np.r_[np.zeros(ends_from.size, int), np.ones(ends_to.size, int)]
-    # End at bus a (far end b): S_a = Vm_a^2 conj(Yaa) + Vm_a Vm_b conj(Yab) e^{j(th_a - th_b)}
     y_self = np.where(end_side == 0, yff[end_br], ytt[end_br])
     y_mut = np.where(end_side == 0, yft[end_br], ytf[end_br])
     a_bus = np.where(end_side == 0, br.f[end_br], br.t[end_br])
     b_bus = np.where(end_side == 0, br.t[end_br], br.f[end_br])
-    ia, ib = loc[a_bus], loc[b_bus]
-    # Incidence: owned bus (position in owned) <- end.
-    own_pos = -np.ones(n, dtype=int)
-    own_pos[owned] = np.arange(n_own)
-    inc = _sparse_dm(
-        sp.csr_matrix(
-            (np.ones(end_br.size), (own_pos[a_bus], np.arange(end_br.size))),
-            shape=(n_own, end_br.size),
-        )
+    own_pos = _owned_positions(net, scope)
+    inc = sp.csr_matrix(
+        (np.ones(end_br.size), (own_pos[a_bus], np.arange(end_br.size))),
+        shape=(scope.owned.size, end_br.size),
     )
-    gen_inc = _sparse_dm(
-        sp.csr_matrix((np.ones(ng), (own_pos[net.gens.bus[gens]], np.arange(ng))), (n_own, ng))
-    )
-    dc_inc = _sparse_dm(
-        sp.csr_matrix((np.ones(nd), (own_pos[net.demand.bus[dcs]], np.arange(nd))), (n_own, nd))
-    )
-    tan_phi = net.demand.tan_phi[dcs]
-    gsh = net.buses.gs_mw[owned] / net.base_mva
-    bsh = net.buses.bs_mvar[owned] / net.base_mva
     rate = br.rate_a_mva[end_br] / net.base_mva
-    limited = np.flatnonzero(rate > 0)
-    ang_br = touch[is_owned[br.f[touch]]]  # the area owning the from bus imposes it
-    ang_lim = (br.angmin_deg[ang_br] > -360) | (br.angmax_deg[ang_br] < 360)
-    ang_br = ang_br[ang_lim]
-    angle_limits = np.deg2rad(np.c_[br.angmin_deg[ang_br], br.angmax_deg[ang_br]])
-
-    base = net.base_mva
-    ys_re, ys_im = _col(y_self.real), _col(y_self.imag)
-    ym_re, ym_im = _col(y_mut.real), _col(y_mut.imag)
-    gsh, bsh, tan_phi = _col(gsh), _col(bsh), _col(tan_phi)
-    c2, c0 = _col(net.gens.c2[gens]), _col(net.gens.c0[gens])
-    g_all = net.gens
-    q_cost = g_all.qc2 is not None and bool(
-        np.any(g_all.qc2[gens] != 0) or np.any(g_all.qc1[gens] != 0)
-        or np.any(g_all.qc0[gens] != 0)
+    return _Ends(
+        ia=scope.loc[a_bus],
+        ib=scope.loc[b_bus],
+        ys_re=_col(y_self.real),
+        ys_im=_col(y_self.imag),
+        ym_re=_col(y_mut.real),
+        ym_im=_col(y_mut.imag),
+        inc=_sparse_dm(inc),
+        rate=rate,
+        limited=np.flatnonzero(rate > 0),
     )
-    if q_cost:
-        qc2, qc1, qc0 = (_col(a[gens]) for a in (g_all.qc2, g_all.qc1, g_all.qc0))
-    # segment j: u[term] - slope_j / S X_j >= intercept_j / S, X_j its generator's Pg or Qg
-    seg_term, seg_slope, seg_lb = np.zeros(0, dtype=int), np.zeros(0), np.zeros(0)
-    seg_x = np.zeros((T, 0), dtype=int)
-    if nc:
-        term_pos = -np.ones(pwl.n, dtype=int)
-        term_pos[pwl_terms] = np.arange(nc)
-        seg_term = term_pos[pwl.term[pwl_segments]]
-        seg_gen = np.searchsorted(gens, pwl.gen[pwl.term[pwl_segments]])
-        seg_x = np.where(pwl.reactive[pwl.term[pwl_segments]], qg[:, seg_gen], pg[:, seg_gen])
-        term_scale = pwl_scales(net)[pwl_terms]
-        seg_slope = pwl.slope[pwl_segments] / term_scale[seg_term]
-        seg_lb = pwl.intercept[pwl_segments] / term_scale[seg_term]
-        slope, cc_scale = _col(seg_slope), _col(term_scale)
-    cost = 0
-    p_bal, q_bal, ramp, flow, angle, pwl_rows = [], [], [], [], [], []
-    for k in range(T):
-        vmk, vak = y[vm[k].tolist()], y[va[k].tolist()]
-        pgk, qgk, pvgk = y[pg[k].tolist()], y[qg[k].tolist()], y[pvg[k].tolist()]
-        vma, vmb = vmk[ia.tolist()], vmk[ib.tolist()]
-        dth = vak[ia.tolist()] - vak[ib.tolist()]
-        vv = vma * vmb
-        p_end = vma**2 * ys_re + vv * (ym_re * ca.cos(dth) + ym_im * ca.sin(dth))
-        q_end = -(vma**2) * ys_im + vv * (ym_re * ca.sin(dth) - ym_im * ca.cos(dth))
+
+
+def _owned_positions(net: Network, scope: _Scope) -> np.ndarray:
+    """(n_bus,) position of each bus in ``scope.owned``, -1 for a bus not owned."""
+    own_pos = -np.ones(net.n_bus, dtype=int)
+    own_pos[scope.owned] = np.arange(scope.owned.size)
+    return own_pos
+
+
+@dataclass(frozen=True)
+class _Angles:
+    """The branches with an angle-difference limit that the model imposes (those whose from
+    bus it owns)."""
+
+    from_loc: np.ndarray  # local position of the from bus
+    to_loc: np.ndarray  # local position of the to bus
+    limits_rad: np.ndarray  # (n, 2) [angmin, angmax]
+
+
+def _angle_limited(net: Network, scope: _Scope) -> _Angles:
+    """The angle-limited branches from owned buses (the area owning the from bus imposes
+    the limit)."""
+    br = net.branches
+    ang_br = scope.touch[scope.is_owned[br.f[scope.touch]]]
+    ang_br = ang_br[(br.angmin_deg[ang_br] > -360) | (br.angmax_deg[ang_br] < 360)]
+    return _Angles(
+        from_loc=scope.loc[br.f[ang_br]],
+        to_loc=scope.loc[br.t[ang_br]],
+        limits_rad=np.deg2rad(np.c_[br.angmin_deg[ang_br], br.angmax_deg[ang_br]]),
+    )
+
+
+@dataclass(frozen=True)
+class _Injections:
+    """Where the owned resources inject and the owned buses' shunts."""
+
+    gen_inc: ca.DM  # (n_own, ng) owned bus <- generator
+    dc_inc: ca.DM  # (n_own, nd) owned bus <- participant
+    tan_phi: ca.DM  # (nd, 1) Qvg / Pvg of each participant
+    gsh: ca.DM  # (n_own, 1) shunt conductance, p.u.
+    bsh: ca.DM  # (n_own, 1) shunt susceptance, p.u.
+
+
+def _injections(net: Network, scope: _Scope) -> _Injections:
+    """The incidence of the owned generators and participants and the owned buses' shunts."""
+    n_own, ng, nd = scope.owned.size, scope.gens.size, scope.dcs.size
+    own_pos = _owned_positions(net, scope)
+    gen_bus = own_pos[net.gens.bus[scope.gens]]
+    dc_bus = own_pos[net.demand.bus[scope.dcs]]
+    return _Injections(
+        gen_inc=_sparse_dm(sp.csr_matrix((np.ones(ng), (gen_bus, np.arange(ng))), (n_own, ng))),
+        dc_inc=_sparse_dm(sp.csr_matrix((np.ones(nd), (dc_bus, np.arange(nd))), (n_own, nd))),
+        tan_phi=_col(net.demand.tan_phi[scope.dcs]),
+        gsh=_col(net.buses.gs_mw[scope.owned] / net.base_mva),
+        bsh=_col(net.buses.bs_mvar[scope.owned] / net.base_mva),
+    )
+
+
+@dataclass(frozen=True)
+class _Costs:
+    """The owned generators' polynomial cost coefficients (c1 is a parameter)."""
+
+    c2: ca.DM
+    c0: ca.DM
+    q: tuple[ca.DM, ca.DM, ca.DM] | None  # qc2, qc1, qc0; None without (non-zero) Q costs
+
+
+def _costs(net: Network, gens: np.ndarray) -> _Costs:
+    """The polynomial P and Q cost coefficients of generators ``gens``."""
+    g = net.gens
+    q_cost = g.qc2 is not None and bool(
+        np.any(g.qc2[gens] != 0) or np.any(g.qc1[gens] != 0) or np.any(g.qc0[gens] != 0)
+    )
+    return _Costs(
+        c2=_col(g.c2[gens]),
+        c0=_col(g.c0[gens]),
+        q=(_col(g.qc2[gens]), _col(g.qc1[gens]), _col(g.qc0[gens])) if q_cost else None,
+    )
+
+
+@dataclass(frozen=True)
+class _PwlSegments:
+    """The segments of the owned piecewise-linear cost terms: segment j is the row
+    u[term_j] - slope_j X_j >= lb_j, X_j its generator's Pg or Qg (MW, Mvar), both sides
+    divided by the term's scale S (``pwl_scales``)."""
+
+    term: np.ndarray  # (n_seg,) position of its term in layout.cc
+    x: np.ndarray  # (T, n_seg) index in y of its X (p.u.)
+    slope: np.ndarray  # (n_seg,) slope / S
+    lb: np.ndarray  # (n_seg,) intercept / S
+    slope_col: ca.DM | None  # slope as a column (None without segments)
+    scale_col: ca.DM | None  # (n_terms, 1) S of each term (None without terms)
+
+
+def _pwl_segments(net: Network, scope: _Scope, layout: Layout) -> _PwlSegments:
+    """The segments of the owned generators' piecewise-linear costs, scaled."""
+    pwl, segments, nc = net.gens.pwl, scope.pwl_segments, scope.pwl_terms.size
+    if pwl is None or not nc:
+        return _PwlSegments(
+            term=np.zeros(0, dtype=int), x=np.zeros((layout.pg.shape[0], 0), dtype=int),
+            slope=np.zeros(0), lb=np.zeros(0), slope_col=None, scale_col=None,
+        )
+    term_pos = -np.ones(pwl.n, dtype=int)
+    term_pos[scope.pwl_terms] = np.arange(nc)
+    seg_term = term_pos[pwl.term[segments]]
+    seg_gen = np.searchsorted(scope.gens, pwl.gen[pwl.term[segments]])
+    seg_x = np.where(pwl.reactive[pwl.term[segments]], layout.qg[:, seg_gen],
+                     layout.pg[:, seg_gen])
+    term_scale = pwl_scales(net)[scope.pwl_terms]
+    seg_slope = pwl.slope[segments] / term_scale[seg_term]
+    return _PwlSegments(
+        term=seg_term,
+        x=seg_x,
+        slope=seg_slope,
+        lb=pwl.intercept[segments] / term_scale[seg_term],
+        slope_col=_col(seg_slope),
+        scale_col=_col(term_scale),
+    )
+
+
+def _end_powers(y: ca.SX, layout: Layout, ends: _Ends, k: int) -> tuple[ca.SX, ca.SX]:
+    """P and Q leaving each branch end at interval k (p.u.)."""
+    vmk, vak = y[layout.vm[k].tolist()], y[layout.va[k].tolist()]
+    vma, vmb = vmk[ends.ia.tolist()], vmk[ends.ib.tolist()]
+    dth = vak[ends.ia.tolist()] - vak[ends.ib.tolist()]
+    vv = vma * vmb
+    p_end = vma**2 * ends.ys_re + vv * (ends.ym_re * ca.cos(dth) + ends.ym_im * ca.sin(dth))
+    q_end = -(vma**2) * ends.ys_im + vv * (ends.ym_re * ca.sin(dth) - ends.ym_im * ca.cos(dth))
+    return p_end, q_end
+
+
+def _balances(
+    y: ca.SX,
+    layout: Layout,
+    par: _Params,
+    inj: _Injections,
+    ends: _Ends,
+    powers: list[tuple[ca.SX, ca.SX]],
+    dt_h: float,
+) -> tuple[list[ca.SX], list[ca.SX]]:
+    """Per interval, the owned buses' P state equations and Q balances (``powers``: the
+    branch ends' P and Q of each interval)."""
+    n_own = layout.x.shape[1]
+    p_bal, q_bal = [], []
+    for k, (p_end, q_end) in enumerate(powers):
+        vmk = y[layout.vm[k].tolist()]
+        pgk, qgk = y[layout.pg[k].tolist()], y[layout.qg[k].tolist()]
+        pvgk = y[layout.pvg[k].tolist()]
         vm_own = vmk[:n_own]
-        p_calc = ca.mtimes(inc, p_end) + gsh * vm_own**2
-        q_calc = ca.mtimes(inc, q_end) - bsh * vm_own**2
-        x_next = y[x[k].tolist()]
-        x_prev = x0 if k == 0 else y[x[k - 1].tolist()]
-        p_inj = ca.mtimes(gen_inc, pgk) + ca.mtimes(dc_inc, pvgk) + pfix[k, :].T
-        q_inj = ca.mtimes(gen_inc, qgk) + ca.mtimes(dc_inc, tan_phi * pvgk) + qfix[k, :].T
+        p_calc = ca.mtimes(ends.inc, p_end) + inj.gsh * vm_own**2
+        q_calc = ca.mtimes(ends.inc, q_end) - inj.bsh * vm_own**2
+        x_next = y[layout.x[k].tolist()]
+        x_prev = par.x0 if k == 0 else y[layout.x[k - 1].tolist()]
+        p_inj = ca.mtimes(inj.gen_inc, pgk) + ca.mtimes(inj.dc_inc, pvgk) + par.pfix[k, :].T
+        q_inj = (ca.mtimes(inj.gen_inc, qgk) + ca.mtimes(inj.dc_inc, inj.tan_phi * pvgk)
+                 + par.qfix[k, :].T)
         p_bal.append(p_inj - p_calc - (x_next - x_prev) / dt_h)
         q_bal.append(q_inj - q_calc)
-        prev = pg_prev if k == 0 else y[pg[k - 1].tolist()]
-        ramp.append((_pick(pgk, ramp_gens) - _pick(prev, ramp_gens)) / dt_h)
-        flow.append(_pick(p_end, limited) ** 2 + _pick(q_end, limited) ** 2)
-        angle.append(_pick(vak, loc[br.f[ang_br]]) - _pick(vak, loc[br.t[ang_br]]))
-        pg_mw, pvg_mw = pgk * base, pvgk * base
-        cost += ca.sum1(c2 * pg_mw**2 + c1[k, :].T * pg_mw + c0)
-        if q_cost:
-            qg_mvar = qgk * base
-            cost += ca.sum1(qc2 * qg_mvar**2 + qc1 * qg_mvar + qc0)
-        if nc:
-            cck = y[cc[k].tolist()]
-            x_seg = y[seg_x[k].tolist()] * base
-            pwl_rows.append(cck[seg_term.tolist()] - slope * x_seg)
-            cost += ca.sum1(cc_scale * cck)
-        else:
-            pwl_rows.append(ca.SX(0, 1))
-        cost += ca.sum1(bid_a[k, :].T * pvg_mw**2 + bid_b[k, :].T * pvg_mw + bid_c[k, :].T)
+    return p_bal, q_bal
 
-    families = [p_bal, q_bal, ramp, flow, angle, pwl_rows]
-    sizes = [n_own, n_own, ramp_gens.size, limited.size, ang_br.size, pwl_segments.size]
-    # g ordered family-major: all P balances (k = 0..T-1), then all Q balances, ...
+
+def _ramps(y: ca.SX, layout: Layout, par: _Params, ramp_gens: np.ndarray, dt_h: float
+           ) -> list[ca.SX]:
+    """Per interval, (Pg[k] - Pg[k-1]) / dT of the generators with a ramp limit (k = 0
+    against the last applied set-point)."""
+    ramp = []
+    for k in range(layout.pg.shape[0]):
+        pgk = y[layout.pg[k].tolist()]
+        prev = par.pg_prev if k == 0 else y[layout.pg[k - 1].tolist()]
+        ramp.append((_pick(pgk, ramp_gens) - _pick(prev, ramp_gens)) / dt_h)
+    return ramp
+
+
+def _flows(powers: list[tuple[ca.SX, ca.SX]], limited: np.ndarray) -> list[ca.SX]:
+    """Per interval, |S|^2 = P^2 + Q^2 of the branch ends with a rating (``powers``: the
+    ends' P and Q of each interval)."""
+    return [_pick(p_end, limited) ** 2 + _pick(q_end, limited) ** 2 for p_end, q_end in powers]
+
+
+def _angle_differences(y: ca.SX, layout: Layout, angles: _Angles) -> list[ca.SX]:
+    """Per interval, Va_f - Va_t of the angle-limited branches."""
+    out = []
+    for k in range(layout.va.shape[0]):
+        vak = y[layout.va[k].tolist()]
+        out.append(_pick(vak, angles.from_loc) - _pick(vak, angles.to_loc))
+    return out
+
+
+def _pwl_rows(y: ca.SX, layout: Layout, pwl: _PwlSegments, base_mva: float) -> list[ca.SX]:
+    """Per interval, u[term] - slope X of each piecewise-linear cost segment (scaled)."""
+    rows = []
+    for k in range(layout.cc.shape[0]):
+        if pwl.slope_col is not None:
+            cck = y[layout.cc[k].tolist()]
+            x_seg = y[pwl.x[k].tolist()] * base_mva
+            rows.append(cck[pwl.term.tolist()] - pwl.slope_col * x_seg)
+        else:
+            rows.append(ca.SX(0, 1))
+    return rows
+
+
+def _objective(
+    y: ca.SX, layout: Layout, par: _Params, costs: _Costs, pwl: _PwlSegments, base_mva: float
+) -> ca.SX:
+    """The cost over the horizon ($/h, unscaled): per interval the generators' polynomial P
+    and Q costs, their piecewise-linear cost variables and the participants' bids."""
+    cost = 0
+    for k in range(layout.pg.shape[0]):
+        pgk, qgk = y[layout.pg[k].tolist()], y[layout.qg[k].tolist()]
+        pvgk = y[layout.pvg[k].tolist()]
+        pg_mw, pvg_mw = pgk * base_mva, pvgk * base_mva
+        cost += ca.sum1(costs.c2 * pg_mw**2 + par.c1[k, :].T * pg_mw + costs.c0)
+        if costs.q is not None:
+            qc2, qc1, qc0 = costs.q
+            qg_mvar = qgk * base_mva
+            cost += ca.sum1(qc2 * qg_mvar**2 + qc1 * qg_mvar + qc0)
+        if pwl.scale_col is not None:
+            cost += ca.sum1(pwl.scale_col * y[layout.cc[k].tolist()])
+        cost += ca.sum1(par.bid_a[k, :].T * pvg_mw**2 + par.bid_b[k, :].T * pvg_mw
+                        + par.bid_c[k, :].T)
+    return cost
+
+
+def _stacked(families: list[list[ca.SX]], sizes: list[int], T: int
+             ) -> tuple[ca.SX, ConstraintRows]:
+    """g from the constraint families (each a list over the intervals, ``sizes`` rows per
+    interval), family-major: all P balances (k = 0..T-1), then all Q balances, ..."""
     g = ca.densify(ca.vertcat(*[e for fam in families for e in fam]))
     starts = np.cumsum([0] + [T * s for s in sizes])
     idx = [starts[i] + np.arange(T * s).reshape(T, s) for i, s in enumerate(sizes)]
@@ -469,27 +746,4 @@ def build_model(
         pwl=idx[5],
         n=int(starts[-1]),
     )
-    return EmpcModel(
-        net=net,
-        T=T,
-        dt_h=dt_h,
-        cost_scale=cost_scale,
-        owned=owned,
-        local_buses=local,
-        gens=gens,
-        dcs=dcs,
-        ramp_gens=ramp_gens,
-        layout=layout,
-        rows=rows,
-        y=y,
-        p=p,
-        f=cost / cost_scale,
-        g=g,
-        n_p=n_p,
-        flow_rate_pu=rate[limited],
-        angle_limits_rad=angle_limits,
-        pwl_seg_term=seg_term,
-        pwl_seg_x=seg_x,
-        pwl_seg_slope=np.asarray(seg_slope, dtype=float),
-        pwl_seg_lb=np.asarray(seg_lb, dtype=float),
-    )
+    return g, rows

@@ -14,9 +14,9 @@ evaluates it; nothing in the file is ever run as code. What it understands:
 - ``if / elseif / else / end`` (the branch not taken is parsed, not run);
 - numbers (``Inf``, ``NaN``, ``pi``, ``eps``, ``true``, ``false``), strings, matrices
   ``[...]`` (rows by ``;`` or a new line, ``...`` continues a line), cell arrays ``{...}``;
-- ``+ - * / \\ ^ .* ./ .^ '`` (``*``, ``/`` and ``^`` of matrices only where one side is a
-  scalar), comparisons, ``& | ~ && ||``, ranges ``a:b``, ``a:s:b``, indexing with ``:``,
-  ``end``, numbers and logical masks;
+- ``+ - * / \\ ^ .* ./ .\\ .^ ' .'`` (of two matrices, ``*`` is the matrix product and
+  ``/``, ``\\``, ``^`` are not understood), comparisons, ``& | ~ && ||``, ranges ``a:b``,
+  ``a:s:b``, indexing with ``:``, ``end``, numbers and logical masks;
 - the functions ``sqrt exp log log10 abs sin cos tan asin acos atan floor ceil round fix
   isinf isnan find any all zeros ones size numel length``.
 
@@ -27,8 +27,11 @@ read with a statement skipped.
 
 from __future__ import annotations
 
+import itertools
 import math
+import operator
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -130,6 +133,8 @@ class Lexer:
         return tok
 
     def _next(self) -> Tok:
+        """The next token; blanks, comments and continuations before it set its
+        ``space_before``."""
         space = False
         text = self.text
         while True:
@@ -143,35 +148,49 @@ class Lexer:
                 raise self.error(self.line, f"cannot read {text[self.pos]!r}")
             kind = m.lastgroup
             self.pos = m.end()
-            if kind == "ws" or kind == "comment":
+            if kind in ("ws", "comment"):
                 space = True
                 continue
-            if kind == "num" or kind == "bad":
-                if m.group("bad"):
-                    raise self.error(self.line, f"not a number: {m.group(0)!r}")
-                value = float(m.group("num").replace("d", "e").replace("D", "e"))
-                self.prev_kind = "num"
-                return Tok("num", m.group("num"), self.line, space, value)
+            if m.group(0) == "...":  # continuation: the rest of the line is a comment
+                self._skip_line()
+                space = True
+                continue
+            if kind in ("num", "bad"):
+                return self._number(m, space)
             if kind == "nl":
-                tok = Tok("nl", "\n", self.line, space)
-                self.line += 1
-                self.prev_kind = "nl"
-                return tok
+                return self._newline(space)
             if kind == "name":
-                name = m.group(0)
-                self.prev_kind = "end" if name == "end" else "name"
-                return Tok("name", name, self.line, space)
-            op = m.group(0)
-            if op == "...":  # continuation: the rest of the line is a comment
-                nl = text.find("\n", self.pos)
-                self.pos = len(text) if nl < 0 else nl + 1
-                self.line += 1
-                space = True
-                continue
-            if op in ("'", '"') and (op == '"' or space or self.prev_kind not in _VALUE_END):
-                return self._string(op, space)
-            self.prev_kind = op
-            return Tok("op", op, self.line, space)
+                return self._name(m.group(0), space)
+            return self._operator(m.group(0), space)
+
+    def _skip_line(self) -> None:
+        nl = self.text.find("\n", self.pos)
+        self.pos = len(self.text) if nl < 0 else nl + 1
+        self.line += 1
+
+    def _number(self, m: re.Match[str], space: bool) -> Tok:
+        if m.group("bad"):
+            raise self.error(self.line, f"not a number: {m.group(0)!r}")
+        value = float(m.group("num").replace("d", "e").replace("D", "e"))
+        self.prev_kind = "num"
+        return Tok("num", m.group("num"), self.line, space, value)
+
+    def _newline(self, space: bool) -> Tok:
+        tok = Tok("nl", "\n", self.line, space)
+        self.line += 1
+        self.prev_kind = "nl"
+        return tok
+
+    def _name(self, name: str, space: bool) -> Tok:
+        self.prev_kind = "end" if name == "end" else "name"
+        return Tok("name", name, self.line, space)
+
+    def _operator(self, op: str, space: bool) -> Tok:
+        """An operator, or a string: a quote that cannot be a transpose opens one."""
+        if op in ("'", '"') and (op == '"' or space or self.prev_kind not in _VALUE_END):
+            return self._string(op, space)
+        self.prev_kind = op
+        return Tok("op", op, self.line, space)
 
     def _line_is(self, pos: int, what: str) -> bool:
         start = self.text.rfind("\n", 0, pos) + 1
@@ -349,6 +368,8 @@ _ADD, _MUL = {"+", "-"}, {"*", "/", ".*", "./", "\\", ".\\"}
 
 
 class Parser:
+    """The syntax tree of a text, by recursive descent over the Lexer's tokens."""
+
     def __init__(self, text: str, where: str, fast: bool = True) -> None:
         self.lex = Lexer(text, where)
         self.where = where
@@ -430,14 +451,10 @@ class Parser:
             body.append(self._statement())
 
     def _statement(self) -> Node:
+        """One statement: ``if``, ``[A, B, ...] = idx_*``, an assignment or a command."""
         tok = self.lex.peek()
-        if tok.kind == "name" and tok.text == "if":
-            return self._if()
         if tok.kind == "name" and tok.text in _KEYWORDS:
-            if tok.text == "end":
-                raise self.error(tok, "'end' without an 'if'")
-            raise self.error(tok, f"the statement '{tok.text}' is not understood "
-                                  "(case files are read, never run)")
+            return self._keyword_statement(tok)
         if tok.kind == "op" and tok.text == "[":
             multi = self._try_multi_assign()
             if multi is not None:
@@ -445,37 +462,38 @@ class Parser:
         expr = self._expr()
         nxt = self.lex.peek()
         if nxt.kind == "op" and nxt.text == "=":
-            self.lex.take()
-            if not isinstance(expr, (Name, Field, Index)) or not _assignable(expr):
-                raise self.error(tok, "cannot assign to this expression")
-            self.assigning = _target_name(expr) + ": "
-            value = self._expr()
-            self.assigning = ""
-            self._end_statement()
-            return Assign(tok.line, expr, value)
+            return self._assignment(tok, expr)
         if isinstance(expr, Name) and (expr.name == "define_constants"
                                        or expr.name in IDX_FUNCTIONS):
             self._end_statement()
             return Command(tok.line, expr.name)
         raise self.error(tok, "a statement that is not an assignment is not understood")
 
+    def _keyword_statement(self, tok: Tok) -> If:
+        """A statement that starts with a keyword: ``if``, the only one understood."""
+        if tok.text == "if":
+            return self._if()
+        if tok.text == "end":
+            raise self.error(tok, "'end' without an 'if'")
+        raise self.error(tok, f"the statement '{tok.text}' is not understood "
+                              "(case files are read, never run)")
+
+    def _assignment(self, tok: Tok, target: Node) -> Assign:
+        """``target = value`` with the ``=`` next (``tok``: the statement's first token)."""
+        self.lex.take()
+        if not isinstance(target, (Name, Field, Index)) or not _assignable(target):
+            raise self.error(tok, "cannot assign to this expression")
+        self.assigning = _target_name(target) + ": "
+        value = self._expr()
+        self.assigning = ""
+        self._end_statement()
+        return Assign(tok.line, target, value)
+
     def _try_multi_assign(self) -> MultiAssign | None:
         """``[A, B, ...] = idx_bus`` (looked for by scanning ahead in the text)."""
         save = (self.lex.pos, self.lex.line, self.lex.prev_kind, self.lex._peeked)
         line = self.lex.peek().line
-        self.lex.take()
-        names: list[str] = []
-        while True:
-            tok = self.lex.take()
-            if tok.kind == "name" and tok.text not in _KEYWORDS:
-                names.append(tok.text)
-            elif tok.text == "," or tok.kind == "nl":
-                continue
-            elif tok.text == "]":
-                break
-            else:
-                names = []
-                break
+        names = self._bracketed_names()
         if names and self.lex.peek().text == "=":
             self.lex.take()
             fn = self.lex.take()
@@ -489,6 +507,21 @@ class Parser:
             return MultiAssign(line, names, fn.text)
         self.lex.pos, self.lex.line, self.lex.prev_kind, self.lex._peeked = save
         return None
+
+    def _bracketed_names(self) -> list[str]:
+        """The names of ``[A, B, ...]`` at the cursor; none if it holds anything else."""
+        self.lex.take()  # '['
+        names: list[str] = []
+        while True:
+            tok = self.lex.take()
+            if tok.kind == "name" and tok.text not in _KEYWORDS:
+                names.append(tok.text)
+            elif tok.text == "," or tok.kind == "nl":
+                continue
+            elif tok.text == "]":
+                return names
+            else:
+                return []
 
     def _end_statement(self) -> None:
         tok = self.lex.peek()
@@ -661,20 +694,33 @@ class Parser:
                 raise self.error(tok, f"unexpected '{tok.text}'")
             return Name(tok.line, tok.text)
         if tok.kind == "op" and tok.text == "(":
-            saved = self.depth
-            self.depth, self.paren = 0, self.paren + 1
-            inner = self._expr()
-            self.depth, self.paren = saved, self.paren - 1
-            self._expect(")")
-            return inner
+            return self._parenthesized()
         if tok.kind == "op" and tok.text in ("[", "{"):
             return self._matrix(tok)
         raise self.error(tok, f"unexpected {_describe(tok)}")
 
+    def _parenthesized(self) -> Node:
+        """``(expr)`` after its ``(``: inside, blanks do not separate matrix elements."""
+        saved = self.depth
+        self.depth, self.paren = 0, self.paren + 1
+        inner = self._expr()
+        self.depth, self.paren = saved, self.paren - 1
+        self._expect(")")
+        return inner
+
     def _matrix(self, open_tok: Tok) -> Matrix:
+        """``[...]`` or ``{...}`` after its bracket ``open_tok``; inside, blanks separate
+        elements whatever parentheses the matrix is in."""
         close = "]" if open_tok.text == "[" else "}"
         saved_paren = self.paren
         self.depth, self.paren = self.depth + 1, 0
+        rows = self._matrix_rows(open_tok, close)
+        self.depth, self.paren = self.depth - 1, saved_paren
+        return Matrix(open_tok.line, rows, cell=close == "}")
+
+    def _matrix_rows(self, open_tok: Tok, close: str) -> list[Row]:
+        """The rows of a matrix up to its ``close`` bracket, separated by ``;`` or new lines;
+        a row of plain numbers is read whole by the lexer (``fast``)."""
         rows: list[Row] = []
         current: list[Node] = []
         row_line = open_tok.line
@@ -697,9 +743,7 @@ class Parser:
                 if current:
                     rows.append(Row(row_line, elems=current))
                     current = []
-                row_line = self.lex.line if tok.kind == "nl" else tok.line
-                if tok.kind == "nl":
-                    row_line = tok.line + 1
+                row_line = tok.line + 1 if tok.kind == "nl" else tok.line
                 continue
             if tok.kind == "op" and tok.text == ",":
                 self.lex.take()
@@ -712,8 +756,7 @@ class Parser:
             current.append(self._expr())
         if current:
             rows.append(Row(row_line, elems=current))
-        self.depth, self.paren = self.depth - 1, saved_paren
-        return Matrix(open_tok.line, rows, cell=close == "}")
+        return rows
 
 
 def _assignable(node: Node) -> bool:
@@ -786,7 +829,27 @@ _REAL_DOMAIN = {"sqrt": (0, None), "log": (0, None), "log10": (0, None),
                 "asin": (-1, 1), "acos": (-1, 1)}
 
 
+def _left_divide(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return b / a
+
+
+# Evaluator._elementwise's operators of two float arrays (``*``, ``/``, ``\`` and ``^`` come
+# here where one side is a scalar): arithmetic, then comparisons.
+_ARITHMETIC: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
+    "+": operator.add, "-": operator.sub, "*": operator.mul, ".*": operator.mul,
+    "/": operator.truediv, "./": operator.truediv, "\\": _left_divide, ".\\": _left_divide,
+    "^": operator.pow, ".^": operator.pow,
+}
+_COMPARISONS: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
+    "<": operator.lt, "<=": operator.le, ">": operator.gt, ">=": operator.ge,
+    "==": operator.eq, "~=": operator.ne, "!=": operator.ne,
+}
+
+
 class Evaluator:
+    """Runs a syntax tree's statements: the variables they bind, and the line of the last
+    assignment of each struct field and of each row of a matrix literal assigned to one."""
+
     def __init__(self, where: str) -> None:
         self.where = where
         self.vars: dict[str, Any] = {}
@@ -800,28 +863,40 @@ class Evaluator:
     # -------------------------------------------------------------- statements
 
     def run(self, body: list[Node]) -> None:
+        """Run the statements of ``body`` in order."""
         for stmt in body:
             if isinstance(stmt, Assign):
                 self._assign(stmt)
             elif isinstance(stmt, MultiAssign):
-                for name, (_, col) in zip(stmt.names, IDX_FUNCTIONS[stmt.function],
-                                          strict=False):
-                    self.vars[name] = np.array([[float(col)]])
+                self._multi_assign(stmt)
             elif isinstance(stmt, Command):
-                if stmt.name != "define_constants":  # a bare idx_bus; binds nothing (MATLAB)
-                    continue
-                for fn in IDX_FUNCTIONS:
-                    for name, col in IDX_FUNCTIONS[fn]:
-                        self.vars[name] = np.array([[float(col)]])
+                self._command(stmt)
             elif isinstance(stmt, If):
-                for cond, body in stmt.branches:
-                    if self._truth(cond):
-                        self.run(body)
-                        break
-                else:
-                    self.run(stmt.orelse)
+                self._if(stmt)
             else:  # pragma: no cover - the parser makes no other statement
                 raise self.error(stmt, "statement not understood")
+
+    def _multi_assign(self, stmt: MultiAssign) -> None:
+        """``[A, B, ...] = idx_bus``: the function's first outputs, in its order."""
+        for name, (_, col) in zip(stmt.names, IDX_FUNCTIONS[stmt.function], strict=False):
+            self.vars[name] = np.array([[float(col)]])
+
+    def _command(self, stmt: Command) -> None:
+        """``define_constants`` binds the outputs of every idx_* function; a bare ``idx_bus``
+        binds nothing (as in MATLAB)."""
+        if stmt.name != "define_constants":
+            return
+        for fn in IDX_FUNCTIONS:
+            for name, col in IDX_FUNCTIONS[fn]:
+                self.vars[name] = np.array([[float(col)]])
+
+    def _if(self, stmt: If) -> None:
+        """The body of the first branch whose condition holds, else the ``else`` body."""
+        for cond, body in stmt.branches:
+            if self._truth(cond):
+                self.run(body)
+                return
+        self.run(stmt.orelse)
 
     def _truth(self, cond: Node) -> bool:
         value = self.eval(cond)
@@ -890,27 +965,38 @@ class Evaluator:
         cur[path[-1]] = value
 
     def _indexed_assign(self, stmt: Assign, old: Any, index: list[Node], value: Any) -> Any:
+        """``old`` (None: not yet assigned) with ``old(index) = value`` done."""
         if old is None:
             old = np.zeros((0, 0))
         if not isinstance(old, np.ndarray) or not isinstance(value, np.ndarray):
             raise self.error(stmt, "indexed assignment to something that is not a matrix")
         arr = old.astype(float)
         if len(index) == 1:
-            if arr.size == 0 and arr.shape == (0, 0):
-                arr = np.zeros((1, 0))
-            if 1 not in arr.shape:
-                raise self.error(stmt, "linear indexed assignment into a matrix is not "
-                                       "understood; index rows and columns")
-            flat = arr.reshape(-1)
-            idx = self._index(stmt, index[0], flat.size, grow=True)
-            if idx.size and idx.max() >= flat.size:
-                flat = np.r_[flat, np.zeros(idx.max() + 1 - flat.size)]
-            flat[idx] = self._fit(stmt, value, (idx.size,))
-            return flat.reshape(1, -1) if arr.shape[0] <= 1 else flat.reshape(-1, 1)
+            return self._assign_linear(stmt, arr, index[0], value)
         if len(index) != 2:
             raise self.error(stmt, "only one or two indices are understood")
-        rows = self._index(stmt, index[0], arr.shape[0], grow=True)
-        cols = self._index(stmt, index[1], arr.shape[1], grow=True)
+        return self._assign_rows_cols(stmt, arr, index[0], index[1], value)
+
+    def _assign_linear(self, stmt: Assign, arr: np.ndarray, arg: Node, value: np.ndarray
+                       ) -> np.ndarray:
+        """``arr(arg) = value`` of a vector (or an empty matrix), grown with zeros."""
+        if arr.size == 0 and arr.shape == (0, 0):
+            arr = np.zeros((1, 0))
+        if 1 not in arr.shape:
+            raise self.error(stmt, "linear indexed assignment into a matrix is not "
+                                   "understood; index rows and columns")
+        flat = arr.reshape(-1)
+        idx = self._index(stmt, arg, flat.size, grow=True)
+        if idx.size and idx.max() >= flat.size:
+            flat = np.r_[flat, np.zeros(idx.max() + 1 - flat.size)]
+        flat[idx] = self._fit(stmt, value, (idx.size,))
+        return flat.reshape(1, -1) if arr.shape[0] <= 1 else flat.reshape(-1, 1)
+
+    def _assign_rows_cols(self, stmt: Assign, arr: np.ndarray, row_arg: Node, col_arg: Node,
+                          value: np.ndarray) -> np.ndarray:
+        """``arr(row_arg, col_arg) = value``, ``arr`` grown with zeros to hold them."""
+        rows = self._index(stmt, row_arg, arr.shape[0], grow=True)
+        cols = self._index(stmt, col_arg, arr.shape[1], grow=True)
         need = (max(arr.shape[0], rows.max() + 1 if rows.size else 0),
                 max(arr.shape[1], cols.max() + 1 if cols.size else 0))
         if need != arr.shape:
@@ -935,51 +1021,58 @@ class Evaluator:
     # -------------------------------------------------------------- expressions
 
     def eval(self, node: Node) -> Any:
-        if isinstance(node, Num):
-            return np.array([[node.value]])
-        if isinstance(node, Str):
-            return node.value
-        if isinstance(node, Name):
-            if node.name in self.vars:
-                return self.vars[node.name]
-            if node.name in _CONSTANTS:
-                return np.array([[_CONSTANTS[node.name]]])
-            if node.name in _UNARY_FUNCS or node.name in _OTHER_FUNCS:
-                return self._call(node, node.name, [])
-            if node.name in IDX_FUNCTIONS:
-                return np.array([[float(IDX_FUNCTIONS[node.name][0][1])]])
-            raise self.error(node, f"unknown name '{node.name}'")
-        if isinstance(node, End):
-            if not self.ends:
-                raise self.error(node, "'end' outside an index")
-            return np.array([[float(self.ends[-1])]])
-        if isinstance(node, Field):
-            base = self.eval(node.base)
-            if not isinstance(base, dict):
-                raise self.error(node, f"'.{node.name}' of something that is not a struct")
-            if node.name not in base:
-                raise self.error(node, f"the struct has no field '{node.name}'")
-            return base[node.name]
-        if isinstance(node, Index):
-            return self._index_or_call(node)
-        if isinstance(node, Binary):
-            return self._binary(node)
-        if isinstance(node, Unary):
-            val = self._numeric(node.operand)
-            if node.op == "-":
-                return -val.astype(float)
-            if node.op == "+":
-                return val.astype(float)
-            return val == 0
-        if isinstance(node, Postfix):
-            return self._numeric(node.operand).T
-        if isinstance(node, Range):
-            return self._range(node)
-        if isinstance(node, Matrix):
-            return self._matrix(node)
-        if isinstance(node, Colon):
-            raise self.error(node, "':' outside an index")
-        raise self.error(node, "expression not understood")  # pragma: no cover
+        """The value of an expression: a 2-D array, a string, a struct (dict) or a Cell."""
+        evaluate = _EXPRESSIONS.get(type(node))
+        if evaluate is None:  # pragma: no cover - the parser makes no other expression
+            raise self.error(node, "expression not understood")
+        return evaluate(self, node)
+
+    def _num(self, node: Num) -> np.ndarray:
+        return np.array([[node.value]])
+
+    def _str(self, node: Str) -> str:
+        return node.value
+
+    def _name(self, node: Name) -> Any:
+        """A variable, a constant, a function called without arguments or an idx_* function
+        (its first output)."""
+        if node.name in self.vars:
+            return self.vars[node.name]
+        if node.name in _CONSTANTS:
+            return np.array([[_CONSTANTS[node.name]]])
+        if node.name in _UNARY_FUNCS or node.name in _OTHER_FUNCS:
+            return self._call(node, node.name, [])
+        if node.name in IDX_FUNCTIONS:
+            return np.array([[float(IDX_FUNCTIONS[node.name][0][1])]])
+        raise self.error(node, f"unknown name '{node.name}'")
+
+    def _end(self, node: End) -> np.ndarray:
+        """``end`` in an index: the size of the dimension indexed."""
+        if not self.ends:
+            raise self.error(node, "'end' outside an index")
+        return np.array([[float(self.ends[-1])]])
+
+    def _field(self, node: Field) -> Any:
+        base = self.eval(node.base)
+        if not isinstance(base, dict):
+            raise self.error(node, f"'.{node.name}' of something that is not a struct")
+        if node.name not in base:
+            raise self.error(node, f"the struct has no field '{node.name}'")
+        return base[node.name]
+
+    def _unary(self, node: Unary) -> np.ndarray:
+        val = self._numeric(node.operand)
+        if node.op == "-":
+            return -val.astype(float)
+        if node.op == "+":
+            return val.astype(float)
+        return val == 0
+
+    def _transpose(self, node: Postfix) -> np.ndarray:
+        return self._numeric(node.operand).T
+
+    def _colon(self, node: Colon) -> Any:
+        raise self.error(node, "':' outside an index")
 
     def _numeric(self, node: Node) -> np.ndarray:
         value = self.eval(node)
@@ -990,65 +1083,59 @@ class Evaluator:
         return value
 
     def _binary(self, node: Binary) -> np.ndarray:
-        op = node.op
-        if op in ("&&", "||"):
-            left = self._truth(node.left)
-            if op == "&&" and not left:
-                return np.array([[False]])
-            if op == "||" and left:
-                return np.array([[True]])
-            return np.array([[self._truth(node.right)]])
+        """A binary operator: ``&&`` and ``||`` short-circuit; ``*``, ``/``, ``\\`` and ``^``
+        of two matrices are matrix operations; the rest work element by element."""
+        if node.op in ("&&", "||"):
+            return self._short_circuit(node)
         a = self._numeric(node.left)
         b = self._numeric(node.right)
         scalar = a.size == 1 or b.size == 1
-        if op in ("*", "/", "\\", "^") and not scalar:
-            if op == "*":
-                if a.shape[1] != b.shape[0]:
-                    raise self.error(node, f"matrix product of {a.shape[0]}x{a.shape[1]} and "
-                                           f"{b.shape[0]}x{b.shape[1]}")
-                return a.astype(float) @ b.astype(float)
-            raise self.error(node, f"'{op}' of two matrices is not understood "
-                                   f"(use '.{op}' for element-wise)")
+        if node.op in ("*", "/", "\\", "^") and not scalar:
+            return self._matrix_operation(node, a, b)
         if a.shape != b.shape and not scalar:
             try:
                 np.broadcast_shapes(a.shape, b.shape)
             except ValueError:
                 raise self.error(node, f"sizes {a.shape[0]}x{a.shape[1]} and "
                                        f"{b.shape[0]}x{b.shape[1]} do not match "
-                                       f"for '{op}'") from None
-        a_f, b_f = a.astype(float), b.astype(float)
-        with np.errstate(all="ignore"):
-            if op == "+":
-                return a_f + b_f
-            if op == "-":
-                return a_f - b_f
-            if op in ("*", ".*"):
-                return a_f * b_f
-            if op in ("/", "./"):
-                return a_f / b_f
-            if op in ("\\", ".\\"):
-                return b_f / a_f
-            if op in ("^", ".^"):
-                if np.any((a_f < 0) & (b_f != np.round(b_f))):
+                                       f"for '{node.op}'") from None
+        return self._elementwise(node, a.astype(float), b.astype(float))
+
+    def _short_circuit(self, node: Binary) -> np.ndarray:
+        """``&&`` or ``||``: the right side is evaluated only if the left one does not
+        decide."""
+        left = self._truth(node.left)
+        if node.op == "&&" and not left:
+            return np.array([[False]])
+        if node.op == "||" and left:
+            return np.array([[True]])
+        return np.array([[self._truth(node.right)]])
+
+    def _matrix_operation(self, node: Binary, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """``*``, ``/``, ``\\`` or ``^`` of two matrices: only the product is understood."""
+        if node.op == "*":
+            if a.shape[1] != b.shape[0]:
+                raise self.error(node, f"matrix product of {a.shape[0]}x{a.shape[1]} and "
+                                       f"{b.shape[0]}x{b.shape[1]}")
+            return a.astype(float) @ b.astype(float)
+        raise self.error(node, f"'{node.op}' of two matrices is not understood "
+                               f"(use '.{node.op}' for element-wise)")
+
+    def _elementwise(self, node: Binary, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """An element-wise operator of two float arrays (or a scalar and an array)."""
+        op = node.op
+        if op in _ARITHMETIC:
+            with np.errstate(all="ignore"):
+                if op in ("^", ".^") and np.any((a < 0) & (b != np.round(b))):
                     raise self.error(node, "a negative number to a fractional power "
                                            "(a complex result)")
-                return a_f**b_f
-        if op == "<":
-            return a_f < b_f
-        if op == "<=":
-            return a_f <= b_f
-        if op == ">":
-            return a_f > b_f
-        if op == ">=":
-            return a_f >= b_f
-        if op == "==":
-            return a_f == b_f
-        if op in ("~=", "!="):
-            return a_f != b_f
+                return _ARITHMETIC[op](a, b)
+        if op in _COMPARISONS:
+            return _COMPARISONS[op](a, b)
         if op in ("&", "|"):
-            if np.any(np.isnan(a_f)) or np.any(np.isnan(b_f)):
+            if np.any(np.isnan(a)) or np.any(np.isnan(b)):
                 raise self.error(node, f"NaN in a logical '{op}'")
-            return (a_f != 0) & (b_f != 0) if op == "&" else (a_f != 0) | (b_f != 0)
+            return (a != 0) & (b != 0) if op == "&" else (a != 0) | (b != 0)
         raise self.error(node, f"operator '{op}' not understood")  # pragma: no cover
 
     def _range(self, node: Range) -> np.ndarray:
@@ -1069,61 +1156,55 @@ class Evaluator:
         return float(value.reshape(-1)[0])
 
     def _matrix(self, node: Matrix) -> Any:
+        """A matrix literal: its rows stacked, each as wide as the first (a Cell for
+        ``{...}``)."""
         if node.cell:
             return Cell([[self.eval(e) for e in row.elems or []] for row in node.rows])
         blocks: list[np.ndarray] = []
-        width = None
-        first_line = node.line
-        fast: list[list[float]] = []
-        fast_lines: list[int] = []
-
-        def flush() -> None:
-            nonlocal width, first_line
-            if not fast:
-                return
-            widths = {len(v) for v in fast}
-            if len(widths) > 1 or (width is not None and width not in widths):
-                want = width if width is not None else len(fast[0])
-                for values, line in zip(fast, fast_lines, strict=True):
-                    if len(values) != want:
-                        raise MFileError(
-                            f"{self.where}:{line}: matrix row has {len(values)} columns, "
-                            f"the first row (line {first_line}) has {want}"
-                        )
-            if width is None:
-                width, first_line = len(fast[0]), fast_lines[0]
-            blocks.append(np.array(fast, dtype=float))
-            fast.clear()
-            fast_lines.clear()
-
-        for row in node.rows:
-            if row.values is not None:
-                fast.append(row.values)
-                fast_lines.append(row.line)
+        first: tuple[int, int] | None = None  # the first row's width and line
+        for fast, group in itertools.groupby(node.rows, key=lambda row: row.values is not None):
+            if fast:  # consecutive rows of plain numbers: one block
+                rows = list(group)
+                values = [row.values for row in rows if row.values is not None]  # every row
+                first = self._first_row(node, first, [len(v) for v in values],
+                                        [row.line for row in rows])
+                blocks.append(np.array(values, dtype=float))
                 continue
-            flush()
-            parts = [self._numeric(e) for e in row.elems or []]
-            parts = [p for p in parts if p.size or p.shape[0]]
-            if not parts:
-                continue
-            height = parts[0].shape[0]
-            for p in parts:
-                if p.shape[0] != height:
-                    raise MFileError(f"{self.where}:{row.line}: elements of a matrix row "
-                                     "have different numbers of rows")
-            block = np.hstack([p.astype(float) for p in parts])
-            if width is None:
-                width, first_line = block.shape[1], row.line
-            elif block.shape[1] != width:
-                raise MFileError(
-                    f"{self.where}:{row.line}: matrix row has {block.shape[1]} columns, "
-                    f"the first row (line {first_line}) has {width}"
-                )
-            blocks.append(block)
-        flush()
+            for row in group:
+                block = self._row_block(row)
+                if block is not None:
+                    first = self._first_row(node, first, [block.shape[1]], [row.line])
+                    blocks.append(block)
         if not blocks:
             return np.zeros((0, 0))
         return blocks[0] if len(blocks) == 1 else np.vstack(blocks)
+
+    def _first_row(self, node: Matrix, first: tuple[int, int] | None, widths: list[int],
+                   lines: list[int]) -> tuple[int, int]:
+        """Rows of ``widths`` at ``lines`` checked against the matrix's first row ``first``
+        (width, line) or, with none yet, against the first of them (a message then names the
+        line of the matrix's bracket); returns the first row."""
+        want, want_line = first if first is not None else (widths[0], node.line)
+        for width, line in zip(widths, lines, strict=True):
+            if width != want:
+                raise MFileError(
+                    f"{self.where}:{line}: matrix row has {width} columns, "
+                    f"the first row (line {want_line}) has {want}"
+                )
+        return first if first is not None else (widths[0], lines[0])
+
+    def _row_block(self, row: Row) -> np.ndarray | None:
+        """A parsed matrix row: its elements side by side (None if they are all empty)."""
+        parts = [self._numeric(e) for e in row.elems or []]
+        parts = [p for p in parts if p.size or p.shape[0]]
+        if not parts:
+            return None
+        height = parts[0].shape[0]
+        for p in parts:
+            if p.shape[0] != height:
+                raise MFileError(f"{self.where}:{row.line}: elements of a matrix row "
+                                 "have different numbers of rows")
+        return np.hstack([p.astype(float) for p in parts])
 
     def _index_or_call(self, node: Index) -> Any:
         base = node.base
@@ -1188,6 +1269,15 @@ class Evaluator:
             return _OTHER_FUNCS[name](self, node, args)
         raise self.error(node, f"the function '{name}' is not understood "
                                "(case files are read, never run)")
+
+
+# Evaluator.eval's method for each kind of expression node.
+_EXPRESSIONS: dict[type[Node], Callable[[Evaluator, Any], Any]] = {
+    Num: Evaluator._num, Str: Evaluator._str, Name: Evaluator._name, End: Evaluator._end,
+    Field: Evaluator._field, Index: Evaluator._index_or_call, Binary: Evaluator._binary,
+    Unary: Evaluator._unary, Postfix: Evaluator._transpose, Range: Evaluator._range,
+    Matrix: Evaluator._matrix, Colon: Evaluator._colon,
+}
 
 
 def _fn_isinf(ev: Evaluator, node: Node, args: list[Node]) -> np.ndarray:
