@@ -13,10 +13,12 @@ from importlib.util import find_spec
 from typing import Any, Literal
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
-from pydantic import AliasChoices, Field, ValidationInfo, field_validator, model_validator
+from pydantic import AliasChoices, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
+
+from solver.executors import EXECUTORS, ExecutorKind, where_agents_run
 
 DEFAULT_TIMEZONE = "America/New_York"  # the shipped feeder's (lebanon13's) local time
 
@@ -70,7 +72,7 @@ class Settings(BaseSettings):
     replay_wait_for: str = Field(
         "bids", description="At replay speed 0, what the clock waits for before each gate: "
         "a comma list of bids, prices, forecasts, measurements")
-    executor: Literal["serial", "process", "ray"] = Field(
+    executor: ExecutorKind = Field(
         "serial", description="How ALADIN's area agents run: serial (in the solving process), "
         "process (a worker process per area) or ray (a Ray actor per area: on the cluster of "
         "DEMPC_RAY_ADDRESS, else on a Ray started in this process)")
@@ -123,12 +125,18 @@ class Settings(BaseSettings):
 
     @model_validator(mode="before")
     @classmethod
-    def _ray_address_implies_ray(cls, data: Any) -> Any:
-        # DEMPC_RAY_ADDRESS alone means executor ray; an empty value is no address.
-        if isinstance(data, dict) and str(data.get("ray_address") or "").strip() \
-                and data.get("executor") is None:
-            data = data | {"executor": "ray"}
-        return data
+    def _where_agents_run(cls, data: Any) -> Any:
+        # The executor rule (solver.agents.where_agents_run): DEMPC_RAY_ADDRESS alone means
+        # executor ray, a blank one is none, an address goes only with executor ray. An
+        # unknown executor is left to the field's own check.
+        if not isinstance(data, dict) or data.get("executor") not in (None, *EXECUTORS):
+            return data
+        try:
+            kind, address = where_agents_run(data.get("executor"), data.get("ray_address"))
+        except ValueError as exc:
+            raise ValueError(f"DEMPC_RAY_ADDRESS: {exc} (set DEMPC_EXECUTOR=ray, or leave "
+                             "it unset)") from None
+        return data | {"executor": kind, "ray_address": address}
 
     @field_validator("database_url")
     @classmethod
@@ -172,16 +180,9 @@ class Settings(BaseSettings):
                              "source tree: pip install -e '.[ray]')")
         return executor
 
-    @field_validator("ray_address", mode="before")
+    @field_validator("ray_address")
     @classmethod
-    def _address_needs_ray(cls, address: Any, info: ValidationInfo) -> Any:
-        if isinstance(address, str) and not address.strip():
-            return None
-        executor = info.data.get("executor")
-        if address is not None and executor not in (None, "ray"):
-            raise ValueError(f"a Ray cluster's address with DEMPC_EXECUTOR={executor}: the area "
-                             "agents run on a cluster only with executor ray (set "
-                             "DEMPC_EXECUTOR=ray, or leave it unset)")
+    def _ray_client_installed(cls, address: str | None) -> str | None:
         if isinstance(address, str) and address.startswith("ray://") and find_spec("grpc") is None:
             raise ValueError(f"{address} is a Ray Client address, which needs ray[client]: "
                              "pip install 'ray[client]' (or give the head's GCS address, "

@@ -22,6 +22,7 @@ import scipy.sparse as sp
 
 from solver import condense
 from solver.centralized import IpoptSettings, ipopt_status
+from solver.executors import where_agents_run
 from solver.formulation import EmpcModel, build_model
 from solver.inputs import EmpcInputs
 from solver.network import Network
@@ -439,10 +440,10 @@ def make_executor(
     builders: list[tuple[AgentSpec, sp.csr_matrix, np.ndarray]],
     ray_address: str | None = None,
 ) -> SerialExecutor | ProcessExecutor | RayExecutor:
+    """The executor of ``kind`` (``where_agents_run``'s rule) running an agent per builder."""
+    kind, address = where_agents_run(kind, ray_address)
     if kind == "serial":
         return SerialExecutor(builders)
     if kind == "process":
         return ProcessExecutor(builders)
-    if kind == "ray":
-        return RayExecutor(builders, ray_address or os.environ.get("DEMPC_RAY_ADDRESS"))
-    raise ValueError(f"unknown executor {kind!r} (serial, process, ray)")
+    return RayExecutor(builders, address)

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import sys
 from datetime import datetime
 from pathlib import Path
@@ -19,6 +18,7 @@ import typer
 from app.cli.common import fail, stdout_to_stderr
 from app.settings import DEFAULT_TIMEZONE
 from solver.cases import case_profiles_path, load_case
+from solver.executors import where_agents_run
 from solver.inputs import Profiles, constant_profiles, read_profiles, window
 from solver.network import CaseError, Network
 from solver.results import EmpcResult, json_safe
@@ -102,15 +102,13 @@ DISTRIBUTED = ("aladin", "admm")
 
 def _load_checked(
     case: str, profiles: Path | None, horizon: int, step_minutes: float | None,
-    methods: tuple[str, ...], executor: str, areas: int | None,
+    methods: tuple[str, ...], areas: int | None,
 ) -> tuple[Network, Profiles]:
     """The case and profiles, split by ``--areas K`` if given (a K-way graph split instead
     of BUS_AREA), with the area map checked for distributed methods; exit 2 on bad input."""
     from solver.aladin import check_area_map
     from solver.network import graph_areas
 
-    if executor not in ("serial", "process", "ray"):
-        fail(f"--executor: unknown executor {executor!r} (serial, process, ray)", 2)
     try:
         net, prof = load_case_and_profiles(case, profiles, horizon, step_minutes)
         net = net.with_areas(graph_areas(net, areas)) if areas else net
@@ -129,14 +127,17 @@ ExecutorOpt = Annotated[str | None, typer.Option(
     "DEMPC_RAY_ADDRESS set, else serial)")]
 
 
-def _executor(executor: str | None, ray_address: str | None) -> str:
-    """--executor as given, else ray when a cluster is named, else serial."""
-    if executor is not None:
-        return executor
-    return "ray" if (ray_address or os.environ.get("DEMPC_RAY_ADDRESS", "").strip()) \
-        else "serial"
+def _where(executor: str | None, ray_address: str | None) -> tuple[str, str | None]:
+    """Where the area agents run (``solver.executors.where_agents_run``); exit 2 if not."""
+    try:
+        return where_agents_run(executor, ray_address)
+    except ValueError as exc:
+        fail(f"--executor: {exc}", 2)
+
+
 RayAddressOpt = Annotated[
-    str | None, typer.Option(help="existing Ray cluster (default: DEMPC_RAY_ADDRESS or local)")
+    str | None, typer.Option(envvar="DEMPC_RAY_ADDRESS", show_envvar=False,
+                             help="existing Ray cluster (default: DEMPC_RAY_ADDRESS or local)")
 ]
 AreasOpt = Annotated[
     int | None, typer.Option(help="split into K areas by the bus graph (not BUS_AREA)", min=2)
@@ -170,8 +171,8 @@ def solve(
 
     if method not in METHODS:
         fail(f"--method: unknown method {method!r} ({', '.join(METHODS)})", 2)
-    executor = _executor(executor, ray_address)
-    net, prof = _load_checked(case, profiles, horizon, step_minutes, (method,), executor, areas)
+    executor, ray_address = _where(executor, ray_address)
+    net, prof = _load_checked(case, profiles, horizon, step_minutes, (method,), areas)
     k0 = _start_index(start, prof) if prof.timestamps[0] else 0
     inp = window(net, prof, k0, horizon)
     with stdout_to_stderr():
@@ -228,8 +229,8 @@ def simulate(
     methods = ("centralized", "aladin") if method == "both" else (method,)
     if any(m not in METHODS for m in methods):
         fail(f"--method: unknown method {method!r} ({', '.join(METHODS)}, both)", 2)
-    executor = _executor(executor, ray_address)
-    net, prof = _load_checked(case, profiles, horizon, None, methods, executor, areas)
+    executor, ray_address = _where(executor, ray_address)
+    net, prof = _load_checked(case, profiles, horizon, None, methods, areas)
     day = (prof.timestamps[0] or "")[:10]
     if date is not None and day and date != day:
         where = profiles or case_profiles_path(case)

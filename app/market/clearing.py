@@ -46,6 +46,7 @@ from app.models import (
     Settlement,
 )
 from app.version import package_version
+from solver.executors import where_agents_run
 from solver.inputs import EmpcInputs
 from solver.mpc import make_solver
 from solver.network import Network
@@ -83,12 +84,7 @@ class ClearingEngine:
                  executor: str = "serial", ray_address: str | None = None) -> None:
         self.feeder, self.method, self.horizon, self.max_iter = feeder, method, horizon, max_iter
         self.check = check  # also solve centrally, to report ALADIN's deviation
-        if executor not in ("serial", "process", "ray"):
-            raise ValueError(f"unknown executor {executor!r} (serial, process, ray)")
-        if ray_address and executor != "ray":
-            raise ValueError(f"a Ray cluster's address ({ray_address}) with executor "
-                             f"{executor}: the area agents run on a cluster only with ray")
-        self.executor, self.ray_address = executor, ray_address or None
+        self.executor, self.ray_address = where_agents_run(executor, ray_address)
         if self.ray_address and method != "centralized":
             self._check_reachable(self.ray_address)
         self._compiled: dict[str, _Compiled] = {}
