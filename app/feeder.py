@@ -7,13 +7,12 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from datetime import datetime
 from functools import cached_property
-from pathlib import Path
 from zoneinfo import ZoneInfo
 
 import numpy as np
 
-from solver.cases import case_profiles_path, load_case
-from solver.inputs import Profiles, read_profiles
+from solver.cases import load_case_with_day
+from solver.inputs import Profiles
 from solver.network import ControllableDemand, Network, graph_areas
 
 
@@ -108,11 +107,7 @@ def load_feeder(spec: str, tz: str) -> Feeder:
 
     For a MATPOWER case the generators at the reference bus are the substation import:
     their linear cost follows the wholesale price (the others keep their MATPOWER costs)."""
-    net = load_case(spec)
-    profiles = None
-    prof_path = case_profiles_path(spec)
-    if prof_path is not None and Path(prof_path).is_file():
-        profiles = read_profiles(prof_path, net)
+    net, profiles = load_case_with_day(spec)
     if not net.gens.price_following.any():
         g = net.gens
         follows = np.isin(g.bus, net.refs)

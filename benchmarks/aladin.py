@@ -23,9 +23,9 @@ import numpy as np
 
 from solver.admm import AdmmSettings, AdmmSolver
 from solver.aladin import AladinSettings, AladinSolver
-from solver.cases import case_profiles_path, load_case
+from solver.cases import load_case, load_case_with_day
 from solver.centralized import CentralizedSolver
-from solver.inputs import EmpcInputs, constant_profiles, peak_index, read_profiles, window
+from solver.inputs import EmpcInputs, constant_profiles, peak_index, window
 from solver.mpc import MpcSettings, MpcStep, make_solver, run_mpc
 from solver.network import Network, graph_areas
 
@@ -34,8 +34,7 @@ TOLS = (1e-4, 1e-6)
 
 
 def lebanon13() -> tuple[Network, EmpcInputs]:
-    net = load_case("lebanon13")
-    prof = read_profiles(case_profiles_path("lebanon13"), net)
+    net, prof = load_case_with_day("lebanon13")
     return net, window(net, prof, peak_index(prof), 5)
 
 
@@ -97,8 +96,7 @@ def tolerance_table(label: str, net: Network, inp: EmpcInputs, admm_iter: int) -
 
 
 def mpc_comparison(steps: int) -> None:
-    net = load_case("lebanon13")
-    prof = read_profiles(case_profiles_path("lebanon13"), net)
+    net, prof = load_case_with_day("lebanon13")
     dt_h = prof.step_minutes / 60
     settings = MpcSettings(horizon=5, steps=steps, start=peak_index(prof) - steps // 2)
     out: dict[str, list[MpcStep]] = {}

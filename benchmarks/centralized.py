@@ -16,16 +16,15 @@ from pathlib import Path
 
 import numpy as np
 
-from solver.cases import case_profiles_path, load_case
+from solver.cases import load_case, load_case_with_day
 from solver.centralized import CentralizedSolver
-from solver.inputs import constant_profiles, read_profiles, window, with_state
+from solver.inputs import constant_profiles, window, with_state
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def mpc_steps(steps: int, reuse: bool) -> list[float]:
-    net = load_case("lebanon13")
-    prof = read_profiles(case_profiles_path("lebanon13"), net)
+    net, prof = load_case_with_day("lebanon13")
     T, start = 5, 12 * 8  # from 08:00
     solver = CentralizedSolver(net, T, prof.step_minutes / 60) if reuse else None
     times, warm, res = [], None, None

@@ -17,8 +17,8 @@ import time
 
 import numpy as np
 
-from solver.cases import case_profiles_path, load_case
-from solver.inputs import read_profiles, window, with_state
+from solver.cases import load_case_with_day
+from solver.inputs import window, with_state
 from solver.mpc import MpcSettings, make_solver
 from solver.simulation import simulate, summarize
 
@@ -58,8 +58,7 @@ def main() -> None:
                          "is of each method's quickest loop (a shared machine's noise is "
                          "one-sided: it only adds time)")
     args = ap.parse_args()
-    net = load_case("lebanon13")
-    prof = read_profiles(case_profiles_path("lebanon13"), net)
+    net, prof = load_case_with_day("lebanon13")
     settings = MpcSettings(horizon=5, steps=args.steps, start=0)
     cores = os.cpu_count()
 

@@ -1,7 +1,8 @@
 """The one case loader: MATPOWER version-2 ``.m`` files and the project's JSON format.
 
 ``load_case(spec)`` takes a path to a ``.m`` or ``.json`` file, the name of a shipped case
-(``lebanon13``) or a synthetic feeder spec ``synthetic:N:K[:seed]`` (:mod:`solver.synthetic`).
+(``lebanon13``) or a synthetic feeder spec ``synthetic:N:K[:seed]`` (:mod:`solver.synthetic`);
+``load_case_with_day(spec)`` also reads the case's day (its profiles).
 Every problem raises :class:`CaseError` with the file and the line (MATPOWER) or the field
 (JSON); nothing else in the project reads case files. The JSON format itself (its models and
 its parser) is :mod:`solver.case_json`; the synthetic feeders are :mod:`solver.synthetic`.
@@ -32,10 +33,6 @@ from solver.network import (
     validate,
 )
 from solver.synthetic import is_synthetic_spec, load_synthetic, profiles_csv
-
-
-def shipped_case_path(name: str) -> Path | None:
-    return SHIPPED.get(name)
 
 
 def load_case(spec: str | Path) -> Network:
@@ -525,12 +522,14 @@ def case_profiles_path(spec: str | Path) -> Path | None:
     return profiles_named(path)
 
 
-def case_profiles(spec: str | Path, net: Network | None = None) -> Profiles | None:
-    """The case's default day: a synthetic spec's generated profiles (no file), else the
-    profile file its JSON names read for ``net`` (default: the case), else None."""
-    if is_synthetic_spec(spec):
-        return load_synthetic(str(spec))[1]
-    path = case_profiles_path(spec)
-    if path is None or not Path(path).is_file():
-        return None
-    return read_profiles(path, net if net is not None else load_case(spec))
+def load_case_with_day(spec: str | Path, profiles: str | Path | None = None
+                       ) -> tuple[Network, Profiles | None]:
+    """A case and its day, the one way every reader loads them: the network of ``spec``
+    (``load_case``) and the profiles of the file ``profiles`` if given, else the case's own
+    day (a synthetic spec's generated profiles, or the file its JSON names: CaseError if
+    that file is missing or bad), else None (the case has no day)."""
+    if profiles is None and is_synthetic_spec(spec):
+        return load_synthetic(str(spec))
+    net = load_case(spec)
+    path = profiles if profiles is not None else case_profiles_path(spec)
+    return net, (read_profiles(path, net) if path is not None else None)

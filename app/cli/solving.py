@@ -17,9 +17,9 @@ import typer
 
 from app.cli.common import fail, stdout_to_stderr
 from app.settings import DEFAULT_TIMEZONE
-from solver.cases import case_profiles_path, load_case
+from solver.cases import case_profiles_path, load_case_with_day
 from solver.executors import where_agents_run
-from solver.inputs import Profiles, constant_profiles, read_profiles, window
+from solver.inputs import Profiles, constant_profiles, window
 from solver.network import CaseError, Network
 from solver.results import EmpcResult, json_safe
 
@@ -46,19 +46,16 @@ def _start_index(start: str | None, prof: Profiles) -> int:
 def load_case_and_profiles(
     case: str, profiles: Path | None, horizon: int, step_minutes: float | None
 ) -> tuple[Network, Profiles]:
-    net = load_case(case)
+    net, prof = load_case_with_day(case, profiles)
     for note in net.notes:  # what the case holds that the model leaves out
         log.warning("warning: %s", note)
-    path = profiles or case_profiles_path(case)
-    if path is not None:
-        prof = read_profiles(path, net)
-        if step_minutes is not None and abs(step_minutes - prof.step_minutes) > 1e-9:
-            raise CaseError(
-                f"{path}: profiles are in {prof.step_minutes:g}-minute steps, "
-                f"--step-minutes {step_minutes:g} asked"
-            )
-    else:
+    if prof is None:
         prof = constant_profiles(net, max(horizon, 1), step_minutes or 5.0)
+    elif step_minutes is not None and abs(step_minutes - prof.step_minutes) > 1e-9:
+        raise CaseError(
+            f"{profiles or case_profiles_path(case)}: profiles are in "
+            f"{prof.step_minutes:g}-minute steps, --step-minutes {step_minutes:g} asked"
+        )
     return net, prof
 
 

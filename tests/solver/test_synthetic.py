@@ -13,7 +13,7 @@ from conftest import area_is_connected, assert_matches_centralized
 from pypower.api import ppoption, runpf
 
 from solver.aladin import AladinSolver
-from solver.cases import case_profiles, case_profiles_path, load_case
+from solver.cases import case_profiles_path, load_case, load_case_with_day
 from solver.inputs import Profiles, peak_index, read_profiles, window
 from solver.mpc import make_solver
 from solver.network import CaseError, Network, islanded_buses
@@ -153,9 +153,9 @@ def test_spec_string_loads_the_feeder_and_its_day(tmp_path, monkeypatch):
     assert path.parent == tmp_path and path.suffix == ".csv"
     assert _same(read_profiles(path, net), prof)  # the CSV holds the day exactly
     assert case_profiles_path("synthetic:40:3:7") == path  # written once
-    assert _same(case_profiles("synthetic:40:3:7"), prof)
+    assert _same(load_case_with_day("synthetic:40:3:7")[1], prof)
     t_net, t_prof = _lebanon13()
-    assert _same(case_profiles("lebanon13"), t_prof)  # the helper for the other cases
+    assert _same(load_case_with_day("lebanon13")[1], t_prof)  # the one way for every case
     assert net.name == "synthetic-40-3-7" and net.source == "synthetic:40:3:7"
 
 
@@ -173,7 +173,7 @@ def test_spec_string_loads_the_feeder_and_its_day(tmp_path, monkeypatch):
     ],
 )
 def test_bad_specs_name_the_spec_and_the_rule(spec, rule):
-    for call in (load_case, case_profiles_path, case_profiles):
+    for call in (load_case, case_profiles_path, load_case_with_day):
         with pytest.raises(CaseError) as err:
             call(spec)
         msg = str(err.value)
