@@ -123,14 +123,16 @@ def listing(db: Session, who: Principal, after: int, limit: int, start: datetime
 
 
 def bid_for(db: Session, participant_id: int, t: datetime, as_of: datetime) -> Bid | None:
-    """The bid a run that started at ``as_of`` uses for interval t (None: no offer)."""
+    """The bid a run that started at ``as_of`` uses for interval t (None: no offer): the
+    interval's bid that was active at ``as_of``, else the standing bid active then. Active at
+    ``as_of``: the latest posted by then and not withdrawn by then (what happened to it
+    later, a replacement or a withdrawal posted after the run started, does not count)."""
     for interval in (t, None):
         q = select(Bid).where(
             Bid.participant_id == participant_id, Bid.created_at <= as_of,
-            Bid.withdrawn_at.is_(None), Bid.replaced_by.is_(None),
             Bid.interval_start.is_(None) if interval is None else Bid.interval_start == t,
         )
         b = db.scalar(q.order_by(Bid.id.desc()).limit(1))
-        if b is not None:
+        if b is not None and (b.withdrawn_at is None or b.withdrawn_at > as_of):
             return b
     return None

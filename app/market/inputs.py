@@ -5,7 +5,8 @@
   participant's own for its bus; else the shipped profile; else the last value posted for an
   earlier interval (persistence); else the case's nominal value;
 - the wholesale price: posted; else the shipped profile; else persistence; else the case's;
-- each participant's bid: its latest for the interval; else its standing bid; else no offer.
+- each participant's bid: the one for the interval active when the run started; else its
+  standing bid then; else no offer.
   It may give up at most min(p_flex_mw, its share of the bus's forecast load), the share in
   proportion to the offers of the participants at that bus;
 - the measured state at the start of t: the latest measurement carried forward through the
@@ -206,17 +207,21 @@ def resolve(db: Session, feeder: Feeder, participants: list[Participant], t: dat
     ts = intervals(t, T)
     load_buses = sorted({int(feeder.net.buses.ids[i]) for i in feeder.net.loads.bus})
     forecasts, bids = [], []
-    active = [p.id for p in participants]  # a disabled participant's forecasts are not used
+    # A bus's forecasts by participants: those of the enabled participants at that bus now
+    # (a disabled one's are not used, nor those a moved one posted for its former bus).
+    def at(bus: int) -> list[int]:
+        return [p.id for p in participants if p.bus == bus]
+
     for k in ts:
         load_p: dict[int, float] = {}
         for bus in load_buses:
             for q in ("load_p_mw", "load_q_mvar"):
-                rec = _forecast(db, feeder, bus, q, k, as_of, active)
+                rec = _forecast(db, feeder, bus, q, k, as_of, at(bus))
                 forecasts.append(rec)
                 if q == "load_p_mw":
                     load_p[bus] = rec["value"]
         for bus in feeder.solar_buses:
-            forecasts.append(_forecast(db, feeder, bus, "pv_p_mw", k, as_of, active))
+            forecasts.append(_forecast(db, feeder, bus, "pv_p_mw", k, as_of, at(bus)))
         bids.extend(_bids(db, participants, k, as_of, load_p))
     return {
         "intervals": [iso(k) for k in ts],

@@ -334,11 +334,6 @@ def test_bid_for_takes_the_latest_of_two_active_bids(db):
     assert svc.bid_for(db, a.participant_id, T0, GATE).b_usd_per_mwh == 31.0
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "bid_for(db, pid, t, as_of) filters on replaced_by IS NULL and withdrawn_at IS NULL as "
-    "the database is now, not as it was at as_of: a bid replaced or withdrawn after as_of "
-    "is dropped although it was the active one when the run started, and its replacement "
-    "is dropped too (created after as_of), so the participant has no offer at all"))
 @pytest.mark.parametrize("change", ["replaced", "withdrawn"])
 def test_bid_for_uses_the_bid_that_was_active_when_the_run_started(db, change):
     """The docstring's rule, "the bid a run that started at as_of uses": the standing bid

@@ -277,12 +277,6 @@ def test_each_bus_and_quantity_is_resolved_on_its_own(db):
         assert _source(inp, bus, q) == ("profile", PROFILE_T0[(bus, q)], None)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "inputs._latest_forecast takes any active participant's forecast for a bus "
-    "(Forecast.participant_id IN the active participants), not only those of the "
-    "participants now at that bus: after the operator moves a participant to another bus, "
-    "its forecasts of its former bus still override the profile there, though "
-    "docs/market.md says 'the participant's own for its bus'"))
 def test_a_participant_moved_to_another_bus_no_longer_forecasts_its_former_bus(db):
     p = _participant(db, 2)
     _forecast(db, 2, 0.5, T_1, p)
