@@ -216,9 +216,11 @@ def _unused_field_notes(fields: dict[str, Any], where: str) -> list[str]:
     notes = []
     for f in sorted(set(fields) - _USED_FIELDS - _INFO_FIELDS):
         if f == "dcline":
+            rows = np.shape(fields[f])[0] if isinstance(fields[f], np.ndarray) else None
+            count = f" ({rows} DC lines)" if rows is not None else ""
             notes.append(
-                f"{where}: mpc.dcline ({len(fields[f])} DC lines) is not modelled, as in "
-                "MATPOWER's runopf without toggle_dcline"
+                f"{where}: mpc.dcline{count} is not modelled, as in MATPOWER's runopf without "
+                "toggle_dcline"
             )
         else:
             notes.append(f"{where}: mpc.{f} is not used")

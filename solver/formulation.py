@@ -282,8 +282,9 @@ def vg_max_mw(net: Network, inp: EmpcInputs) -> np.ndarray:
 
 
 def _pick(v: ca.SX, idx: np.ndarray) -> ca.SX:
-    """Elements idx of a column (an empty column for no indices)."""
-    return v[idx.tolist()] if idx.size else ca.SX(0, 1)
+    """Elements idx of a column, as a column (an empty one for no indices). CasADi indexes
+    a 1 x 1 column with a list into a row: reshaped back."""
+    return ca.reshape(v[idx.tolist()], -1, 1) if idx.size else ca.SX(0, 1)
 
 
 def _col(a: np.ndarray) -> ca.DM:
@@ -706,7 +707,7 @@ def _pwl_rows(y: ca.SX, layout: Layout, pwl: _PwlSegments, base_mva: float) -> l
         if pwl.slope_col is not None:
             cck = y[layout.cc[k].tolist()]
             x_seg = y[pwl.x[k].tolist()] * base_mva
-            rows.append(cck[pwl.term.tolist()] - pwl.slope_col * x_seg)
+            rows.append(_pick(cck, pwl.term) - pwl.slope_col * x_seg)
         else:
             rows.append(ca.SX(0, 1))
     return rows

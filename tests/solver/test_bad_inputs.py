@@ -175,6 +175,17 @@ def test_matpower_infinite_base_mva_is_bad_input(tmp_path):
     assert "baseMVA" in msg
 
 
+
+@pytest.mark.parametrize(("dcline", "count"), [
+    ("[1 2 1 10 10 0 0 1 1 0 100 -10 10 -10 10 0 0; 2 3 1 10 10 0 0 1 1 0 100 -10 10 -10 10 0 0]",
+     " (2 DC lines)"),
+    ("{1, 2}", ""),  # not a matrix (was a TypeError): still only a note
+])
+def test_matpower_dcline_is_a_note_whatever_it_holds(dcline, count):
+    net = parse_matpower(CASE9 + f"\nmpc.dcline = {dcline};\n", "dc.m")
+    assert f"dc.m: mpc.dcline{count} is not modelled, as in MATPOWER's runopf without " \
+        "toggle_dcline" in net.notes
+
 # ----------------------------------------------------------------------------- JSON
 
 
