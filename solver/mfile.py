@@ -810,15 +810,6 @@ class MCase:
     function: str | None
 
 
-def _as_matrix(value: Any) -> np.ndarray:
-    arr = np.asarray(value)
-    if arr.ndim == 0:
-        arr = arr.reshape(1, 1)
-    elif arr.ndim == 1:
-        arr = arr.reshape(1, -1)
-    return arr
-
-
 _UNARY_FUNCS = {
     "sqrt": np.sqrt, "exp": np.exp, "log": np.log, "log10": np.log10, "abs": np.abs,
     "sin": np.sin, "cos": np.cos, "tan": np.tan, "asin": np.arcsin, "acos": np.arccos,
