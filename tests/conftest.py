@@ -1,4 +1,4 @@
-"""Shared fixtures and helpers for the solver tests.
+"""Shared fixtures and helpers of every folder of tests.
 
 Helpers (plain functions, import them with ``from conftest import ...``):
 
@@ -8,12 +8,15 @@ Helpers (plain functions, import them with ``from conftest import ...``):
   ``case_json(case)`` its text;
 - ``matpower_path(name)``: a case under tests/data/matpower;
 - ``area_is_connected(net, members)``: a control area is one connected piece;
-- ``assert_matches_centralized(res, ref)``: a distributed solve meets the centralized one.
+- ``assert_matches_centralized(res, ref)``: a distributed solve meets the centralized one;
+- ``default_bounds()``: the market's bounds of the default settings.
 
 Fixtures ``database_url`` (per test) and ``module_database_url`` (per module): the market
 service's tests run on SQLite and, when ``DEMPC_TEST_POSTGRES_URL`` is set (e.g.
 ``postgresql+psycopg://postgres@127.0.0.1:5432/test``), on PostgreSQL too, each in a fresh
-schema; ``fresh_database(kind, directory)`` makes one.
+schema; ``fresh_database(kind, directory)`` makes one. ``market_engine`` (per module) is a
+migrated one's engine and ``db`` a session of it rolled back after each test: the market's
+functions on a real database.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from hypothesis.configuration import set_hypothesis_home_dir
@@ -208,6 +212,47 @@ def module_database_url(database_kind: str, tmp_path_factory: pytest.TempPathFac
     """``database_url`` shared by a module's tests (one database per module and kind)."""
     with fresh_database(database_kind, tmp_path_factory.mktemp(database_kind)) as url:
         yield url
+
+
+@pytest.fixture(scope="module")
+def market_engine(module_database_url: str) -> Iterator[Any]:
+    """An engine of a migrated database shared by a module's tests (SQLite and PostgreSQL)."""
+    from app.db import make_engine, upgrade
+
+    upgrade(module_database_url)
+    engine = make_engine(module_database_url)
+    yield engine
+    engine.dispose()
+
+
+@pytest.fixture
+def db(market_engine: Any) -> Iterator[Any]:
+    """A session of ``market_engine`` whose work is rolled back at the end of the test: the
+    market's functions on a real database, each test from the same empty market."""
+    from sqlalchemy.orm import Session
+
+    with market_engine.connect() as conn:
+        outer = conn.begin()
+        s = Session(bind=conn, join_transaction_mode="create_savepoint")
+        try:
+            yield s
+        finally:
+            s.close()
+            outer.rollback()
+
+
+def default_bounds() -> Any:
+    """The market's bounds of the default settings, written out (the environment cannot
+    change them in a test)."""
+    from datetime import timedelta
+
+    from app.market.bounds import Bounds
+
+    return Bounds(offer_floor_usd_per_mwh=-150.0, offer_cap_usd_per_mwh=2000.0,
+                  p_flex_factor=1.5, wholesale_floor_usd_per_mwh=-1000.0,
+                  wholesale_cap_usd_per_mwh=10000.0, participant_forecast_factor=3.0,
+                  operator_forecast_factor=10.0, measurement_tolerance=0.1,
+                  max_ahead=timedelta(days=7))
 
 
 def is_sqlite(url: str) -> bool:

@@ -9,19 +9,17 @@ has one.)"""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta
 
 import pytest
+from conftest import default_bounds
 from market_api import STEP, T0
-from sqlalchemy import Engine, func, select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.auth import Principal
-from app.db import make_engine, upgrade
 from app.feeder import load_feeder
 from app.market import bids as svc
-from app.market.bounds import Bounds
 from app.market.clearing import new_run
 from app.market.errors import Conflict, Forbidden, GateClosed, Invalid, NotFound
 from app.market.participants import disable, register
@@ -35,32 +33,9 @@ GATE = datetime(2026, 7, 15, 14, 59, tzinfo=UTC)  # T0 - 60 s
 T_1 = datetime(2026, 7, 15, 14, 50, tzinfo=UTC)  # the clock of the first bids
 T_2 = datetime(2026, 7, 15, 14, 52, tzinfo=UTC)  # ... and of the later ones
 T_3 = datetime(2026, 7, 15, 14, 54, tzinfo=UTC)
-BOUNDS = Bounds(offer_floor_usd_per_mwh=-150.0, offer_cap_usd_per_mwh=2000.0,
-                p_flex_factor=1.5, wholesale_floor_usd_per_mwh=-1000.0,
-                wholesale_cap_usd_per_mwh=10000.0, participant_forecast_factor=3.0,
-                operator_forecast_factor=10.0, measurement_tolerance=0.1,
-                max_ahead=timedelta(days=7))
+BOUNDS = default_bounds()
 
 
-@pytest.fixture(scope="module")
-def engine(module_database_url: str) -> Iterator[Engine]:
-    upgrade(module_database_url)
-    e = make_engine(module_database_url)
-    yield e
-    e.dispose()
-
-
-@pytest.fixture
-def db(engine: Engine) -> Iterator[Session]:
-    """A session whose work is rolled back at the end of the test."""
-    with engine.connect() as conn:
-        outer = conn.begin()
-        s = Session(bind=conn, join_transaction_mode="create_savepoint")
-        try:
-            yield s
-        finally:
-            s.close()
-            outer.rollback()
 
 
 def _participant(db: Session, bus: int = 2) -> Principal:

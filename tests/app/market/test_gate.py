@@ -9,21 +9,19 @@ hand from the rule, with the default lead of 60 s unless a test says otherwise."
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta
 from zoneinfo import ZoneInfo
 
 import pytest
+from conftest import default_bounds
 from market_api import STEP, T0
-from sqlalchemy import Engine, func, select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.auth import Principal
-from app.db import make_engine, upgrade
 from app.feeder import load_feeder
 from app.market import bids as bids_svc
 from app.market import forecasts as fc_svc
-from app.market.bounds import Bounds
 from app.market.clearing import new_run, request_run
 from app.market.errors import Conflict, GateClosed
 from app.market.gate import closed, gate_open, gate_time, next_open, next_open_interval
@@ -37,33 +35,9 @@ LEAD = 60.0
 GATE = datetime(2026, 7, 15, 14, 59, tzinfo=UTC)  # T0 - 60 s
 BEFORE = datetime(2026, 7, 15, 14, 58, 30, tzinfo=UTC)  # 30 s before T0's gate
 US = timedelta(microseconds=1)
-# The default settings' bounds, written out (the environment cannot change them here).
-BOUNDS = Bounds(offer_floor_usd_per_mwh=-150.0, offer_cap_usd_per_mwh=2000.0,
-                p_flex_factor=1.5, wholesale_floor_usd_per_mwh=-1000.0,
-                wholesale_cap_usd_per_mwh=10000.0, participant_forecast_factor=3.0,
-                operator_forecast_factor=10.0, measurement_tolerance=0.1,
-                max_ahead=timedelta(days=7))
+BOUNDS = default_bounds()
 
 
-@pytest.fixture(scope="module")
-def engine(module_database_url: str) -> Iterator[Engine]:
-    upgrade(module_database_url)
-    e = make_engine(module_database_url)
-    yield e
-    e.dispose()
-
-
-@pytest.fixture
-def db(engine: Engine) -> Iterator[Session]:
-    """A session whose work is rolled back at the end of the test."""
-    with engine.connect() as conn:
-        outer = conn.begin()
-        s = Session(bind=conn, join_transaction_mode="create_savepoint")
-        try:
-            yield s
-        finally:
-            s.close()
-            outer.rollback()
 
 
 def _participant(db: Session, bus: int = 2) -> Principal:

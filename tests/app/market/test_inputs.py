@@ -22,23 +22,20 @@ case's those of solver/data/lebanon13/lebanon13.json."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import replace
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
 import numpy as np
 import pytest
+from conftest import default_bounds
 from market_api import STEP, T0
-from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 
 from app.auth import Principal
 from app.clock import iso
-from app.db import make_engine, upgrade
 from app.feeder import load_feeder
 from app.market import bids as bids_svc
-from app.market.bounds import Bounds
 from app.market.clearing import new_run
 from app.market.inputs import resolve, to_empc
 from app.market.participants import active, disable, edit, register
@@ -62,11 +59,7 @@ T_1 = datetime(2026, 7, 15, 14, 50, tzinfo=UTC)
 T_2 = datetime(2026, 7, 15, 14, 52, tzinfo=UTC)
 LATE = GATE + timedelta(seconds=1)  # after the run started
 BUSES = list(range(13))
-BOUNDS = Bounds(offer_floor_usd_per_mwh=-150.0, offer_cap_usd_per_mwh=2000.0,
-                p_flex_factor=1.5, wholesale_floor_usd_per_mwh=-1000.0,
-                wholesale_cap_usd_per_mwh=10000.0, participant_forecast_factor=3.0,
-                operator_forecast_factor=10.0, measurement_tolerance=0.1,
-                max_ahead=timedelta(days=7))
+BOUNDS = default_bounds()
 
 # The shipped profile at 11:00 and 11:05 EDT: (bus, quantity) -> value; L1..L7 are at buses
 # 2, 3, 6, 9, 10, 11, 12, PV1 and PV2 at 4 and 6.
@@ -89,25 +82,6 @@ CASE = {(2, "load_p_mw"): 0.692441, (2, "load_q_mvar"): 0.50202,
 CASE_PRICE = 40.0  # the substation's (generator SUB's) c1
 
 
-@pytest.fixture(scope="module")
-def engine(module_database_url: str) -> Iterator[Engine]:
-    upgrade(module_database_url)
-    e = make_engine(module_database_url)
-    yield e
-    e.dispose()
-
-
-@pytest.fixture
-def db(engine: Engine) -> Iterator[Session]:
-    """A session whose work is rolled back at the end of the test."""
-    with engine.connect() as conn:
-        outer = conn.begin()
-        s = Session(bind=conn, join_transaction_mode="create_savepoint")
-        try:
-            yield s
-        finally:
-            s.close()
-            outer.rollback()
 
 
 # ------------------------------------------------------------------------ helpers

@@ -12,7 +12,6 @@ Each expected amount below is worked out in its comment; 5/60 h is 1/12 h."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from datetime import UTC, date, datetime, timedelta
 from decimal import Decimal
 from fractions import Fraction
@@ -20,8 +19,9 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 import pytest
+from conftest import default_bounds
 from market_api import STEP, T0
-from sqlalchemy import Engine, select
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.auth import Principal
@@ -29,7 +29,6 @@ from app.clock import SetClock
 from app.db import make_engine, session_factory, upgrade
 from app.feeder import load_feeder
 from app.market import bids as bids_svc
-from app.market.bounds import Bounds
 from app.market.clearing import (
     ClearingEngine,
     execute_run,
@@ -59,33 +58,10 @@ LEAD = 60.0
 GATE = datetime(2026, 7, 15, 14, 59, tzinfo=UTC)  # T0's gate: its run starts
 T_1 = datetime(2026, 7, 15, 14, 50, tzinfo=UTC)
 BUSES = list(range(13))
-BOUNDS = Bounds(offer_floor_usd_per_mwh=-150.0, offer_cap_usd_per_mwh=2000.0,
-                p_flex_factor=1.5, wholesale_floor_usd_per_mwh=-1000.0,
-                wholesale_cap_usd_per_mwh=10000.0, participant_forecast_factor=3.0,
-                operator_forecast_factor=10.0, measurement_tolerance=0.1,
-                max_ahead=timedelta(days=7))
+BOUNDS = default_bounds()
 D = Decimal
 
 
-@pytest.fixture(scope="module")
-def engine(module_database_url: str) -> Iterator[Engine]:
-    upgrade(module_database_url)
-    e = make_engine(module_database_url)
-    yield e
-    e.dispose()
-
-
-@pytest.fixture
-def db(engine: Engine) -> Iterator[Session]:
-    """A session whose work is rolled back at the end of the test."""
-    with engine.connect() as conn:
-        outer = conn.begin()
-        s = Session(bind=conn, join_transaction_mode="create_savepoint")
-        try:
-            yield s
-        finally:
-            s.close()
-            outer.rollback()
 
 
 def _participant(db: Session, bus: int) -> Participant:
