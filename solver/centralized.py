@@ -157,7 +157,7 @@ class CentralizedSolver:
             va_rad=y[lay.va],
             pg_pu=y[lay.pg],
             qg_pu=y[lay.qg],
-            pvg_pu=y[lay.pvg],
+            pvg_pu=m.vg_pu(y),
             x_pu_h=y[lay.x],
             lam_p=lam_g[rows.p_balance],
             lam_q=lam_g[rows.q_balance],

@@ -255,7 +255,7 @@ class DistributedSolver:
                 va[:, m.owned] = y[lay.va[:, :own]]
                 pg[:, m.gens] = y[lay.pg]
                 qg[:, m.gens] = y[lay.qg]
-                pvg[:, m.dcs] = y[lay.pvg]
+                pvg[:, m.dcs] = m.vg_pu(y)
                 x[:, m.owned] = y[lay.x]
                 if kappa:
                     lam_p[:, m.owned] = kappa[i][m.rows.p_balance]

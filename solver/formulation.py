@@ -57,6 +57,9 @@ class Layout:
     cc: np.ndarray  # (T, n_pwl_local): piecewise-linear cost variables (u = y / S)
     x: np.ndarray  # (T, n_owned): x[k+1]
     n: int
+    # (T, n_dc_local * K): the participants' bid steps, participant-major (after x, so a
+    # model without steps is laid out as the paper's)
+    seg: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -122,7 +125,31 @@ class EmpcModel:
             x0,
             pg_prev,
         ]
+        if self.layout.seg is not None:
+            parts.append(self._steps(inp, inp.seg_price_usd_per_mwh).ravel())
         return np.concatenate(parts)
+
+    @property
+    def segments(self) -> int:
+        """K, the bid steps a participant may have (0: none)."""
+        return self.net.demand.segments
+
+    def _steps(self, inp: EmpcInputs, values: np.ndarray | None) -> np.ndarray:
+        """(T, n_dc_local, K) of the owned participants' steps (zeros without)."""
+        K, T = self.segments, inp.T
+        if values is None:
+            return np.zeros((T, self.dcs.size, K))
+        return np.asarray(values, float).reshape(T, self.net.demand.n, K)[:, self.dcs, :]
+
+    def vg_pu(self, y: np.ndarray) -> np.ndarray:
+        """(T, n_dc_local) each owned participant's virtual generation at ``y`` (p.u.): its
+        quadratic part plus its steps."""
+        lay = self.layout
+        vg = np.asarray(y[lay.pvg], float)
+        if lay.seg is not None:
+            T, nd = lay.pvg.shape
+            vg = vg + np.asarray(y[lay.seg], float).reshape(T, nd, self.segments).sum(axis=2)
+        return vg
 
     def bounds(self, inp: EmpcInputs) -> tuple[np.ndarray, np.ndarray]:
         """Variable bounds lbx, ubx (copies' |V| loosely: their owners bound them)."""
@@ -151,6 +178,10 @@ class EmpcModel:
         ubx[lay.pvg] = vg_max_mw(net, inp)[:, self.dcs] / base
         lbx[lay.x] = b.energy_min_pu_h[self.owned]
         ubx[lay.x] = b.energy_max_pu_h[self.owned]
+        if lay.seg is not None:
+            lbx[lay.seg] = 0.0
+            ubx[lay.seg] = np.maximum(self._steps(inp, inp.seg_mw), 0.0).reshape(
+                inp.T, -1) / base
         return lbx, ubx
 
     def g_bounds(self, inp: EmpcInputs) -> tuple[np.ndarray, np.ndarray]:
@@ -205,7 +236,8 @@ class EmpcModel:
     def shift(self, y: np.ndarray) -> np.ndarray:
         """Shift a solution one interval earlier (last interval repeated): the MPC warm start."""
         lay = self.layout
-        return _shifted(y, (lay.vm, lay.va, lay.pg, lay.qg, lay.pvg, lay.cc, lay.x))
+        groups = (lay.vm, lay.va, lay.pg, lay.qg, lay.pvg, lay.cc, lay.x)
+        return _shifted(y, groups if lay.seg is None else (*groups, lay.seg))
 
     def shift_rows(self, v: np.ndarray) -> np.ndarray:
         """The same shift of a vector over the constraint rows g (their multipliers)."""
@@ -368,6 +400,7 @@ class _Scope:
     ramp_gens: np.ndarray  # positions in ``gens`` with a finite ramp limit
     pwl_terms: np.ndarray  # the owned generators' piecewise-linear cost terms
     pwl_segments: np.ndarray  # the segments of those terms
+    bid_steps: int  # K, the steps of each participant's bid (0: none)
 
 
 def _scope(net: Network, owned: np.ndarray | None) -> _Scope:
@@ -404,12 +437,13 @@ def _scope(net: Network, owned: np.ndarray | None) -> _Scope:
         ramp_gens=np.flatnonzero(finite_ramp),
         pwl_terms=pwl_terms,
         pwl_segments=pwl_segments,
+        bid_steps=int(net.demand.segments),
     )
 
 
 def _layout(T: int, scope: _Scope) -> Layout:
     """The decision vector's layout: per interval [Vm, Va, Pg, Qg, Pvg, cost variables],
-    then x[1..T]."""
+    then x[1..T], then (with bid steps) each interval's steps."""
     n_loc, n_own = scope.local.size, scope.owned.size
     ng, nd, nc = scope.gens.size, scope.dcs.size, scope.pwl_terms.size
     per_k = 2 * n_loc + 2 * ng + nd + nc
@@ -422,7 +456,9 @@ def _layout(T: int, scope: _Scope) -> Layout:
         pvg=base_k + 2 * n_loc + 2 * ng + np.arange(nd),
         cc=base_k + 2 * n_loc + 2 * ng + nd + np.arange(nc),
         x=T * per_k + np.arange(T)[:, None] * n_own + np.arange(n_own),
-        n=T * per_k + T * n_own,
+        n=T * per_k + T * n_own + T * nd * scope.bid_steps,
+        seg=(T * per_k + T * n_own + np.arange(T)[:, None] * nd * scope.bid_steps
+             + np.arange(nd * scope.bid_steps)) if scope.bid_steps else None,
     )
 
 
@@ -440,14 +476,18 @@ class _Params:
     bid_c: ca.SX
     x0: ca.SX  # (n_own,) the energy state at k = 0
     pg_prev: ca.SX  # (ng,) the last applied set-points, p.u.
+    step_price: ca.SX | None  # (T, nd * K) the bid steps' prices, $/MWh (None: no steps)
 
 
 def _parameters(T: int, scope: _Scope) -> _Params:
-    """p: Pfix, Qfix (T x n_own), c1 (T x ng), bids A, B, C (T x nd), x0, pg_prev."""
+    """p: Pfix, Qfix (T x n_own), c1 (T x ng), bids A, B, C (T x nd), x0, pg_prev, and with
+    bid steps their prices (T x nd K)."""
     n_own, ng, nd = scope.owned.size, scope.gens.size, scope.dcs.size
-    n_p = 2 * T * n_own + T * ng + 3 * T * nd + n_own + ng
+    n_steps = nd * scope.bid_steps
+    n_p = 2 * T * n_own + T * ng + 3 * T * nd + n_own + ng + T * n_steps
     p = ca.SX.sym("p", n_p)
-    offs = np.cumsum([0, T * n_own, T * n_own, T * ng, T * nd, T * nd, T * nd, n_own, ng])
+    offs = np.cumsum([0, T * n_own, T * n_own, T * ng, T * nd, T * nd, T * nd, n_own, ng,
+                      T * n_steps])
 
     def block(i: int, cols: int) -> ca.SX:
         """Block i as a (T, cols) matrix (stored row by row)."""
@@ -464,6 +504,7 @@ def _parameters(T: int, scope: _Scope) -> _Params:
         bid_c=block(5, nd),
         x0=p[int(offs[6]) : int(offs[7])],
         pg_prev=p[int(offs[7]) : int(offs[8])],
+        step_price=block(8, n_steps) if n_steps else None,
     )
 
 
@@ -659,7 +700,7 @@ def _balances(
     for k, (p_end, q_end) in enumerate(powers):
         vmk = y[layout.vm[k].tolist()]
         pgk, qgk = y[layout.pg[k].tolist()], y[layout.qg[k].tolist()]
-        pvgk = y[layout.pvg[k].tolist()]
+        pvgk = _with_steps(y[layout.pvg[k].tolist()], y, layout, k)
         vm_own = vmk[:n_own]
         p_calc = ca.mtimes(ends.inc, p_end) + inj.gsh * vm_own**2
         q_calc = ca.mtimes(ends.inc, q_end) - inj.bsh * vm_own**2
@@ -732,7 +773,19 @@ def _objective(
             cost += ca.sum1(pwl.scale_col * y[layout.cc[k].tolist()])
         cost += ca.sum1(par.bid_a[k, :].T * pvg_mw**2 + par.bid_b[k, :].T * pvg_mw
                         + par.bid_c[k, :].T)
+        if layout.seg is not None and par.step_price is not None and layout.seg.shape[1]:
+            cost += ca.dot(par.step_price[k, :].T, y[layout.seg[k].tolist()] * base_mva)
     return cost
+
+
+def _with_steps(pvgk: ca.SX, y: ca.SX, layout: Layout, k: int) -> ca.SX:
+    """The owned participants' virtual generation of interval k: ``pvgk`` (the quadratic
+    bids' part) plus each one's bid steps (unchanged without steps)."""
+    nd = layout.pvg.shape[1]
+    if layout.seg is None or not nd:
+        return pvgk
+    steps = ca.reshape(y[layout.seg[k].tolist()], layout.seg.shape[1] // nd, nd)
+    return pvgk + ca.sum1(steps).T
 
 
 def _stacked(families: list[list[ca.SX]], sizes: list[int], T: int

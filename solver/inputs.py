@@ -54,6 +54,10 @@ class EmpcInputs:
     # (T, n_dc) the most each resource may give up (MW), as the market's offers set it;
     # None = the case's rule, vg_max_fraction x its load's forecast (the paper: 20%).
     vg_max_mw: np.ndarray | None = None
+    # (T, n_dc, K) the steps of the participants' step bids (``ControllableDemand.segments``
+    # = K): the MW of each and its price; None = no steps (every step's MW is 0).
+    seg_mw: np.ndarray | None = None
+    seg_price_usd_per_mwh: np.ndarray | None = None
 
     @property
     def T(self) -> int:

@@ -133,7 +133,10 @@ class ControllableDemand:
     """Controllable demand D_C: each participant can give up part of a load's demand.
 
     Virtual generation P_VG = P_DC_hat - P_DC with 0 <= P_VG <= vg_max_fraction * P_DS_hat of
-    its load; Q_VG = tan_phi * P_VG (the load's power factor).
+    its load; Q_VG = tan_phi * P_VG (the load's power factor). With ``segments`` = K > 0 each
+    participant also has K steps s_j in [0, MW_j] at prices c_j: its virtual generation is
+    P_VG + sum_j s_j, its cost A P_VG^2 + B P_VG + C + sum_j c_j s_j (a step bid sets
+    A = B = C = 0 and P_VG's bound to 0; a quadratic bid every MW_j to 0).
     """
 
     ids: tuple[str, ...]
@@ -141,6 +144,10 @@ class ControllableDemand:
     bus: np.ndarray
     vg_max_fraction: np.ndarray
     tan_phi: np.ndarray
+    # Price-quantity steps a participant's bid may have (the market's step bids): each step
+    # is a variable of its own in [0, its MW] at its price. 0: quadratic bids only, and the
+    # model is the paper's.
+    segments: int = 0
 
     @property
     def n(self) -> int:
