@@ -81,9 +81,10 @@ class Feeder:
         minutes = local.hour * 60 + local.minute
         return int(minutes // self.profiles.step_minutes) % self.profiles.n
 
-    def with_participants(self, buses: list[int]) -> Network:
+    def with_participants(self, buses: list[int], steps: int = 0) -> Network:
         """The network whose controllable demand is one resource per participant (in order)
-        at these buses; each takes the power factor of its bus's load."""
+        at these buses; each takes the power factor of its bus's load, and may bid ``steps``
+        price-quantity steps (0: quadratic bids only)."""
         net = self.net
         idx = [net.bus_index(b) for b in buses]
         load = []
@@ -97,7 +98,7 @@ class Feeder:
         demand = ControllableDemand(
             ids=tuple(f"P{k}" for k in range(n)), load=np.array(load, dtype=int),
             bus=np.array(idx, dtype=int), vg_max_fraction=np.ones(n),
-            tan_phi=np.array(tan_phi, dtype=float),
+            tan_phi=np.array(tan_phi, dtype=float), segments=steps,
         )
         return replace(net, demand=demand)
 

@@ -122,7 +122,8 @@ class Token(Base):
 
 
 class Bid(Base):
-    """One accepted bid: for one interval, or standing (covers intervals with none)."""
+    """One accepted bid: for one interval, or standing (covers intervals with none);
+    quadratic or in steps."""
 
     __tablename__ = "bids"
     __table_args__ = (Index("ix_bids_lookup", "participant_id", "interval_start"),)
@@ -130,10 +131,13 @@ class Bid(Base):
     feeder_id: Mapped[str] = mapped_column(String(100))
     participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id"))
     interval_start: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)
-    a_usd_per_mw2h: Mapped[float] = mapped_column(Float)
-    b_usd_per_mwh: Mapped[float] = mapped_column(Float)
-    c_usd_per_h: Mapped[float] = mapped_column(Float)
-    p_flex_mw: Mapped[float] = mapped_column(Float)
+    # A quadratic bid's curve and size; None for a step bid, which has ``segments`` instead:
+    # [{"mw", "usd_per_mwh"}, ...], prices increasing.
+    a_usd_per_mw2h: Mapped[float | None] = mapped_column(Float, nullable=True)
+    b_usd_per_mwh: Mapped[float | None] = mapped_column(Float, nullable=True)
+    c_usd_per_h: Mapped[float | None] = mapped_column(Float, nullable=True)
+    p_flex_mw: Mapped[float | None] = mapped_column(Float, nullable=True)
+    segments: Mapped[list[dict[str, float]] | None] = mapped_column(JSON, nullable=True)
     created_at: Mapped[datetime] = mapped_column(UtcDateTime)
     replaced_by: Mapped[int | None] = mapped_column(Integer, nullable=True)
     withdrawn_at: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)

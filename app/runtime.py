@@ -21,7 +21,12 @@ from app.clock import Clock, WallClock
 from app.db import make_engine, session_factory, transaction, upgrade
 from app.enums import RunStatus
 from app.feeder import Feeder, load_feeder
-from app.market.clearing import ClearingEngine, abandon_interrupted, execute_run
+from app.market.clearing import (
+    ClearingEngine,
+    SolverKey,
+    abandon_interrupted,
+    execute_run,
+)
 from app.metrics import Metrics
 from app.models import Run
 from app.openadr3.notify import Notifier
@@ -87,8 +92,8 @@ class Market:
         from app.market.participants import active
 
         with self.factory() as db:
-            key = tuple(p.bus for p in active(db, self.feeder))
-        self.engine.prepare(key, self.feeder.with_participants(list(key)))
+            key = SolverKey(tuple(p.bus for p in active(db, self.feeder)))
+        self.engine.prepare(key, self.feeder.with_participants(list(key.buses)))
 
     def submit_run(self, run_id: int) -> Future:
         """Solve a queued run on the solver thread (the event loop keeps answering)."""

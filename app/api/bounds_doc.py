@@ -42,6 +42,12 @@ def document_bounds(doc: dict[str, Any], b: Bounds, feeder: Feeder) -> None:
            "participant's bus in the feeder's data (DEMPC_P_FLEX_FACTOR; GET /v1/feeder lists "
            "the buses)", 0.0, b.p_flex_factor * top_load)
     _field(doc, "BidIn", "interval_start", f"At most {days} days ahead (DEMPC_MAX_DAYS_AHEAD)")
+    _field(doc, "BidIn", "segments", f"The steps' MW together at most {b.p_flex_factor:g} x the "
+           "largest load of the participant's bus (DEMPC_P_FLEX_FACTOR)")
+    _field(doc, "BidStep", "usd_per_mwh", f"Within the offer floor and cap [{floor:g}, {cap:g}] "
+           "(DEMPC_OFFER_FLOOR_USD_PER_MWH, DEMPC_OFFER_CAP_USD_PER_MWH)", floor, cap)
+    _field(doc, "BidStep", "mw", f"More than 0, at most {b.p_flex_factor:g} x the largest load "
+           "of the participant's bus", None, b.p_flex_factor * top_load)
     fo, fp = b.operator_forecast_factor, b.participant_forecast_factor
     per_bus = (f"(a participant: {fp:g} x, DEMPC_PARTICIPANT_FORECAST_FACTOR; the operator: "
                f"{fo:g} x, DEMPC_OPERATOR_FORECAST_FACTOR)")

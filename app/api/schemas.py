@@ -23,6 +23,7 @@ from pydantic.fields import FieldInfo
 from app.auth import MIN_SECRET_LENGTH
 from app.clock import on_grid
 from app.enums import ParticipantKind, RunStatus
+from app.market.bids import MAX_STEPS
 from app.timestamps import MAX_YEAR, MIN_YEAR, Time
 
 
@@ -240,21 +241,43 @@ _BID_EXAMPLE = {"interval_start": "2026-07-15T15:00:00Z", "a_usd_per_mw2h": 40.7
                 "b_usd_per_mwh": 39.2, "c_usd_per_h": 0.0, "p_flex_mw": 0.065}
 
 
+class BidStep(Strict):
+    """One step of a step bid: the MW given up once the price reaches its price."""
+
+    mw: Finite = Field(description="MW of virtual generation, more than 0", examples=[0.05])
+    usd_per_mwh: Finite = Field(description="Its price, $/MWh: the steps' prices increase "
+                                "strictly", examples=[40.0])
+
+    model_config = ConfigDict(extra="forbid")
+
+
+_STEP_BID_EXAMPLE = {"interval_start": "2026-07-15T15:00:00Z", "segments": [
+    {"mw": 0.03, "usd_per_mwh": 40.0}, {"mw": 0.02, "usd_per_mwh": 65.0}]}
+
+
 class BidIn(Strict):
-    """One bid: the virtual-generation cost A P^2 + B P + C ($/h, P in MW) and the most
-    the participant gives up, for one interval or standing (every interval without one)."""
+    """One bid, for one interval or standing (every interval without one): either the
+    virtual-generation cost A P^2 + B P + C ($/h, P in MW) and the most the participant gives
+    up (all four fields), or up to 10 price-quantity steps (``segments``), not both."""
 
     interval_start: IntervalStart | None = Field(
         None, description="The interval (UTC, on the 5-minute grid); omit with standing=true")
     standing: bool = Field(False, strict=True,
                            description="A standing bid covers intervals with none")
-    a_usd_per_mw2h: NonNegative = Field(
-        description="A, $/MW^2h, >= 0 (a convex cost, as the formulation's A[k] >= 0)")
-    b_usd_per_mwh: Finite = Field(description="B, $/MWh")
-    c_usd_per_h: Finite = Field(description="C, $/h")
-    p_flex_mw: NonNegative = Field(description="The most it gives up in the interval, MW")
+    a_usd_per_mw2h: NonNegative | None = Field(
+        None, description="A, $/MW^2h, >= 0 (a convex cost, as the formulation's A[k] >= 0); "
+        "a quadratic bid's")
+    b_usd_per_mwh: Finite | None = Field(None, description="B, $/MWh; a quadratic bid's")
+    c_usd_per_h: Finite | None = Field(None, description="C, $/h; a quadratic bid's")
+    p_flex_mw: NonNegative | None = Field(
+        None, description="The most it gives up in the interval, MW; a quadratic bid's")
+    segments: list[BidStep] | None = Field(
+        None, min_length=1, max_length=MAX_STEPS, description="A step bid instead of the "
+        "quadratic fields: it gives up step j's MW once the price reaches step j's price; "
+        "the steps' MW together are what it offers")
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [_BID_EXAMPLE]})
+    model_config = ConfigDict(extra="forbid", json_schema_extra={
+        "examples": [_BID_EXAMPLE, _STEP_BID_EXAMPLE]})
 
 
 class BidBatchIn(Strict):
@@ -271,10 +294,12 @@ class BidOut(BaseModel):
     interval_start: datetime | None
     interval_start_local: datetime | None
     standing: bool
-    a_usd_per_mw2h: float
-    b_usd_per_mwh: float
-    c_usd_per_h: float
-    p_flex_mw: float
+    a_usd_per_mw2h: float | None = Field(description="A quadratic bid's (null: a step bid)")
+    b_usd_per_mwh: float | None
+    c_usd_per_h: float | None
+    p_flex_mw: float | None
+    segments: list[BidStep] | None = Field(None, description="A step bid's steps (null: a "
+                                           "quadratic bid)")
     status: Literal["active", "replaced", "withdrawn"]
     created_at: datetime
     replaced_by: int | None = None
@@ -283,8 +308,8 @@ class BidOut(BaseModel):
     model_config = _examples({
         "id": 17, "participant_id": 3, "interval_start": _T0,
         "interval_start_local": _T0_LOCAL, "standing": False, "a_usd_per_mw2h": 40.7,
-        "b_usd_per_mwh": 39.2, "c_usd_per_h": 0.0, "p_flex_mw": 0.065, "status": "active",
-        "created_at": _NOW, "replaced_by": None, "withdrawn_at": None})
+        "b_usd_per_mwh": 39.2, "c_usd_per_h": 0.0, "p_flex_mw": 0.065, "segments": None,
+        "status": "active", "created_at": _NOW, "replaced_by": None, "withdrawn_at": None})
 
 
 class BidsOut(BaseModel):

@@ -1,7 +1,8 @@
 """Bids: accepted while the interval's gate is open; a later bid for the same interval (or a
 new standing bid) replaces the earlier one; a batch is all-or-nothing; a bid is withdrawn
-only before its gate. The bid a run uses: the latest accepted one for the interval, else
-the participant's standing bid, else no offer."""
+only before its gate. A bid is a quadratic cost (A P^2 + B P + C up to ``p_flex_mw``) or up
+to ``MAX_STEPS`` price-quantity steps, not both. The bid a run uses: the one for the
+interval active when the run started, else the participant's standing bid, else no offer."""
 
 from __future__ import annotations
 
@@ -14,19 +15,61 @@ from sqlalchemy.orm import Session
 from app.auth import Principal
 from app.clock import iso
 from app.feeder import Feeder
-from app.market.bounds import Bounds, check_ahead, check_bid
+from app.market.bounds import Bounds, check_ahead, check_bid, check_steps
 from app.market.errors import Conflict, Forbidden, GateClosed, Invalid, NotFound
 from app.market.gate import closed, gate_open
 from app.models import Bid, Participant
 
+MAX_STEPS = 10  # the most steps a step bid has (the solver's K when a run has step bids)
+QUADRATIC = ("a_usd_per_mw2h", "b_usd_per_mwh", "c_usd_per_h", "p_flex_mw")
+
+
+@dataclass(frozen=True)
+class Step:
+    """One step of a step bid: ``mw`` given up (virtual generation) once the price reaches
+    ``usd_per_mwh``."""
+
+    mw: float
+    usd_per_mwh: float
+
 
 @dataclass(frozen=True)
 class BidIn:
+    """A bid as posted: the quadratic fields, or ``segments`` (then the others None)."""
+
     interval_start: datetime | None  # None: a standing bid
-    a_usd_per_mw2h: float
-    b_usd_per_mwh: float
-    c_usd_per_h: float
-    p_flex_mw: float
+    a_usd_per_mw2h: float | None = None
+    b_usd_per_mwh: float | None = None
+    c_usd_per_h: float | None = None
+    p_flex_mw: float | None = None
+    segments: tuple[Step, ...] | None = None
+
+
+def _check_form(bounds: Bounds, feeder: Feeder, bus: int, b: BidIn, where: str) -> None:
+    """One form or the other, each within the market's bounds."""
+    given = [n for n in QUADRATIC if getattr(b, n) is not None]
+    if b.segments is not None:
+        if given:
+            raise Invalid(f"segments: a step bid has no {given[0]} (a bid is quadratic or "
+                          "steps, not both)", f"{where}/segments")
+        check_steps(bounds, feeder, bus, [(x.mw, x.usd_per_mwh) for x in b.segments], where,
+                    MAX_STEPS)
+        return
+    missing = [n for n in QUADRATIC if getattr(b, n) is None]
+    if missing:
+        raise Invalid(f"{missing[0]}: required for a quadratic bid (or give segments "
+                      "instead)", f"{where}/{missing[0]}")
+    assert b.a_usd_per_mw2h is not None and b.b_usd_per_mwh is not None
+    assert b.c_usd_per_h is not None and b.p_flex_mw is not None
+    check_bid(bounds, feeder, bus, b.a_usd_per_mw2h, b.b_usd_per_mwh, b.c_usd_per_h,
+              b.p_flex_mw, where)
+
+
+def steps_of(b: Bid) -> list[Step] | None:
+    """A stored bid's steps (None: a quadratic bid)."""
+    if b.segments is None:
+        return None
+    return [Step(float(x["mw"]), float(x["usd_per_mwh"])) for x in b.segments]
 
 
 def status(b: Bid) -> str:
@@ -54,8 +97,7 @@ def submit(db: Session, feeder: Feeder, who: Principal, bids: list[BidIn], now: 
             raise Invalid(f"{what} appears twice in this batch (bids {seen[b.interval_start]} "
                           f"and {k})", f"{where}/interval_start")
         seen[b.interval_start] = k
-        check_bid(bounds, feeder, p.bus, b.a_usd_per_mw2h, b.b_usd_per_mwh, b.c_usd_per_h,
-                  b.p_flex_mw, where)
+        _check_form(bounds, feeder, p.bus, b, where)
         if b.interval_start is not None:
             check_ahead(bounds, b.interval_start, now, f"{where}/interval_start")
         if b.interval_start in shut:
@@ -72,7 +114,9 @@ def submit(db: Session, feeder: Feeder, who: Principal, bids: list[BidIn], now: 
         old[b.interval_start] = b
     out = [Bid(feeder_id=feeder.id, participant_id=p.id, interval_start=b.interval_start,
                a_usd_per_mw2h=b.a_usd_per_mw2h, b_usd_per_mwh=b.b_usd_per_mwh,
-               c_usd_per_h=b.c_usd_per_h, p_flex_mw=b.p_flex_mw, created_at=now)
+               c_usd_per_h=b.c_usd_per_h, p_flex_mw=b.p_flex_mw, created_at=now,
+               segments=None if b.segments is None else [
+                   {"mw": x.mw, "usd_per_mwh": x.usd_per_mwh} for x in b.segments])
            for b in bids]
     db.add_all(out)
     db.flush()

@@ -99,6 +99,32 @@ def check_bid(b: Bounds, feeder: Feeder, bus: int, a: float, b_: float, c: float
             f"{where}/c_usd_per_h")
 
 
+def check_steps(b: Bounds, feeder: Feeder, bus: int, steps: list[tuple[float, float]],
+                where: str, max_steps: int) -> None:
+    """A step bid's steps (MW, $/MWh): 1 to ``max_steps`` of them, each of more than 0 MW,
+    prices strictly increasing and within the offer floor and cap, the MW together at most
+    what ``p_flex_mw`` may be (``where``: the bid's pointer)."""
+    floor, cap = b.offer_floor_usd_per_mwh, b.offer_cap_usd_per_mwh
+    if not 1 <= len(steps) <= max_steps:
+        raise Invalid(f"segments: 1 to {max_steps} steps, got {len(steps)}",
+                      f"{where}/segments")
+    for j, (mw, price) in enumerate(steps):
+        at = f"{where}/segments/{j}"
+        if not (math.isfinite(mw) and mw > 0):
+            raise Invalid(f"segments[{j}].mw: more than 0 MW, got {_g(mw)}", f"{at}/mw")
+        _within(price, floor, cap, f"segments[{j}].usd_per_mwh: within the offer floor and cap "
+                "(DEMPC_OFFER_FLOOR_USD_PER_MWH, DEMPC_OFFER_CAP_USD_PER_MWH);",
+                f"{at}/usd_per_mwh")
+        if j and not price > steps[j - 1][1]:
+            raise Invalid(f"segments[{j}].usd_per_mwh: the steps' prices must increase "
+                          f"strictly ({_g(price)} after {_g(steps[j - 1][1])})",
+                          f"{at}/usd_per_mwh")
+    p_max = b.p_flex_factor * feeder.peaks.load_p_mw.get(bus, 0.0)
+    _within(sum(mw for mw, _ in steps), 0.0, p_max, f"segments: the steps' MW together: bus "
+            f"{bus}'s largest load is {_g(feeder.peaks.load_p_mw.get(bus, 0.0))} MW, so at most "
+            f"{_g(b.p_flex_factor)} x that (DEMPC_P_FLEX_FACTOR);", f"{where}/segments")
+
+
 def check_forecast(b: Bounds, feeder: Feeder, bus: int, quantity: str, value: float,
                    operator: bool, pointer: str) -> None:
     """A load (P, Q) or PV forecast of one bus within its physical range."""

@@ -16,7 +16,7 @@ import threading
 import time
 from dataclasses import dataclass
 from datetime import datetime, timedelta
-from typing import Any
+from typing import Any, NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -61,9 +61,17 @@ def solver_version() -> str:
 
 @dataclass
 class _Compiled:
-    key: tuple[int, ...]  # the participants' buses, in order: the solver's shape
+    key: SolverKey  # the solver's shape
     solver: Any
     build_seconds: float
+
+
+class SolverKey(NamedTuple):
+    """What a compiled solver is built for: the participants' buses, in order, and the bid
+    steps each may have (0: quadratic bids only). A run with another key rebuilds it."""
+
+    buses: tuple[int, ...]
+    steps: int = 0
 
 
 class EngineBusy(Exception):
@@ -109,7 +117,7 @@ class ClearingEngine:
                              f"({exc}); start its head (ray start --head) or fix the address"
                              ) from exc
 
-    def _solver(self, method: str, key: tuple[int, ...], net: Network) -> tuple[Any, float]:
+    def _solver(self, method: str, key: SolverKey, net: Network) -> tuple[Any, float]:
         c = self._compiled.get(method)
         if c is not None and c.key == key:
             return c.solver, 0.0
@@ -122,12 +130,13 @@ class ClearingEngine:
                              max_iter=self.max_iter if method == self.method else None)
         self._compiled[method] = _Compiled(key, solver, time.perf_counter() - t0)
         self._prev.pop(method, None)
-        log.info("compiled the %s solver for %d participants in %.2f s (area agents: %s)",
-                 method, len(key), self._compiled[method].build_seconds,
+        log.info("compiled the %s solver for %d participants (%d bid steps each) in %.2f s "
+                 "(area agents: %s)", method, len(key.buses), key.steps,
+                 self._compiled[method].build_seconds,
                  " at ".join(w for w in where if w) if method != "centralized" else "none")
         return solver, self._compiled[method].build_seconds
 
-    def solve(self, run_id: int, t: datetime, key: tuple[int, ...], net: Network,
+    def solve(self, run_id: int, t: datetime, key: SolverKey, net: Network,
               inp: EmpcInputs, method: str | None = None, timeout_s: float = float("inf")
               ) -> tuple[EmpcResult, float, int | None]:
         """Solve by ``method`` (the market's by default); returns (result, build seconds,
@@ -150,7 +159,7 @@ class ClearingEngine:
         finally:
             self.lock.release()
 
-    def prepare(self, key: tuple[int, ...], net: Network) -> float:
+    def prepare(self, key: SolverKey, net: Network) -> float:
         """Compile the solvers for this set of participants ahead of the next run (the market
         method's and the centralized fallback's); returns the seconds it took. Skipped (0)
         while a run holds the solver: the caller never waits."""
@@ -333,8 +342,9 @@ class _Started:
         return {"run_id": self.run_id, "interval_start": iso(self.t)}
 
     @property
-    def key(self) -> tuple[int, ...]:  # the participants' buses: which compiled solver
-        return tuple(int(p["bus"]) for p in self.rec["participants"])
+    def key(self) -> SolverKey:  # which compiled solver
+        return SolverKey(tuple(int(p["bus"]) for p in self.rec["participants"]),
+                         run_inputs.bid_steps(self.rec))
 
 
 @dataclass
@@ -480,7 +490,7 @@ def _record(factory: sessionmaker[Session], engine: ClearingEngine, s: _Started,
 
 
 def _centralized_check(factory: sessionmaker[Session], engine: ClearingEngine, run_id: int,
-                       t: datetime, key: tuple[int, ...], net: Network, inp: EmpcInputs,
+                       t: datetime, key: SolverKey, net: Network, inp: EmpcInputs,
                        result: EmpcResult) -> None:
     """The centralized solve of the run's inputs, after publication: how far the
     distributed solve is from it (the paper's cost deviation, and the LMPs)."""
@@ -555,7 +565,7 @@ def shift_previous_plan(db: Session, feeder: Feeder, run: Run, rec: dict[str, An
 def _settle(db: Session, feeder: Feeder, run: Run, t: datetime, participant_id: int,
             bid: dict[str, Any], lmp: float, vg: float) -> None:
     amt = interval_amounts(lmp, vg, bid["a_usd_per_mw2h"], bid["b_usd_per_mwh"],
-                           bid["c_usd_per_h"])
+                           bid["c_usd_per_h"], bid.get("segments"))
     db.add(Settlement(feeder_id=feeder.id, run_id=run.id, participant_id=participant_id,
                       interval_start=t, bid_id=bid["bid_id"], lmp_usd_per_mwh=lmp,
                       virtual_generation_mw=vg, payment_usd=amt.payment_usd,

@@ -27,7 +27,7 @@ from sqlalchemy.orm import Session
 from app.clock import DT_H, INTERVAL, intervals, iso
 from app.enums import RunStatus
 from app.feeder import Feeder
-from app.market.bids import bid_for
+from app.market.bids import MAX_STEPS, bid_for, steps_of
 from app.models import (
     BusResult,
     Forecast,
@@ -130,12 +130,16 @@ def _bids(db: Session, participants: list[Participant], t: datetime, as_of: date
         rec: dict[str, Any] = {"interval_start": iso(t), "participant_id": p.id, "bus": p.bus}
         if b is None:
             rec |= {"bid_id": None, "source": "none", "a_usd_per_mw2h": 0.0,
-                    "b_usd_per_mwh": 0.0, "c_usd_per_h": 0.0, "p_flex_mw": 0.0}
+                    "b_usd_per_mwh": 0.0, "c_usd_per_h": 0.0, "p_flex_mw": 0.0,
+                    "segments": None}
         else:
+            steps = steps_of(b)
             rec |= {"bid_id": b.id, "source": "standing" if b.interval_start is None
                     else "interval", "a_usd_per_mw2h": b.a_usd_per_mw2h,
                     "b_usd_per_mwh": b.b_usd_per_mwh, "c_usd_per_h": b.c_usd_per_h,
-                    "p_flex_mw": b.p_flex_mw}
+                    "p_flex_mw": b.p_flex_mw if steps is None else sum(x.mw for x in steps),
+                    "segments": None if steps is None else [
+                        {"mw": x.mw, "usd_per_mwh": x.usd_per_mwh} for x in steps]}
         recs.append(rec)
     # Participants at one bus share its forecast load in proportion to their offers.
     for bus in {r["bus"] for r in recs}:
@@ -145,7 +149,26 @@ def _bids(db: Session, participants: list[Participant], t: datetime, as_of: date
         for r in at:
             share = load * r["p_flex_mw"] / total if total > 0 else 0.0
             r["offered_mw"] = min(r["p_flex_mw"], share)
+            if r["segments"] is not None:  # the cheapest steps, as far as the offer goes
+                r["offered_segments"] = offered_steps(r["segments"], r["offered_mw"])
     return recs
+
+
+def offered_steps(steps: list[dict[str, float]], offered_mw: float) -> list[dict[str, float]]:
+    """A step bid's steps cut to ``offered_mw`` (its share of the bus's load), cheapest
+    first: what the solver may clear of each."""
+    out, left = [], offered_mw
+    for x in steps:
+        mw = min(float(x["mw"]), max(left, 0.0))
+        out.append({"mw": mw, "usd_per_mwh": float(x["usd_per_mwh"])})
+        left -= mw
+    return out
+
+
+def bid_steps(rec: dict[str, Any]) -> int:
+    """K, the steps per participant the run's solver has: ``MAX_STEPS`` if any bid of the
+    record is a step bid, else 0 (the paper's model)."""
+    return MAX_STEPS if any(b.get("segments") for b in rec["bids"]) else 0
 
 
 def _state(db: Session, feeder: Feeder, t: datetime, as_of: datetime) -> dict[str, Any]:
@@ -239,7 +262,8 @@ def resolve(db: Session, feeder: Feeder, participants: list[Participant], t: dat
 def to_empc(feeder: Feeder, rec: dict[str, Any]) -> tuple[Network, EmpcInputs]:
     """The network (one controllable-demand resource per participant) and the solver's
     inputs of a run's record."""
-    net = feeder.with_participants([p["bus"] for p in rec["participants"]])
+    K = bid_steps(rec)
+    net = feeder.with_participants([p["bus"] for p in rec["participants"]], steps=K)
     ts = [_parse(s) for s in rec["intervals"]]
     pos = {t: k for k, t in enumerate(ts)}
     T, nl, ns, nd = len(ts), net.loads.n, net.solar.n, net.demand.n
@@ -259,8 +283,13 @@ def to_empc(feeder: Feeder, rec: dict[str, Any]) -> tuple[Network, EmpcInputs]:
     price = np.array([p["price_usd_per_mwh"] for p in rec["wholesale_prices"]], float)
     col = {p["participant_id"]: j for j, p in enumerate(rec["participants"])}
     bid = {n: np.zeros((T, nd)) for n in ("a", "b", "c", "cap")}
+    seg_mw, seg_price = np.zeros((T, nd, K)), np.zeros((T, nd, K))
     for b in rec["bids"]:
         k, j = pos[_parse(b["interval_start"])], col[b["participant_id"]]
+        if b.get("segments"):  # steps only: the quadratic part offers nothing
+            for i, x in enumerate(b["offered_segments"]):
+                seg_mw[k, j, i], seg_price[k, j, i] = x["mw"], x["usd_per_mwh"]
+            continue
         bid["a"][k, j] = b["a_usd_per_mw2h"]
         bid["b"][k, j] = b["b_usd_per_mwh"]
         bid["c"][k, j] = b["c_usd_per_h"]
@@ -272,5 +301,6 @@ def to_empc(feeder: Feeder, rec: dict[str, Any]) -> tuple[Network, EmpcInputs]:
     inp = EmpcInputs(dt_h=rec["dt_h"], load_p_mw=load_p, load_q_mvar=load_q,
                      solar_p_mw=solar, price_usd_per_mwh=price, bid_a=bid["a"],
                      bid_b=bid["b"], bid_c=bid["c"], x0_pu_h=x0, pg_prev_mw=pg,
-                     vg_max_mw=bid["cap"])
+                     vg_max_mw=bid["cap"], seg_mw=seg_mw if K else None,
+                     seg_price_usd_per_mwh=seg_price if K else None)
     return net, inp

@@ -1,7 +1,8 @@
 """Settlement of binding intervals (docs/market.md), in exact decimals.
 
 payment = LMP(bus, t) x VG x 5/60 h: what the CCA pays for the demand given up;
-cost = (A VG^2 + B VG + C) x 5/60 h from the participant's bid: its own valuation;
+cost = (A VG^2 + B VG + C) x 5/60 h from the participant's bid: its own valuation (a step
+bid's: the area under its steps up to VG, cheapest first, x 5/60 h);
 surplus = payment - cost. Interval amounts are kept unrounded; a day statement sums them and
 rounds each total to the cent (half up) only there.
 """
@@ -35,12 +36,30 @@ class Amounts:
     surplus_usd: Decimal
 
 
-def interval_amounts(lmp_usd_per_mwh: float, vg_mw: float, a: float, b: float, c: float
-                     ) -> Amounts:
+def interval_amounts(lmp_usd_per_mwh: float, vg_mw: float, a: float | None, b: float | None,
+                     c: float | None, steps: list[dict[str, float]] | None = None) -> Amounts:
+    """One binding interval's amounts for a quadratic bid (A, B, C) or a step bid
+    (``steps``: [{"mw", "usd_per_mwh"}, ...], prices increasing)."""
     p = dec(vg_mw)
     payment = (dec(lmp_usd_per_mwh) * p * HOURS).quantize(STORED)
-    cost = ((dec(a) * p * p + dec(b) * p + dec(c)) * HOURS).quantize(STORED)
+    if steps:
+        rate = step_cost_usd_per_h(p, steps)
+    else:
+        assert a is not None and b is not None and c is not None
+        rate = dec(a) * p * p + dec(b) * p + dec(c)
+    cost = (rate * HOURS).quantize(STORED)
     return Amounts(payment, cost, payment - cost)
+
+
+def step_cost_usd_per_h(p_mw: Decimal, steps: list[dict[str, float]]) -> Decimal:
+    """The area under a step curve from 0 to ``p_mw``: each step's price times the MW of it
+    taken, the cheapest first ($/h)."""
+    total, left = Decimal(0), p_mw
+    for x in steps:
+        take = min(dec(x["mw"]), max(left, Decimal(0)))
+        total += take * dec(x["usd_per_mwh"])
+        left -= take
+    return total
 
 
 def cents(x: Decimal) -> Decimal:

@@ -25,6 +25,7 @@ from app.api.schemas import (
     BidIn,
     BidOut,
     BidsOut,
+    BidStep,
     Id,
     Page,
     Time,
@@ -42,7 +43,9 @@ def out(b: Bid, tz: object) -> BidOut:
                   interval_start_local=local(b.interval_start, tz),
                   standing=b.interval_start is None, a_usd_per_mw2h=b.a_usd_per_mw2h,
                   b_usd_per_mwh=b.b_usd_per_mwh, c_usd_per_h=b.c_usd_per_h,
-                  p_flex_mw=b.p_flex_mw, status=svc.status(b), created_at=b.created_at,
+                  p_flex_mw=b.p_flex_mw, segments=None if b.segments is None else [
+                      BidStep(mw=x.mw, usd_per_mwh=x.usd_per_mwh) for x in svc.steps_of(b) or []],
+                  status=svc.status(b), created_at=b.created_at,
                   replaced_by=b.replaced_by, withdrawn_at=b.withdrawn_at)
 
 
@@ -51,7 +54,8 @@ def _to_market(b: BidIn, where: str) -> svc.BidIn:
         raise Invalid("give interval_start, or standing=true for a standing bid (not both)",
                       f"{where}/interval_start")
     return svc.BidIn(b.interval_start, b.a_usd_per_mw2h, b.b_usd_per_mwh, b.c_usd_per_h,
-                     b.p_flex_mw)
+                     b.p_flex_mw, None if b.segments is None else tuple(
+                         svc.Step(x.mw, x.usd_per_mwh) for x in b.segments))
 
 
 @router.post(

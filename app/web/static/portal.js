@@ -36,10 +36,14 @@
 
   async function showBids() {
     const b = await M.api("/v1/bids?limit=50");
+    // A step bid shows its steps where a quadratic bid has B, and their MW together as its offer.
+    const steps = (r) => r.segments.map((x) => `${M.num(x.mw, 3)} MW at ${M.num(x.usd_per_mwh)}`).join(", ");
+    const offered = (r) => (r.segments ? r.segments.reduce((sum, x) => sum + x.mw, 0) : r.p_flex_mw);
     M.fillTable(document.getElementById("bids-table"), b.items.map((r) => ({
       key: r.id, class: "bid",
-      cells: [`#${r.id}`, r.standing ? "standing" : M.span(r.interval_start), M.num(r.a_usd_per_mw2h), M.num(r.b_usd_per_mwh),
-        M.num(r.c_usd_per_h), M.num(r.p_flex_mw, 3), M.badge(r.status === "active" ? "binding" : "advisory", r.status)] })));
+      cells: [`#${r.id}`, r.standing ? "standing" : M.span(r.interval_start), M.num(r.a_usd_per_mw2h),
+        r.segments ? steps(r) : M.num(r.b_usd_per_mwh), M.num(r.c_usd_per_h), M.num(offered(r), 3),
+        M.badge(r.status === "active" ? "binding" : "advisory", r.status)] })));
   }
 
   async function showDispatch() {

@@ -353,7 +353,9 @@ TOP_LEVEL = [
 
 @pytest.mark.parametrize("content", TOP_LEVEL)
 def test_not_an_object_at_top_level_is_422(shared: Shared, content: bytes) -> None:
-    where = ptr(("/", "/a_usd_per_mw2h")) if content == b"{}" else ptr("/")
+    # {} is an object without its fields: the first missing one named (the interval, as
+    # every field of a bid's cost is optional where it has steps instead).
+    where = ptr(("/", "/interval_start")) if content == b"{}" else ptr("/")
     rejected(shared, "participant", "POST", "/v1/bids", {"content": content, "headers": JSON},
              422, where)
 

@@ -77,7 +77,8 @@ def bid_out(bid_id: int, participant_id: int, t: datetime | None, *, created: da
             "interval_start_local": None if t is None else local(t),
             "standing": t is None, "a_usd_per_mw2h": b["a_usd_per_mw2h"],
             "b_usd_per_mwh": b["b_usd_per_mwh"], "c_usd_per_h": b["c_usd_per_h"],
-            "p_flex_mw": b["p_flex_mw"], "status": status, "created_at": iso(created),
+            "p_flex_mw": b["p_flex_mw"], "segments": None, "status": status,
+            "created_at": iso(created),
             "replaced_by": replaced_by,
             "withdrawn_at": None if withdrawn_at is None else iso(withdrawn_at)}
 
@@ -265,7 +266,7 @@ def test_replacement_standing_bids_and_withdrawal_decide_what_the_run_uses(tmp_p
         assert bid_record(inp, pa["id"], T0 + STEP) | {"offered_mw": 0.0} == {
             "interval_start": iso(T0 + STEP), "participant_id": pa["id"], "bus": 2,
             "bid_id": None, "source": "none", "a_usd_per_mw2h": 0.0, "b_usd_per_mwh": 0.0,
-            "c_usd_per_h": 0.0, "p_flex_mw": 0.0, "offered_mw": 0.0}
+            "c_usd_per_h": 0.0, "p_flex_mw": 0.0, "offered_mw": 0.0, "segments": None}
         for t in (T0, T0 + STEP, T0 + 4 * STEP):
             rb = bid_record(inp, pb["id"], t)
             assert (rb["bid_id"], rb["source"], rb["b_usd_per_mwh"]) == (b2["id"], "standing",

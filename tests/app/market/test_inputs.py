@@ -320,15 +320,15 @@ def test_each_participants_bid_and_what_it_may_give_up(db):
     assert recs[(a.id, iso(T0))] == {
         "interval_start": iso(T0), "participant_id": a.id, "bus": 2, "bid_id": a_t0,
         "source": "interval", "a_usd_per_mw2h": 40.0, "b_usd_per_mwh": 35.0,
-        "c_usd_per_h": 0.0, "p_flex_mw": 0.1, "offered_mw": 0.1}
+        "c_usd_per_h": 0.0, "p_flex_mw": 0.1, "offered_mw": 0.1, "segments": None}
     assert recs[(a.id, iso(T0 + STEP))] == {
         "interval_start": iso(T0 + STEP), "participant_id": a.id, "bus": 2, "bid_id": a_std,
         "source": "standing", "a_usd_per_mw2h": 10.0, "b_usd_per_mwh": 50.0,
-        "c_usd_per_h": 0.02, "p_flex_mw": 0.05, "offered_mw": 0.05}
+        "c_usd_per_h": 0.02, "p_flex_mw": 0.05, "offered_mw": 0.05, "segments": None}
     assert recs[(e.id, iso(T0))] == {
         "interval_start": iso(T0), "participant_id": e.id, "bus": 3, "bid_id": None,
         "source": "none", "a_usd_per_mw2h": 0.0, "b_usd_per_mwh": 0.0, "c_usd_per_h": 0.0,
-        "p_flex_mw": 0.0, "offered_mw": 0.0}
+        "p_flex_mw": 0.0, "offered_mw": 0.0, "segments": None}
     expected = {  # (participant, interval): (bid, source, offered MW)
         (b.id, T0): (b_std, "standing", 0.2), (c.id, T0): (c_std, "standing", 0.1),
         (b.id, T0 + STEP): (b_std, "standing", 0.2),

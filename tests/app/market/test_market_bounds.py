@@ -233,8 +233,15 @@ def test_the_openapi_document_shows_this_deployments_bounds(tmp_path):
     with market_client(tmp_path, offer_cap_usd_per_mwh=1000.0) as m:
         doc = m.client.get("/openapi.json").json()["components"]["schemas"]
     b = doc["BidIn"]["properties"]
-    assert (b["b_usd_per_mwh"]["minimum"], b["b_usd_per_mwh"]["maximum"]) == (-150.0, 1000.0)
-    assert b["p_flex_mw"]["maximum"] == pytest.approx(1.5 * 2.396503)  # bus 6, the largest
+
+    def number(field: dict) -> dict:  # a nullable field's bounds are on its number
+        return next((x for x in field.get("anyOf", []) if x.get("type") == "number"), field)
+
+    bb = number(b["b_usd_per_mwh"])
+    assert (bb["minimum"], bb["maximum"]) == (-150.0, 1000.0)
+    assert number(b["p_flex_mw"])["maximum"] == pytest.approx(1.5 * 2.396503)  # bus 6
+    step = doc["BidStep"]["properties"]["usd_per_mwh"]
+    assert (step["minimum"], step["maximum"]) == (-150.0, 1000.0)
     assert "DEMPC_P_FLEX_FACTOR" in b["p_flex_mw"]["description"]
     assert "DEMPC_MAX_DAYS_AHEAD" in b["interval_start"]["description"]
     w = doc["WholesalePriceIn"]["properties"]["price_usd_per_mwh"]
