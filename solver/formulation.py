@@ -24,6 +24,14 @@ Constraints (paper eq. pbPm, pbQm, rlimits, flow limits):
   Va = the case's angle at every reference bus
 Objective: sum_k sum_g c2 Pg^2 + c1[k] Pg + c0 (+ qc2 Qg^2 + qc1 Qg + qc0) + sum y
 + sum_dc A[k] Pvg^2 + B[k] Pvg + C[k] ($/h with P in MW), divided by ``cost_scale``.
+
+The market's other resources, each only where the network has them (without them the model
+is the paper's, variable for variable): bid steps (``ControllableDemand.segments`` = K: K
+variables s_j in [0, MW_j] per participant after x in y, added to its Pvg in the balances,
+priced c_j[k] s_j: parameters at the end of p); participant generators (``Generators.bid``:
+generators whose P bounds, A and C come with each run's offer, ``EmpcInputs.gen_offers``,
+their B as their c1; off without an offer) and inverter ratings (``Generators.s_max_mva``:
+Pg^2 + Qg^2 <= S^2, a constraint family after the piecewise-linear rows).
 """
 
 from __future__ import annotations
@@ -73,6 +81,7 @@ class ConstraintRows:
     angle: np.ndarray  # (T, n_angle_limited)
     pwl: np.ndarray  # (T, n_pwl_segments_local)
     n: int
+    apparent: np.ndarray | None = None  # (T, n_rated_gens): P^2 + Q^2 of rated generators
 
 
 @dataclass(frozen=True)
@@ -102,6 +111,8 @@ class EmpcModel:
     pwl_seg_x: np.ndarray  # (T, n_seg) index in y of its X (Pg or Qg, p.u.)
     pwl_seg_slope: np.ndarray  # (n_seg,) slope / S, per MW (Mvar)
     pwl_seg_lb: np.ndarray  # (n_seg,) intercept / S
+    bid_gens: np.ndarray  # positions in ``gens`` of the market's participant generators
+    rated_gens: np.ndarray  # positions in ``gens`` with an inverter rating S
 
     @property
     def copies(self) -> np.ndarray:
@@ -127,7 +138,21 @@ class EmpcModel:
         ]
         if self.layout.seg is not None:
             parts.append(self._steps(inp, inp.seg_price_usd_per_mwh).ravel())
+        if self.bid_gens.size:
+            a, c = self._offer(inp, "a_usd_per_mw2h"), self._offer(inp, "c_usd_per_h")
+            parts += [a.ravel(), c.ravel()]
         return np.concatenate(parts)
+
+    def _offer(self, inp: EmpcInputs, name: str) -> np.ndarray:
+        """(T, n_bid_local) a field of the owned participant generators' offers, 0 where a
+        generator does not offer (no offer: no cost and no output)."""
+        out = np.zeros((inp.T, self.bid_gens.size))
+        o = inp.gen_offers
+        if o is not None:
+            col = self.net.gens.bid[self.gens[self.bid_gens]]
+            on = np.asarray(o.on, bool)[:, col]
+            out = np.where(on, np.asarray(getattr(o, name), float)[:, col], 0.0)
+        return out
 
     @property
     def segments(self) -> int:
@@ -174,6 +199,16 @@ class EmpcModel:
         ubx[lay.pg] = g.pmax_mw[self.gens] / base
         lbx[lay.qg] = g.qmin_mvar[self.gens] / base
         ubx[lay.qg] = g.qmax_mvar[self.gens] / base
+        if self.bid_gens.size:  # a participant generator runs only where it offers
+            at = self.bid_gens
+            offers = inp.gen_offers
+            col = g.bid[self.gens[at]]
+            on = (np.zeros((inp.T, at.size), bool) if offers is None
+                  else np.asarray(offers.on, bool)[:, col])
+            lbx[lay.pg[:, at]] = self._offer(inp, "p_min_mw") / base
+            ubx[lay.pg[:, at]] = self._offer(inp, "p_max_mw") / base
+            lbx[lay.qg[:, at]] = np.where(on, g.qmin_mvar[self.gens[at]] / base, 0.0)
+            ubx[lay.qg[:, at]] = np.where(on, g.qmax_mvar[self.gens[at]] / base, 0.0)
         lbx[lay.pvg] = 0.0
         ubx[lay.pvg] = vg_max_mw(net, inp)[:, self.dcs] / base
         lbx[lay.x] = b.energy_min_pu_h[self.owned]
@@ -199,6 +234,10 @@ class EmpcModel:
         ubg[rows.angle] = self.angle_limits_rad[:, 1]
         lbg[rows.pwl] = self.pwl_seg_lb
         ubg[rows.pwl] = INF
+        if rows.apparent is not None and self.rated_gens.size:
+            s_max = g.s_max_mva[self.gens[self.rated_gens]] / self.net.base_mva
+            lbg[rows.apparent] = -INF
+            ubg[rows.apparent] = s_max**2
         return lbg, ubg
 
     def flat_start(self, inp: EmpcInputs) -> np.ndarray:
@@ -242,7 +281,8 @@ class EmpcModel:
     def shift_rows(self, v: np.ndarray) -> np.ndarray:
         """The same shift of a vector over the constraint rows g (their multipliers)."""
         r = self.rows
-        return _shifted(v, (r.p_balance, r.q_balance, r.ramp, r.flow, r.angle, r.pwl))
+        groups = (r.p_balance, r.q_balance, r.ramp, r.flow, r.angle, r.pwl)
+        return _shifted(v, groups if r.apparent is None else (*groups, r.apparent))
 
 
 def _shifted(v: np.ndarray, groups: tuple[np.ndarray, ...]) -> np.ndarray:
@@ -280,6 +320,11 @@ def generator_c1(net: Network, inp: EmpcInputs) -> np.ndarray:
     c1 = np.tile(net.gens.c1, (inp.T, 1))
     pf = net.gens.price_following
     c1[:, pf] = inp.price_usd_per_mwh[:, None]
+    bid, o = net.gens.bidding, inp.gen_offers
+    if bid.size and o is not None:  # a participant generator's B where it offers, else 0
+        col = net.gens.bid[bid]
+        c1[:, bid] = np.where(np.asarray(o.on, bool)[:, col],
+                              np.asarray(o.b_usd_per_mwh, float)[:, col], 0.0)
     return c1
 
 
@@ -353,13 +398,15 @@ def build_model(
     flow = _flows(powers, ends.limited)
     angle = _angle_differences(y, layout, angles)
     pwl_rows = _pwl_rows(y, layout, pwl, net.base_mva)
-    cost = _objective(y, layout, par, _costs(net, scope.gens), pwl, net.base_mva)
-    g, rows = _stacked(
-        [p_bal, q_bal, ramp, flow, angle, pwl_rows],
-        [scope.owned.size, scope.owned.size, scope.ramp_gens.size, ends.limited.size,
-         angles.from_loc.size, pwl.term.size],
-        T,
-    )
+    cost = _objective(y, layout, par, _costs(net, scope.gens), pwl, net.base_mva,
+                      scope.bid_gens)
+    families = [p_bal, q_bal, ramp, flow, angle, pwl_rows]
+    sizes = [scope.owned.size, scope.owned.size, scope.ramp_gens.size, ends.limited.size,
+             angles.from_loc.size, pwl.term.size]
+    if scope.rated_gens.size:  # only then: a model without ratings is the paper's
+        families.append(_apparent(y, layout, scope.rated_gens))
+        sizes.append(scope.rated_gens.size)
+    g, rows = _stacked(families, sizes, T)
     return EmpcModel(
         net=net,
         T=T,
@@ -383,6 +430,8 @@ def build_model(
         pwl_seg_x=pwl.x,
         pwl_seg_slope=pwl.slope,
         pwl_seg_lb=pwl.lb,
+        bid_gens=scope.bid_gens,
+        rated_gens=scope.rated_gens,
     )
 
 
@@ -401,6 +450,8 @@ class _Scope:
     pwl_terms: np.ndarray  # the owned generators' piecewise-linear cost terms
     pwl_segments: np.ndarray  # the segments of those terms
     bid_steps: int  # K, the steps of each participant's bid (0: none)
+    bid_gens: np.ndarray  # positions in ``gens`` of participant generators
+    rated_gens: np.ndarray  # positions in ``gens`` with an inverter rating
 
 
 def _scope(net: Network, owned: np.ndarray | None) -> _Scope:
@@ -438,6 +489,10 @@ def _scope(net: Network, owned: np.ndarray | None) -> _Scope:
         pwl_terms=pwl_terms,
         pwl_segments=pwl_segments,
         bid_steps=int(net.demand.segments),
+        bid_gens=(np.flatnonzero(net.gens.bid[gens] >= 0) if net.gens.bid is not None
+                  else np.zeros(0, int)),
+        rated_gens=(np.flatnonzero(np.isfinite(net.gens.s_max_mva[gens]))
+                    if net.gens.s_max_mva is not None else np.zeros(0, int)),
     )
 
 
@@ -477,17 +532,20 @@ class _Params:
     x0: ca.SX  # (n_own,) the energy state at k = 0
     pg_prev: ca.SX  # (ng,) the last applied set-points, p.u.
     step_price: ca.SX | None  # (T, nd * K) the bid steps' prices, $/MWh (None: no steps)
+    offer_a: ca.SX | None  # (T, n_bid) participant generators' A, $/MW^2h (None: none)
+    offer_c: ca.SX | None  # (T, n_bid) their C, $/h (0 where they do not offer)
 
 
 def _parameters(T: int, scope: _Scope) -> _Params:
-    """p: Pfix, Qfix (T x n_own), c1 (T x ng), bids A, B, C (T x nd), x0, pg_prev, and with
-    bid steps their prices (T x nd K)."""
+    """p: Pfix, Qfix (T x n_own), c1 (T x ng), bids A, B, C (T x nd), x0, pg_prev, with bid
+    steps their prices (T x nd K), with participant generators their offers' A and C (T x
+    n_bid each; their B is their c1)."""
     n_own, ng, nd = scope.owned.size, scope.gens.size, scope.dcs.size
-    n_steps = nd * scope.bid_steps
-    n_p = 2 * T * n_own + T * ng + 3 * T * nd + n_own + ng + T * n_steps
+    n_steps, nb = nd * scope.bid_steps, scope.bid_gens.size
+    n_p = 2 * T * n_own + T * ng + 3 * T * nd + n_own + ng + T * n_steps + 2 * T * nb
     p = ca.SX.sym("p", n_p)
     offs = np.cumsum([0, T * n_own, T * n_own, T * ng, T * nd, T * nd, T * nd, n_own, ng,
-                      T * n_steps])
+                      T * n_steps, T * nb, T * nb])
 
     def block(i: int, cols: int) -> ca.SX:
         """Block i as a (T, cols) matrix (stored row by row)."""
@@ -505,6 +563,8 @@ def _parameters(T: int, scope: _Scope) -> _Params:
         x0=p[int(offs[6]) : int(offs[7])],
         pg_prev=p[int(offs[7]) : int(offs[8])],
         step_price=block(8, n_steps) if n_steps else None,
+        offer_a=block(9, nb) if nb else None,
+        offer_c=block(10, nb) if nb else None,
     )
 
 
@@ -755,7 +815,8 @@ def _pwl_rows(y: ca.SX, layout: Layout, pwl: _PwlSegments, base_mva: float) -> l
 
 
 def _objective(
-    y: ca.SX, layout: Layout, par: _Params, costs: _Costs, pwl: _PwlSegments, base_mva: float
+    y: ca.SX, layout: Layout, par: _Params, costs: _Costs, pwl: _PwlSegments, base_mva: float,
+    bid_gens: np.ndarray,
 ) -> ca.SX:
     """The cost over the horizon ($/h, unscaled): per interval the generators' polynomial P
     and Q costs, their piecewise-linear cost variables and the participants' bids."""
@@ -775,6 +836,9 @@ def _objective(
                         + par.bid_c[k, :].T)
         if layout.seg is not None and par.step_price is not None and layout.seg.shape[1]:
             cost += ca.dot(par.step_price[k, :].T, y[layout.seg[k].tolist()] * base_mva)
+        if par.offer_a is not None and par.offer_c is not None:
+            pb_mw = _pick(pgk, bid_gens) * base_mva
+            cost += ca.sum1(par.offer_a[k, :].T * pb_mw**2 + par.offer_c[k, :].T)
     return cost
 
 
@@ -788,6 +852,15 @@ def _with_steps(pvgk: ca.SX, y: ca.SX, layout: Layout, k: int) -> ca.SX:
     return pvgk + ca.sum1(steps).T
 
 
+def _apparent(y: ca.SX, layout: Layout, rated: np.ndarray) -> list[ca.SX]:
+    """Per interval, P^2 + Q^2 (p.u.) of the generators with an inverter rating."""
+    out = []
+    for k in range(layout.pg.shape[0]):
+        pgk, qgk = y[layout.pg[k].tolist()], y[layout.qg[k].tolist()]
+        out.append(_pick(pgk, rated) ** 2 + _pick(qgk, rated) ** 2)
+    return out
+
+
 def _stacked(families: list[list[ca.SX]], sizes: list[int], T: int
              ) -> tuple[ca.SX, ConstraintRows]:
     """g from the constraint families (each a list over the intervals, ``sizes`` rows per
@@ -799,5 +872,6 @@ def _stacked(families: list[list[ca.SX]], sizes: list[int], T: int
         p_balance=idx[0], q_balance=idx[1], ramp=idx[2], flow=idx[3], angle=idx[4],
         pwl=idx[5],
         n=int(starts[-1]),
+        apparent=idx[6] if len(idx) > 6 else None,
     )
     return g, rows

@@ -38,6 +38,19 @@ class Profiles:
 
 
 @dataclass(frozen=True)
+class GeneratorOffers:
+    """(T, n_bid) each participant generator's offer per interval (``Generators.bid``): off
+    (no offer: P = Q = 0), or on between its P limits at the cost A P^2 + B P + C ($/h)."""
+
+    on: np.ndarray  # bool
+    a_usd_per_mw2h: np.ndarray
+    b_usd_per_mwh: np.ndarray
+    c_usd_per_h: np.ndarray
+    p_min_mw: np.ndarray
+    p_max_mw: np.ndarray
+
+
+@dataclass(frozen=True)
 class EmpcInputs:
     """One EMPC solve's data: T intervals of forecasts and bids, and the measured state."""
 
@@ -58,6 +71,8 @@ class EmpcInputs:
     # = K): the MW of each and its price; None = no steps (every step's MW is 0).
     seg_mw: np.ndarray | None = None
     seg_price_usd_per_mwh: np.ndarray | None = None
+    # The participant generators' offers (None: the network has none, or none offers).
+    gen_offers: GeneratorOffers | None = None
 
     @property
     def T(self) -> int:

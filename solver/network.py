@@ -78,10 +78,20 @@ class Generators:
     qc1: np.ndarray | None = None
     qc0: np.ndarray | None = None
     pwl: PiecewiseCosts | None = None  # piecewise-linear P or Q costs (MATPOWER model 1)
+    # (n_gen,) a market participant's generator: its column in ``EmpcInputs.gen_offers``
+    # (its P limits and cost come with each run's offer), -1 for the case's own; None: none.
+    bid: np.ndarray | None = None
+    # (n_gen,) an inverter's rating S: P^2 + Q^2 <= S^2 (inf: none); None: none has one.
+    s_max_mva: np.ndarray | None = None
 
     @property
     def n(self) -> int:
         return int(self.bus.size)
+
+    @property
+    def bidding(self) -> np.ndarray:
+        """The generators that are market participants (their indices)."""
+        return np.zeros(0, int) if self.bid is None else np.flatnonzero(self.bid >= 0)
 
 
 @dataclass(frozen=True)
@@ -195,6 +205,39 @@ class Network:
     def areas(self) -> dict[int, np.ndarray]:
         """Area number -> indices of its buses, in area order."""
         return {int(a): np.flatnonzero(self.buses.area == a) for a in np.unique(self.buses.area)}
+
+    def with_bid_generators(self, bus: np.ndarray, q_min_mvar: np.ndarray,
+                            q_max_mvar: np.ndarray, s_max_mva: np.ndarray,
+                            ramp_mw_per_h: np.ndarray) -> Network:
+        """The network with a dispatchable generator appended for each market participant
+        that is one (ids ``B0``, ``B1``, ...; ``bus``: bus indices): its P limits and its
+        cost come with each run's offers (``EmpcInputs.gen_offers``, column j for the j-th),
+        its Q limits, inverter rating (inf: none) and ramp limit (inf: none) are its own."""
+        from dataclasses import replace
+
+        g, m = self.gens, len(bus)
+        if m == 0:
+            return self
+
+        def cat(a: np.ndarray, b: np.ndarray | float) -> np.ndarray:
+            return np.r_[a, np.broadcast_to(np.asarray(b, a.dtype if a.size else float), m)]
+
+        ramp = np.asarray(ramp_mw_per_h, float)
+        q_cost = None if g.qc2 is None else (cat(g.qc2, 0.0), cat(g.qc1, 0.0), cat(g.qc0, 0.0))
+        return replace(self, gens=replace(
+            g, ids=(*g.ids, *(f"B{j}" for j in range(m))), bus=cat(g.bus, np.asarray(bus)),
+            pmin_mw=cat(g.pmin_mw, 0.0), pmax_mw=cat(g.pmax_mw, 0.0),
+            qmin_mvar=cat(g.qmin_mvar, np.asarray(q_min_mvar, float)),
+            qmax_mvar=cat(g.qmax_mvar, np.asarray(q_max_mvar, float)),
+            c2=cat(g.c2, 0.0), c1=cat(g.c1, 0.0), c0=cat(g.c0, 0.0),
+            ramp_down_mw_per_h=cat(g.ramp_down_mw_per_h, -ramp),
+            ramp_up_mw_per_h=cat(g.ramp_up_mw_per_h, ramp),
+            price_following=cat(g.price_following, False),
+            qc2=None if q_cost is None else q_cost[0], qc1=None if q_cost is None else q_cost[1],
+            qc0=None if q_cost is None else q_cost[2],
+            bid=np.r_[np.full(g.n, -1) if g.bid is None else g.bid, np.arange(m)],
+            s_max_mva=np.r_[np.full(g.n, np.inf) if g.s_max_mva is None else g.s_max_mva,
+                            np.asarray(s_max_mva, float)]))
 
     def with_areas(self, area: np.ndarray) -> Network:
         """The same network with another area map (one entry per bus)."""
