@@ -596,6 +596,27 @@ class VirtualGenerationOut(BaseModel):
     model_config = _examples(_VG)
 
 
+_PARTICIPANT_DISPATCH = {"participant_id": 3, "kind": "flexible_load", "bus": 6,
+                         "lmp_usd_per_mwh": 62.108, "virtual_generation_mw": 0.065,
+                         "offered_mw": 0.065}
+
+
+class ParticipantDispatchOut(BaseModel):
+    """One participant's cleared response in an interval, with the quantities of its kind
+    (a flexible load's: its virtual generation and what it offered)."""
+
+    participant_id: int
+    kind: ParticipantKind
+    bus: int
+    lmp_usd_per_mwh: float = Field(description="The price at its bus")
+    virtual_generation_mw: float | None = Field(
+        description="A flexible load's cleared virtual generation (demand given up), MW")
+    offered_mw: float | None = Field(
+        description="A flexible load's offer after the bus's share, MW")
+
+    model_config = _examples(_PARTICIPANT_DISPATCH)
+
+
 class DispatchOut(BaseModel):
     interval_start: datetime
     interval_start_local: datetime
@@ -607,11 +628,15 @@ class DispatchOut(BaseModel):
     buses: list[BusDispatchOut] = Field([], description="The operator's view only")
     generators: list[GeneratorDispatchOut] = Field([], description="The operator's view only")
     virtual_generation: list[VirtualGenerationOut]
+    participants: list[ParticipantDispatchOut] = Field(
+        [], description="Each participant's cleared response, of every kind, with its "
+        "kind's quantities (the operator: all; a participant: its own)")
 
     model_config = _examples({
         "interval_start": _T0, "interval_start_local": _T0_LOCAL, "run_id": 12,
         "binding": True, "stale": False, "losses_mw": 0.2299, "demand_mw": 5.8171,
-        "buses": [_BUS], "generators": [_GENERATOR], "virtual_generation": [_VG]})
+        "buses": [_BUS], "generators": [_GENERATOR], "virtual_generation": [_VG],
+        "participants": [_PARTICIPANT_DISPATCH]})
 
 
 class SettlementIntervalOut(BaseModel):

@@ -18,11 +18,13 @@ from app.api.schemas import (
     GeneratorDispatchOut,
     Id,
     Page,
+    ParticipantDispatchOut,
     PriceOut,
     Time,
     VirtualGenerationOut,
 )
 from app.clock import INTERVAL, floor_grid, iso
+from app.enums import ParticipantKind
 from app.market import results as svc
 from app.market import runs
 from app.market.errors import Invalid
@@ -147,6 +149,10 @@ def dispatch(db: DbDep, market: MarketDep, who: PrincipalDep,
             virtual_generation=[VirtualGenerationOut(
                 participant_id=v.participant_id, bus=v.bus, p_mw=v.p_mw, q_mvar=v.q_mvar,
                 offered_mw=v.offered_mw, lmp_usd_per_mwh=v.lmp_usd_per_mwh)
-                for v in d.virtual_generation]))
+                for v in d.virtual_generation],
+            participants=[ParticipantDispatchOut(  # every cleared VG row is a flexible load's
+                participant_id=v.participant_id, kind=ParticipantKind.FLEXIBLE_LOAD, bus=v.bus,
+                lmp_usd_per_mwh=v.lmp_usd_per_mwh, virtual_generation_mw=v.p_mw,
+                offered_mw=v.offered_mw) for v in d.virtual_generation]))
     nxt = str(off + limit) if off + limit < len(rows) else None
     return Page[DispatchOut](items=items, next_cursor=nxt)

@@ -168,6 +168,14 @@ def test_step_bids_clear_as_best_responses_and_settle_at_their_area(tmp_path):
                                                     "run_id": run["id"]}, headers=op).json()
         lmp = {p["bus"]: p["lmp_usd_per_mwh"] for p in prices["items"]}
         vg = {v["participant_id"]: v["p_mw"] for v in disp["items"][0]["virtual_generation"]}
+        # The per-kind list: every participant, its kind and its kind's quantities.
+        rows = disp["items"][0]["participants"]
+        assert [(r["participant_id"], r["kind"]) for r in rows] == [
+            (p["id"], "flexible_load") for p in parts]
+        assert {r["participant_id"]: r["virtual_generation_mw"] for r in rows} == vg
+        mine = m.client.get("/v1/dispatch", params={"start": iso(T0), "end": iso(T0 + STEP)},
+                            headers=m.login(parts[1])).json()["items"][0]["participants"]
+        assert [r["participant_id"] for r in mine] == [parts[1]["id"]]
         for p, st in zip(parts, steps, strict=True):
             below = [x for x in st if x["usd_per_mwh"] < lmp[p["bus"]] - 0.5]
             assert all(abs(x["usd_per_mwh"] - lmp[p["bus"]]) > 0.5 for x in st)
