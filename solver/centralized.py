@@ -164,6 +164,8 @@ class CentralizedSolver:
             cost_scale=m.cost_scale,
             message=str(stats.get("return_status", "")),
             warm=WarmStart(y=y, lam_g=lam_g, lam_x=np.asarray(sol["lam_x"]).ravel()),
+            storage_pu=m.storage_pu(y),
+            soc0_mwh=m.soc0_mwh(inp),
         )
 
     def close(self) -> None:

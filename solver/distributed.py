@@ -244,6 +244,8 @@ class DistributedSolver:
         n, ng, nd = net.n_bus, net.gens.n, net.demand.n
         vm, va = np.ones((T, n)), np.zeros((T, n))
         pg, qg, pvg = np.zeros((T, ng)), np.zeros((T, ng)), np.zeros((T, nd))
+        ns = 0 if net.storage is None else net.storage.n
+        storage = tuple(np.zeros((T, ns)) for _ in range(4))  # P_ch, P_dis, Q, soc (p.u.)
         x = np.zeros((T, n))
         lam_p, lam_q = np.full((T, n), np.nan), np.full((T, n), np.nan)
         objective = np.nan
@@ -256,6 +258,8 @@ class DistributedSolver:
                 pg[:, m.gens] = y[lay.pg]
                 qg[:, m.gens] = y[lay.qg]
                 pvg[:, m.dcs] = m.vg_pu(y)
+                for whole, part in zip(storage, m.storage_pu(y), strict=True):
+                    whole[:, m.sts] = part
                 x[:, m.owned] = y[lay.x]
                 if kappa:
                     lam_p[:, m.owned] = kappa[i][m.rows.p_balance]
@@ -267,6 +271,7 @@ class DistributedSolver:
             lam_p=lam_p, lam_q=lam_q, cost_scale=self.cost_scale, history=history,
             message=message,
             warm=AladinWarm(z=tuple(z), lam=lam, rho=rho, mu=mu, cost_scale=self.cost_scale),
+            storage_pu=storage, soc0_mwh=p.models[0].soc0_mwh(inp),
         )
 
     def shifted(self, result: EmpcResult) -> AladinWarm:

@@ -31,7 +31,10 @@ variables s_j in [0, MW_j] per participant after x in y, added to its Pvg in the
 priced c_j[k] s_j: parameters at the end of p); participant generators (``Generators.bid``:
 generators whose P bounds, A and C come with each run's offer, ``EmpcInputs.gen_offers``,
 their B as their c1; off without an offer) and inverter ratings (``Generators.s_max_mva``:
-Pg^2 + Qg^2 <= S^2, a constraint family after the piecewise-linear rows).
+Pg^2 + Qg^2 <= S^2, a constraint family after the piecewise-linear rows); batteries
+(``Network.storage``: P_ch, P_dis, Q and the state of charge after the steps in y, its
+equation, P_ch P_dis <= ``STORAGE_EXCLUSIVE`` and the rating as constraint families of their
+own, wear and the value of what is left in the objective).
 """
 
 from __future__ import annotations
@@ -42,8 +45,8 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from solver.inputs import EmpcInputs
-from solver.network import Network, branch_admittances
+from solver.inputs import EmpcInputs, StorageInputs
+from solver.network import Network, Storage, branch_admittances
 
 INF = np.inf
 # An area's copy of a neighbour's |V| is kept within the neighbour's limits widened by this
@@ -51,6 +54,11 @@ INF = np.inf
 # case118 cut at random into [7, 111] buses, the 7-bus area's first local solve put a copy at
 # 1.73 p.u. and ALADIN diverged (consensus 1.5 -> 306 in 7 iterations); bounded, 17 iterations.
 COPY_VM_MARGIN_PU = 0.05
+# A battery never charges and discharges at once: P_ch P_dis <= this (p.u.^2; both at most
+# 1e-5 p.u. at once), the complementarity relaxed (Scholtes) so that IPOPT and ALADIN's
+# coordinator can take it. Inactive wherever the prices are positive (doing both only loses
+# energy then); it binds where a negative price pays for burning energy.
+STORAGE_EXCLUSIVE = 1e-10
 
 
 @dataclass(frozen=True)
@@ -68,6 +76,12 @@ class Layout:
     # (T, n_dc_local * K): the participants' bid steps, participant-major (after x, so a
     # model without steps is laid out as the paper's)
     seg: np.ndarray | None = None
+    # (T, n_storage_local) each battery's P_ch, P_dis, Q (p.u.) and soc[k+1] (p.u.h), after
+    # the steps (None: no battery)
+    ch: np.ndarray | None = None
+    dis: np.ndarray | None = None
+    qst: np.ndarray | None = None
+    soc: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -82,6 +96,9 @@ class ConstraintRows:
     pwl: np.ndarray  # (T, n_pwl_segments_local)
     n: int
     apparent: np.ndarray | None = None  # (T, n_rated_gens): P^2 + Q^2 of rated generators
+    soc: np.ndarray | None = None  # (T, n_storage): the state-of-charge equations
+    exclusive: np.ndarray | None = None  # (T, n_storage): P_ch P_dis <= STORAGE_EXCLUSIVE
+    storage_apparent: np.ndarray | None = None  # (T, n_rated_storage)
 
 
 @dataclass(frozen=True)
@@ -113,6 +130,8 @@ class EmpcModel:
     pwl_seg_lb: np.ndarray  # (n_seg,) intercept / S
     bid_gens: np.ndarray  # positions in ``gens`` of the market's participant generators
     rated_gens: np.ndarray  # positions in ``gens`` with an inverter rating S
+    sts: np.ndarray  # global battery indices owned
+    rated_sts: np.ndarray  # positions in ``sts`` with an inverter rating S
 
     @property
     def copies(self) -> np.ndarray:
@@ -141,7 +160,38 @@ class EmpcModel:
         if self.bid_gens.size:
             a, c = self._offer(inp, "a_usd_per_mw2h"), self._offer(inp, "c_usd_per_h")
             parts += [a.ravel(), c.ravel()]
+        if self.sts.size:
+            st = self._storage_inputs(inp)
+            base = self.net.base_mva
+            parts += [np.asarray(st.soc0_mwh, float)[self.sts] / base,
+                      np.asarray(st.wear_usd_per_mwh, float)[:, self.sts].ravel(),
+                      np.asarray(st.value_usd_per_mwh, float)[self.sts]]
         return np.concatenate(parts)
+
+    def _storage_inputs(self, inp: EmpcInputs) -> StorageInputs:
+        """The batteries' inputs (a battery without any: half full, no wear, worth 0)."""
+        if inp.storage is not None:
+            return inp.storage
+        st = self.net.storage
+        assert st is not None
+        return StorageInputs(soc0_mwh=(st.soc_min_mwh + st.soc_max_mwh) / 2,
+                             wear_usd_per_mwh=np.zeros((inp.T, st.n)),
+                             value_usd_per_mwh=np.zeros(st.n),
+                             soc_target_mwh=np.full(st.n, np.nan))
+
+    def soc0_mwh(self, inp: EmpcInputs) -> np.ndarray | None:
+        """Every battery's measured state of charge (None: the network has none)."""
+        if self.net.storage is None:
+            return None
+        return np.asarray(self._storage_inputs(inp).soc0_mwh, float)
+
+    def storage_pu(self, y: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(T, n_storage_local) P_ch, P_dis, Q (p.u.) and soc[1..T] (p.u.h) at ``y``."""
+        lay = self.layout
+        if lay.ch is None or lay.dis is None or lay.qst is None or lay.soc is None:
+            empty = np.zeros((self.T, 0))
+            return empty, empty, empty, empty
+        return y[lay.ch], y[lay.dis], y[lay.qst], y[lay.soc]
 
     def _offer(self, inp: EmpcInputs, name: str) -> np.ndarray:
         """(T, n_bid_local) a field of the owned participant generators' offers, 0 where a
@@ -217,6 +267,19 @@ class EmpcModel:
             lbx[lay.seg] = 0.0
             ubx[lay.seg] = np.maximum(self._steps(inp, inp.seg_mw), 0.0).reshape(
                 inp.T, -1) / base
+        if self.sts.size and lay.ch is not None and lay.dis is not None \
+                and lay.qst is not None and lay.soc is not None:
+            st, j = self.net.storage, self.sts
+            assert st is not None
+            lbx[lay.ch], ubx[lay.ch] = 0.0, st.charge_mw[j] / base
+            lbx[lay.dis], ubx[lay.dis] = 0.0, st.discharge_mw[j] / base
+            q = np.where(np.isfinite(st.s_max_mva[j]), st.s_max_mva[j], 0.0) / base
+            lbx[lay.qst], ubx[lay.qst] = -q, q
+            lbx[lay.soc], ubx[lay.soc] = st.soc_min_mwh[j] / base, st.soc_max_mwh[j] / base
+            target = np.asarray(self._storage_inputs(inp).soc_target_mwh, float)[j]
+            at = np.isfinite(target)  # the horizon's end at least at the target
+            lbx[lay.soc[-1, at]] = np.clip(target[at], st.soc_min_mwh[j][at],
+                                           st.soc_max_mwh[j][at]) / base
         return lbx, ubx
 
     def g_bounds(self, inp: EmpcInputs) -> tuple[np.ndarray, np.ndarray]:
@@ -238,6 +301,13 @@ class EmpcModel:
             s_max = g.s_max_mva[self.gens[self.rated_gens]] / self.net.base_mva
             lbg[rows.apparent] = -INF
             ubg[rows.apparent] = s_max**2
+        if rows.exclusive is not None:
+            lbg[rows.exclusive] = -INF
+            ubg[rows.exclusive] = STORAGE_EXCLUSIVE
+        if rows.storage_apparent is not None and self.net.storage is not None:
+            s_max = self.net.storage.s_max_mva[self.sts[self.rated_sts]] / self.net.base_mva
+            lbg[rows.storage_apparent] = -INF
+            ubg[rows.storage_apparent] = s_max**2
         return lbg, ubg
 
     def flat_start(self, inp: EmpcInputs) -> np.ndarray:
@@ -275,14 +345,16 @@ class EmpcModel:
     def shift(self, y: np.ndarray) -> np.ndarray:
         """Shift a solution one interval earlier (last interval repeated): the MPC warm start."""
         lay = self.layout
-        groups = (lay.vm, lay.va, lay.pg, lay.qg, lay.pvg, lay.cc, lay.x)
-        return _shifted(y, groups if lay.seg is None else (*groups, lay.seg))
+        groups = (lay.vm, lay.va, lay.pg, lay.qg, lay.pvg, lay.cc, lay.x, lay.seg, lay.ch,
+                  lay.dis, lay.qst, lay.soc)
+        return _shifted(y, tuple(g for g in groups if g is not None))
 
     def shift_rows(self, v: np.ndarray) -> np.ndarray:
         """The same shift of a vector over the constraint rows g (their multipliers)."""
         r = self.rows
-        groups = (r.p_balance, r.q_balance, r.ramp, r.flow, r.angle, r.pwl)
-        return _shifted(v, groups if r.apparent is None else (*groups, r.apparent))
+        groups = (r.p_balance, r.q_balance, r.ramp, r.flow, r.angle, r.pwl, r.apparent, r.soc,
+                  r.exclusive, r.storage_apparent)
+        return _shifted(v, tuple(g for g in groups if g is not None))
 
 
 def _shifted(v: np.ndarray, groups: tuple[np.ndarray, ...]) -> np.ndarray:
@@ -399,14 +471,25 @@ def build_model(
     angle = _angle_differences(y, layout, angles)
     pwl_rows = _pwl_rows(y, layout, pwl, net.base_mva)
     cost = _objective(y, layout, par, _costs(net, scope.gens), pwl, net.base_mva,
-                      scope.bid_gens)
+                      scope.bid_gens, dt_h)
     families = [p_bal, q_bal, ramp, flow, angle, pwl_rows]
     sizes = [scope.owned.size, scope.owned.size, scope.ramp_gens.size, ends.limited.size,
              angles.from_loc.size, pwl.term.size]
+    named: dict[str, int] = {}  # the optional families' positions in ``families``
     if scope.rated_gens.size:  # only then: a model without ratings is the paper's
+        named["apparent"] = len(families)
         families.append(_apparent(y, layout, scope.rated_gens))
         sizes.append(scope.rated_gens.size)
-    g, rows = _stacked(families, sizes, T)
+    if scope.sts.size and net.storage is not None:
+        soc_rows, exclusive, rated = _storage_rows(y, layout, par, net.storage, scope, dt_h)
+        for name, fam, size in (("soc", soc_rows, scope.sts.size),
+                                ("exclusive", exclusive, scope.sts.size),
+                                ("storage_apparent", rated, scope.rated_sts.size)):
+            if size:
+                named[name] = len(families)
+                families.append(fam)
+                sizes.append(size)
+    g, rows = _stacked(families, sizes, T, named)
     return EmpcModel(
         net=net,
         T=T,
@@ -432,6 +515,8 @@ def build_model(
         pwl_seg_lb=pwl.lb,
         bid_gens=scope.bid_gens,
         rated_gens=scope.rated_gens,
+        sts=scope.sts,
+        rated_sts=scope.rated_sts,
     )
 
 
@@ -452,6 +537,8 @@ class _Scope:
     bid_steps: int  # K, the steps of each participant's bid (0: none)
     bid_gens: np.ndarray  # positions in ``gens`` of participant generators
     rated_gens: np.ndarray  # positions in ``gens`` with an inverter rating
+    sts: np.ndarray  # the owned batteries
+    rated_sts: np.ndarray  # positions in ``sts`` with an inverter rating
 
 
 def _scope(net: Network, owned: np.ndarray | None) -> _Scope:
@@ -468,6 +555,8 @@ def _scope(net: Network, owned: np.ndarray | None) -> _Scope:
     loc = -np.ones(n, dtype=int)
     loc[local] = np.arange(local.size)
     gens = np.flatnonzero(is_owned[net.gens.bus])
+    sts = (np.flatnonzero(is_owned[net.storage.bus]) if net.storage is not None
+           else np.zeros(0, int))
     finite_ramp = np.isfinite(net.gens.ramp_up_mw_per_h[gens]) | np.isfinite(
         net.gens.ramp_down_mw_per_h[gens]
     )
@@ -493,16 +582,22 @@ def _scope(net: Network, owned: np.ndarray | None) -> _Scope:
                   else np.zeros(0, int)),
         rated_gens=(np.flatnonzero(np.isfinite(net.gens.s_max_mva[gens]))
                     if net.gens.s_max_mva is not None else np.zeros(0, int)),
+        sts=sts,
+        rated_sts=(np.flatnonzero(np.isfinite(net.storage.s_max_mva[sts]))
+                   if net.storage is not None else np.zeros(0, int)),
     )
 
 
 def _layout(T: int, scope: _Scope) -> Layout:
     """The decision vector's layout: per interval [Vm, Va, Pg, Qg, Pvg, cost variables],
-    then x[1..T], then (with bid steps) each interval's steps."""
+    then x[1..T], then (with bid steps) each interval's steps, then (with batteries) each
+    interval's [P_ch, P_dis, Q] and soc[1..T]."""
     n_loc, n_own = scope.local.size, scope.owned.size
     ng, nd, nc = scope.gens.size, scope.dcs.size, scope.pwl_terms.size
     per_k = 2 * n_loc + 2 * ng + nd + nc
     base_k = np.arange(T)[:, None] * per_k
+    ns = scope.sts.size
+    st0 = T * per_k + T * n_own + T * nd * scope.bid_steps  # the batteries' block
     return Layout(
         vm=base_k + np.arange(n_loc),
         va=base_k + n_loc + np.arange(n_loc),
@@ -511,9 +606,13 @@ def _layout(T: int, scope: _Scope) -> Layout:
         pvg=base_k + 2 * n_loc + 2 * ng + np.arange(nd),
         cc=base_k + 2 * n_loc + 2 * ng + nd + np.arange(nc),
         x=T * per_k + np.arange(T)[:, None] * n_own + np.arange(n_own),
-        n=T * per_k + T * n_own + T * nd * scope.bid_steps,
+        n=st0 + 4 * T * ns,
         seg=(T * per_k + T * n_own + np.arange(T)[:, None] * nd * scope.bid_steps
              + np.arange(nd * scope.bid_steps)) if scope.bid_steps else None,
+        ch=st0 + np.arange(T)[:, None] * 3 * ns + np.arange(ns) if ns else None,
+        dis=st0 + np.arange(T)[:, None] * 3 * ns + ns + np.arange(ns) if ns else None,
+        qst=st0 + np.arange(T)[:, None] * 3 * ns + 2 * ns + np.arange(ns) if ns else None,
+        soc=st0 + 3 * T * ns + np.arange(T)[:, None] * ns + np.arange(ns) if ns else None,
     )
 
 
@@ -534,6 +633,9 @@ class _Params:
     step_price: ca.SX | None  # (T, nd * K) the bid steps' prices, $/MWh (None: no steps)
     offer_a: ca.SX | None  # (T, n_bid) participant generators' A, $/MW^2h (None: none)
     offer_c: ca.SX | None  # (T, n_bid) their C, $/h (0 where they do not offer)
+    soc0: ca.SX | None  # (ns,) the batteries' measured state of charge, p.u.h (None: none)
+    wear: ca.SX | None  # (T, ns) $/MWh discharged
+    soc_value: ca.SX | None  # (ns,) $/MWh left at the horizon's end
 
 
 def _parameters(T: int, scope: _Scope) -> _Params:
@@ -541,11 +643,12 @@ def _parameters(T: int, scope: _Scope) -> _Params:
     steps their prices (T x nd K), with participant generators their offers' A and C (T x
     n_bid each; their B is their c1)."""
     n_own, ng, nd = scope.owned.size, scope.gens.size, scope.dcs.size
-    n_steps, nb = nd * scope.bid_steps, scope.bid_gens.size
-    n_p = 2 * T * n_own + T * ng + 3 * T * nd + n_own + ng + T * n_steps + 2 * T * nb
+    n_steps, nb, ns = nd * scope.bid_steps, scope.bid_gens.size, scope.sts.size
+    n_p = (2 * T * n_own + T * ng + 3 * T * nd + n_own + ng + T * n_steps + 2 * T * nb
+           + ns + T * ns + ns)
     p = ca.SX.sym("p", n_p)
     offs = np.cumsum([0, T * n_own, T * n_own, T * ng, T * nd, T * nd, T * nd, n_own, ng,
-                      T * n_steps, T * nb, T * nb])
+                      T * n_steps, T * nb, T * nb, ns, T * ns, ns])
 
     def block(i: int, cols: int) -> ca.SX:
         """Block i as a (T, cols) matrix (stored row by row)."""
@@ -565,6 +668,9 @@ def _parameters(T: int, scope: _Scope) -> _Params:
         step_price=block(8, n_steps) if n_steps else None,
         offer_a=block(9, nb) if nb else None,
         offer_c=block(10, nb) if nb else None,
+        soc0=p[int(offs[11]) : int(offs[12])] if ns else None,
+        wear=block(12, ns) if ns else None,
+        soc_value=p[int(offs[13]) : int(offs[14])] if ns else None,
     )
 
 
@@ -652,13 +758,14 @@ class _Injections:
     gen_inc: ca.DM  # (n_own, ng) owned bus <- generator
     dc_inc: ca.DM  # (n_own, nd) owned bus <- participant
     tan_phi: ca.DM  # (nd, 1) Qvg / Pvg of each participant
+    st_inc: ca.DM | None  # (n_own, ns) owned bus <- battery (None: none)
     gsh: ca.DM  # (n_own, 1) shunt conductance, p.u.
     bsh: ca.DM  # (n_own, 1) shunt susceptance, p.u.
 
 
 def _injections(net: Network, scope: _Scope) -> _Injections:
     """The incidence of the owned generators and participants and the owned buses' shunts."""
-    n_own, ng, nd = scope.owned.size, scope.gens.size, scope.dcs.size
+    n_own, ng, nd, ns = scope.owned.size, scope.gens.size, scope.dcs.size, scope.sts.size
     own_pos = _owned_positions(net, scope)
     gen_bus = own_pos[net.gens.bus[scope.gens]]
     dc_bus = own_pos[net.demand.bus[scope.dcs]]
@@ -666,6 +773,8 @@ def _injections(net: Network, scope: _Scope) -> _Injections:
         gen_inc=_sparse_dm(sp.csr_matrix((np.ones(ng), (gen_bus, np.arange(ng))), (n_own, ng))),
         dc_inc=_sparse_dm(sp.csr_matrix((np.ones(nd), (dc_bus, np.arange(nd))), (n_own, nd))),
         tan_phi=_col(net.demand.tan_phi[scope.dcs]),
+        st_inc=None if not ns or net.storage is None else _sparse_dm(sp.csr_matrix(
+            (np.ones(ns), (own_pos[net.storage.bus[scope.sts]], np.arange(ns))), (n_own, ns))),
         gsh=_col(net.buses.gs_mw[scope.owned] / net.base_mva),
         bsh=_col(net.buses.bs_mvar[scope.owned] / net.base_mva),
     )
@@ -769,6 +878,11 @@ def _balances(
         p_inj = ca.mtimes(inj.gen_inc, pgk) + ca.mtimes(inj.dc_inc, pvgk) + par.pfix[k, :].T
         q_inj = (ca.mtimes(inj.gen_inc, qgk) + ca.mtimes(inj.dc_inc, inj.tan_phi * pvgk)
                  + par.qfix[k, :].T)
+        if inj.st_inc is not None and layout.ch is not None and layout.dis is not None \
+                and layout.qst is not None:  # the batteries: discharge minus charge, and Q
+            net_k = y[layout.dis[k].tolist()] - y[layout.ch[k].tolist()]
+            p_inj = p_inj + ca.mtimes(inj.st_inc, net_k)
+            q_inj = q_inj + ca.mtimes(inj.st_inc, y[layout.qst[k].tolist()])
         p_bal.append(p_inj - p_calc - (x_next - x_prev) / dt_h)
         q_bal.append(q_inj - q_calc)
     return p_bal, q_bal
@@ -816,7 +930,7 @@ def _pwl_rows(y: ca.SX, layout: Layout, pwl: _PwlSegments, base_mva: float) -> l
 
 def _objective(
     y: ca.SX, layout: Layout, par: _Params, costs: _Costs, pwl: _PwlSegments, base_mva: float,
-    bid_gens: np.ndarray,
+    bid_gens: np.ndarray, dt_h: float,
 ) -> ca.SX:
     """The cost over the horizon ($/h, unscaled): per interval the generators' polynomial P
     and Q costs, their piecewise-linear cost variables and the participants' bids."""
@@ -839,6 +953,12 @@ def _objective(
         if par.offer_a is not None and par.offer_c is not None:
             pb_mw = _pick(pgk, bid_gens) * base_mva
             cost += ca.sum1(par.offer_a[k, :].T * pb_mw**2 + par.offer_c[k, :].T)
+        if par.wear is not None and layout.dis is not None:
+            cost += ca.dot(par.wear[k, :].T, y[layout.dis[k].tolist()] * base_mva)
+    if par.soc_value is not None and layout.soc is not None:
+        # What is left at the end is worth soc_value $/MWh: in J's units ($/h summed over
+        # the intervals) that is its value in $ / dT.
+        cost -= ca.dot(par.soc_value, y[layout.soc[-1].tolist()] * base_mva) / dt_h
     return cost
 
 
@@ -861,8 +981,28 @@ def _apparent(y: ca.SX, layout: Layout, rated: np.ndarray) -> list[ca.SX]:
     return out
 
 
-def _stacked(families: list[list[ca.SX]], sizes: list[int], T: int
-             ) -> tuple[ca.SX, ConstraintRows]:
+def _storage_rows(y: ca.SX, layout: Layout, par: _Params, st: Storage, scope: _Scope,
+                  dt_h: float) -> tuple[list[ca.SX], list[ca.SX], list[ca.SX]]:
+    """Per interval, the batteries' state-of-charge equations soc[k+1] - soc[k] - dT (eta_c
+    P_ch - P_dis / eta_d) = 0, the products P_ch P_dis (never both at once) and, for the
+    rated ones, (P_dis - P_ch)^2 + Q^2."""
+    assert layout.ch is not None and layout.dis is not None and layout.qst is not None
+    assert layout.soc is not None and par.soc0 is not None
+    eta_c = _col(st.charge_efficiency[scope.sts])
+    eta_d = _col(st.discharge_efficiency[scope.sts])
+    soc_rows, exclusive, rated = [], [], []
+    for k in range(layout.soc.shape[0]):
+        ch, dis = y[layout.ch[k].tolist()], y[layout.dis[k].tolist()]
+        prev = par.soc0 if k == 0 else y[layout.soc[k - 1].tolist()]
+        soc_rows.append(y[layout.soc[k].tolist()] - prev - dt_h * (eta_c * ch - dis / eta_d))
+        exclusive.append(ch * dis)
+        net_k = _pick(dis, scope.rated_sts) - _pick(ch, scope.rated_sts)
+        rated.append(net_k**2 + _pick(y[layout.qst[k].tolist()], scope.rated_sts) ** 2)
+    return soc_rows, exclusive, rated
+
+
+def _stacked(families: list[list[ca.SX]], sizes: list[int], T: int,
+             named: dict[str, int] | None = None) -> tuple[ca.SX, ConstraintRows]:
     """g from the constraint families (each a list over the intervals, ``sizes`` rows per
     interval), family-major: all P balances (k = 0..T-1), then all Q balances, ..."""
     g = ca.densify(ca.vertcat(*[e for fam in families for e in fam]))
@@ -872,6 +1012,6 @@ def _stacked(families: list[list[ca.SX]], sizes: list[int], T: int
         p_balance=idx[0], q_balance=idx[1], ramp=idx[2], flow=idx[3], angle=idx[4],
         pwl=idx[5],
         n=int(starts[-1]),
-        apparent=idx[6] if len(idx) > 6 else None,
+        **{name: idx[i] for name, i in (named or {}).items()},
     )
     return g, rows

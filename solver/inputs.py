@@ -51,6 +51,18 @@ class GeneratorOffers:
 
 
 @dataclass(frozen=True)
+class StorageInputs:
+    """Per battery (``Network.storage``): its measured state of charge, the cost of each MWh
+    it discharges (its wear, (T, n)), and what is left at the horizon's end is worth: at
+    least ``soc_target_mwh`` (NaN: no target) and ``value_usd_per_mwh`` a MWh."""
+
+    soc0_mwh: np.ndarray  # (n,)
+    wear_usd_per_mwh: np.ndarray  # (T, n)
+    value_usd_per_mwh: np.ndarray  # (n,)
+    soc_target_mwh: np.ndarray  # (n,)
+
+
+@dataclass(frozen=True)
 class EmpcInputs:
     """One EMPC solve's data: T intervals of forecasts and bids, and the measured state."""
 
@@ -73,6 +85,7 @@ class EmpcInputs:
     seg_price_usd_per_mwh: np.ndarray | None = None
     # The participant generators' offers (None: the network has none, or none offers).
     gen_offers: GeneratorOffers | None = None
+    storage: StorageInputs | None = None  # the batteries' (None: the network has none)
 
     @property
     def T(self) -> int:

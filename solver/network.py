@@ -165,6 +165,27 @@ class ControllableDemand:
 
 
 @dataclass(frozen=True)
+class Storage:
+    """Batteries (the market's storage participants), one state of charge each:
+    soc[k+1] = soc[k] + dT (eta_c P_ch - P_dis / eta_d), soc within [soc_min, soc_max], P_ch
+    and P_dis within [0, their ratings] and never both at once (P_ch P_dis <= a tolerance),
+    Q within +- S where it has an inverter rating S ((P_dis - P_ch)^2 + Q^2 <= S^2), else 0."""
+
+    bus: np.ndarray
+    soc_min_mwh: np.ndarray
+    soc_max_mwh: np.ndarray
+    charge_mw: np.ndarray
+    discharge_mw: np.ndarray
+    charge_efficiency: np.ndarray  # (0, 1]
+    discharge_efficiency: np.ndarray  # (0, 1]
+    s_max_mva: np.ndarray  # inf: no rating (and no reactive power)
+
+    @property
+    def n(self) -> int:
+        return int(self.bus.size)
+
+
+@dataclass(frozen=True)
 class Network:
     name: str
     base_mva: float
@@ -179,6 +200,7 @@ class Network:
     # Every reference bus (MATPOWER: one per island, each held at its own angle); None = ref_bus.
     ref_buses: np.ndarray | None = field(default=None, compare=False)
     notes: tuple[str, ...] = field(default=(), compare=False)  # what the reader did not model
+    storage: Storage | None = None  # the market's batteries (None: none)
 
     @property
     def n_bus(self) -> int:

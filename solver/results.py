@@ -39,6 +39,12 @@ class EmpcResult:
     history: tuple[dict[str, float], ...] = ()
     message: str = ""
     warm: Any = field(default=None, compare=False, repr=False)  # solver-specific warm start
+    # The batteries' (``Network.storage``; (T, 0) without): MW charged, discharged, Mvar,
+    # and the state of charge (T + 1, n), soc[0] = measured, MWh.
+    storage_charge_mw: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    storage_discharge_mw: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    storage_q_mvar: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    storage_soc_mwh: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
 
     @property
     def ok(self) -> bool:
@@ -137,6 +143,8 @@ def assemble(
     history: tuple[dict[str, float], ...] = (),
     message: str = "",
     warm: Any = None,
+    storage_pu: tuple[np.ndarray, ...] | None = None,
+    soc0_mwh: np.ndarray | None = None,
 ) -> EmpcResult:
     """Build a result from per-unit solution arrays and the balance-row multipliers.
 
@@ -148,6 +156,9 @@ def assemble(
     va_deg = np.rad2deg(va_rad)
     pf, qf, pt, qt = branch_flows(net, vm_pu, va_deg)
     pvg_mw = pvg_pu * base
+    T, ns = vm_pu.shape[0], 0 if net.storage is None else net.storage.n
+    ch, dis, q, soc = storage_pu if storage_pu is not None else (np.zeros((T, ns)),) * 4
+    soc0 = np.zeros(ns) if soc0_mwh is None else np.asarray(soc0_mwh, float)
     return EmpcResult(
         status=status,
         method=method,
@@ -173,4 +184,8 @@ def assemble(
         history=history,
         message=message,
         warm=warm,
+        storage_charge_mw=ch * base,
+        storage_discharge_mw=dis * base,
+        storage_q_mvar=q * base,
+        storage_soc_mwh=np.vstack([soc0, soc * base]),
     )
