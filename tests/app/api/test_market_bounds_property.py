@@ -108,3 +108,45 @@ def test_the_property_ran_on_accepted_and_refused_inputs(market: dict[str, Any])
         took = sum(x[kind] for x in seen)
         print(f"input {kind}: {took} of {len(seen)} accepted")
         assert 3 <= took <= len(seen) - 1, (kind, took, len(seen))
+
+
+def _steps(draw_mw: list[float], draw_price: list[float], ordered: bool) -> list[dict]:
+    prices = sorted(draw_price) if ordered else draw_price
+    return [{"mw": w, "usd_per_mwh": p} for w, p in zip(draw_mw, prices, strict=False)]
+
+
+@settings(max_examples=15, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(mw=st.lists(number(0, 0.4), min_size=0, max_size=12),
+       price=st.lists(number(-150, 2000), min_size=0, max_size=12), ordered=st.booleans())
+@example(mw=[0.05, 0.1], price=[30.0, 80.0], ordered=True)  # accepted
+@example(mw=[0.05, -0.1], price=[80.0, 30.0], ordered=False)  # refused
+def test_any_step_bid_is_201_or_422_and_its_run_ends(market: dict[str, Any], mw: list[float],
+                                                      price: list[float], ordered: bool
+                                                      ) -> None:
+    """Random steps (any count, any finite MW and price, in order or not) through HTTP: 201
+    or 422 naming the field, and the run of the interval ends with finite prices or failed
+    with its chain recorded."""
+    m: MarketClient = market["m"]
+    op, part = market["op"], market["p"]
+    t = floor_grid(m.clock.now() + STEP)
+    ok = _post(m, "/v1/bids", {"interval_start": iso(t), "segments": _steps(mw, price, ordered)},
+               part)
+    r = m.client.post("/v1/runs", json={"interval_start": iso(t)}, headers=op)
+    assert r.status_code == 202, r.text
+    start = time.monotonic()
+    run = m.wait(r.json()["id"], timeout_s=RUN_WALL_LIMIT_S)
+    assert time.monotonic() - start < RUN_WALL_LIMIT_S
+    assert run["status"] in ("succeeded", "failed") and run["attempts"], run
+    if run["status"] == "succeeded":
+        prices = m.client.get("/v1/prices", headers=op, params={
+            "run_id": run["id"]}).json()["items"]
+        assert prices and all(abs(x["lmp_usd_per_mwh"]) < 1e6 for x in prices), run
+    market.setdefault("steps_accepted", []).append(ok)
+    m.clock.advance(STEP)
+
+
+def test_the_step_property_ran_on_accepted_and_refused_steps(market: dict[str, Any]) -> None:
+    seen = market.get("steps_accepted", [])
+    assert len(seen) >= 10
+    assert 1 <= sum(seen) <= len(seen) - 1, seen
