@@ -196,13 +196,18 @@ class EmpcModel:
     def _offer(self, inp: EmpcInputs, name: str) -> np.ndarray:
         """(T, n_bid_local) a field of the owned participant generators' offers, 0 where a
         generator does not offer (no offer: no cost and no output)."""
-        out = np.zeros((inp.T, self.bid_gens.size))
         o = inp.gen_offers
-        if o is not None:
-            col = self.net.gens.bid[self.gens[self.bid_gens]]
-            on = np.asarray(o.on, bool)[:, col]
-            out = np.where(on, np.asarray(getattr(o, name), float)[:, col], 0.0)
-        return out
+        if o is None:
+            return np.zeros((inp.T, self.bid_gens.size))
+        col = self.net.gens.bid[self.gens[self.bid_gens]]
+        return np.where(self._offered(inp), np.asarray(getattr(o, name), float)[:, col], 0.0)
+
+    def _offered(self, inp: EmpcInputs) -> np.ndarray:
+        """(T, n_bid_local) whether each owned participant generator offers."""
+        o = inp.gen_offers
+        if o is None:
+            return np.zeros((inp.T, self.bid_gens.size), bool)
+        return np.asarray(o.on, bool)[:, self.net.gens.bid[self.gens[self.bid_gens]]]
 
     @property
     def segments(self) -> int:
@@ -250,11 +255,7 @@ class EmpcModel:
         lbx[lay.qg] = g.qmin_mvar[self.gens] / base
         ubx[lay.qg] = g.qmax_mvar[self.gens] / base
         if self.bid_gens.size:  # a participant generator runs only where it offers
-            at = self.bid_gens
-            offers = inp.gen_offers
-            col = g.bid[self.gens[at]]
-            on = (np.zeros((inp.T, at.size), bool) if offers is None
-                  else np.asarray(offers.on, bool)[:, col])
+            at, on = self.bid_gens, self._offered(inp)
             lbx[lay.pg[:, at]] = self._offer(inp, "p_min_mw") / base
             ubx[lay.pg[:, at]] = self._offer(inp, "p_max_mw") / base
             lbx[lay.qg[:, at]] = np.where(on, g.qmin_mvar[self.gens[at]] / base, 0.0)

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from datetime import datetime
+from decimal import Decimal
+from typing import TypeVar
 
 from sqlalchemy import or_, select
 from sqlalchemy.orm import Session
@@ -20,6 +22,7 @@ from app.market.errors import Conflict, Forbidden, GateClosed, Invalid, NotFound
 from app.market.gate import closed, gate_open
 from app.models import Bid, Participant
 
+N = TypeVar("N", float, Decimal)
 MAX_STEPS = 10  # the most steps a step bid has (the solver's K when a run has step bids)
 QUADRATIC = ("a_usd_per_mw2h", "b_usd_per_mwh", "c_usd_per_h", "p_flex_mw")
 
@@ -63,6 +66,18 @@ def _check_form(bounds: Bounds, feeder: Feeder, bus: int, b: BidIn, where: str) 
     assert b.c_usd_per_h is not None and b.p_flex_mw is not None
     check_bid(bounds, feeder, bus, b.a_usd_per_mw2h, b.b_usd_per_mwh, b.c_usd_per_h,
               b.p_flex_mw, where)
+
+
+def taken(widths: list[N], total: N) -> list[N]:
+    """How much of each step ``total`` MW takes, the cheapest step first (``widths``: the
+    steps' MW in price order): the one rule for cutting a step bid to its offer and for the
+    area under its steps (floats for the solver, Decimals for settlement)."""
+    out, left, zero = [], total, type(total)(0)
+    for width in widths:
+        take = min(width, max(left, zero))
+        out.append(take)
+        left -= take
+    return out
 
 
 def steps_of(b: Bid) -> list[Step] | None:

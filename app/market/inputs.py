@@ -27,7 +27,7 @@ from sqlalchemy.orm import Session
 from app.clock import DT_H, INTERVAL, intervals, iso
 from app.enums import RunStatus
 from app.feeder import Feeder
-from app.market.bids import MAX_STEPS, bid_for, steps_of
+from app.market.bids import MAX_STEPS, bid_for, steps_of, taken
 from app.models import (
     BusResult,
     Forecast,
@@ -157,12 +157,9 @@ def _bids(db: Session, participants: list[Participant], t: datetime, as_of: date
 def offered_steps(steps: list[dict[str, float]], offered_mw: float) -> list[dict[str, float]]:
     """A step bid's steps cut to ``offered_mw`` (its share of the bus's load), cheapest
     first: what the solver may clear of each."""
-    out, left = [], offered_mw
-    for x in steps:
-        mw = min(float(x["mw"]), max(left, 0.0))
-        out.append({"mw": mw, "usd_per_mwh": float(x["usd_per_mwh"])})
-        left -= mw
-    return out
+    cut = taken([float(x["mw"]) for x in steps], float(offered_mw))
+    return [{"mw": mw, "usd_per_mwh": float(x["usd_per_mwh"])}
+            for mw, x in zip(cut, steps, strict=True)]
 
 
 def bid_steps(rec: dict[str, Any]) -> int:

@@ -17,6 +17,7 @@ from zoneinfo import ZoneInfo
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.market.bids import taken
 from app.models import Participant, Settlement
 
 HOURS = Decimal(5) / Decimal(60)
@@ -54,12 +55,9 @@ def interval_amounts(lmp_usd_per_mwh: float, vg_mw: float, a: float | None, b: f
 def step_cost_usd_per_h(p_mw: Decimal, steps: list[dict[str, float]]) -> Decimal:
     """The area under a step curve from 0 to ``p_mw``: each step's price times the MW of it
     taken, the cheapest first ($/h)."""
-    total, left = Decimal(0), p_mw
-    for x in steps:
-        take = min(dec(x["mw"]), max(left, Decimal(0)))
-        total += take * dec(x["usd_per_mwh"])
-        left -= take
-    return total
+    cut = taken([dec(x["mw"]) for x in steps], p_mw)
+    return sum((mw * dec(x["usd_per_mwh"]) for mw, x in zip(cut, steps, strict=True)),
+               Decimal(0))
 
 
 def cents(x: Decimal) -> Decimal:

@@ -39,12 +39,13 @@ router = APIRouter(tags=["bids"])
 
 
 def out(b: Bid, tz: object) -> BidOut:
+    steps = svc.steps_of(b)
     return BidOut(id=b.id, participant_id=b.participant_id, interval_start=b.interval_start,
                   interval_start_local=local(b.interval_start, tz),
                   standing=b.interval_start is None, a_usd_per_mw2h=b.a_usd_per_mw2h,
                   b_usd_per_mwh=b.b_usd_per_mwh, c_usd_per_h=b.c_usd_per_h,
-                  p_flex_mw=b.p_flex_mw, segments=None if b.segments is None else [
-                      BidStep(mw=x.mw, usd_per_mwh=x.usd_per_mwh) for x in svc.steps_of(b) or []],
+                  p_flex_mw=b.p_flex_mw, segments=None if steps is None else [
+                      BidStep(mw=x.mw, usd_per_mwh=x.usd_per_mwh) for x in steps],
                   status=svc.status(b), created_at=b.created_at,
                   replaced_by=b.replaced_by, withdrawn_at=b.withdrawn_at)
 
