@@ -3,9 +3,12 @@ devices that speak HTTP only.
 
 It starts ``dempc serve --replay`` (a fresh temporary database, the centralized check on),
 then separate clients: the seven lebanon13 participants bid the shipped DC1..DC7 profiles
-(``p_flex_mw`` = 0.2 x their load's forecast), an operator feed posts the load, PV and
-wholesale-price forecasts, and a field simulator (``solver.plant``) posts the measured state
-after each binding interval. It prints one line per cleared interval and a summary.
+(``p_flex_mw`` = 0.2 x their load's forecast), a 0.25 MW / 0.5 MWh battery bids its wear and
+a 0.3 MW generator offers three price steps (both left out with ``paper``: the paper's seven
+flexible loads alone), an operator feed posts the load, PV and wholesale-price forecasts,
+and a field simulator (``solver.plant``) posts the measured state (the batteries' states of
+charge included) after each binding interval. It prints one line per cleared interval and a
+summary.
 """
 
 from __future__ import annotations
@@ -37,6 +40,17 @@ from solver.plant import Plant, PlantSettings
 from solver.results import EmpcResult
 
 HORIZON = 5  # intervals ahead the devices post for
+# The demo's generator and battery (``dempc demo`` without ``--paper``): registration bodies
+# and what each bids every interval.
+GENERATOR = {"name": "Hospital CHP", "bus": 4, "kind": "generator", "p_min_mw": 0.05,
+             "p_max_mw": 0.3, "q_min_mvar": -0.1, "q_max_mvar": 0.1, "ramp_mw_per_h": 3.6}
+GENERATOR_STEPS = [{"mw": 0.1, "usd_per_mwh": 55.0}, {"mw": 0.1, "usd_per_mwh": 70.0},
+                   {"mw": 0.1, "usd_per_mwh": 90.0}]
+BATTERY = {"name": "Co-op battery", "bus": 9, "kind": "storage", "energy_mwh": 0.5,
+           "soc_min_mwh": 0.05, "soc_max_mwh": 0.5, "charge_mw": 0.25, "discharge_mw": 0.25,
+           "charge_efficiency": 0.95, "discharge_efficiency": 0.95, "s_max_mva": 0.3,
+           "soc_initial_mwh": 0.25}
+BATTERY_WEAR_USD_PER_MWH = 2.0
 
 
 def _parse(t: str) -> datetime:
@@ -160,6 +174,17 @@ def participant_poster(api: Api, feeder: Feeder, j: int) -> Callable[[datetime],
     return post
 
 
+def device_poster(api: Api, name: str, body: dict[str, Any]) -> Callable[[datetime], None]:
+    """A generator's or a battery's bid for each interval: the same ``body`` every time."""
+
+    def post(t: datetime) -> None:
+        r = api.call("POST", "/v1/bids", json={"interval_start": iso(t)} | body, headers={
+            "Idempotency-Key": f"bid-{name}-{iso(t)}"})
+        if r.status_code not in (201, 409):
+            raise RuntimeError(f"{name} bid: {r.status_code} {r.text[:200]}")
+    return post
+
+
 def operator_poster(api: Api, feeder: Feeder) -> Callable[[datetime], None]:
     """The operator feed: per-bus load (P, Q) and PV forecasts, the wholesale price."""
     prof = feeder.profiles
@@ -223,16 +248,21 @@ class FieldSimulator(threading.Thread):
         net, inp = to_empc(self.feeder, rec)
         d = self.api.call("GET", "/v1/dispatch", params={
             "run_id": run["id"], "binding": "true"}).json()["items"][0]
-        plan = _plan(net, inp, d)
+        plan = _plan(net, inp, d, rec)
         prof = self.feeder.profiles
         assert prof is not None
         plant = Plant(net, _with_demand_columns(prof, net.demand.n), PlantSettings(0.0))
         m = plant.measure(_row(self.feeder, t), plan, inp)
+        own = set(self.feeder.net.gens.ids)  # the participants' generators are not SCADA's
+        stores = [p["participant_id"] for p in rec["participants"]
+                  if p.get("kind") == "storage"]
         body = {"interval_start": iso(t),
                 "buses": [{"bus": int(b), "energy_state_pu_h": float(x)}
                           for b, x in zip(net.buses.ids, m.x_pu_h, strict=True)],
                 "generators": [{"generator": g, "p_mw": float(p)}
-                               for g, p in zip(net.gens.ids, m.pg_mw, strict=True)]}
+                               for g, p in zip(net.gens.ids, m.pg_mw, strict=True) if g in own],
+                "storage": [{"participant_id": pid, "soc_mwh": float(x)}
+                            for pid, x in zip(stores, m.storage_soc_mwh, strict=True)]}
         r = self.api.call("POST", "/v1/measurements", json=body, headers={
             "Idempotency-Key": f"measurement-{iso(t)}"})
         if r.status_code != 201:
@@ -246,8 +276,9 @@ def _with_demand_columns(prof: Profiles, n_dc: int) -> Profiles:
     return replace(prof, bid_a=z, bid_b=z, bid_c=z)
 
 
-def _plan(net: Any, inp: Any, d: dict[str, Any]) -> EmpcResult:
-    """The binding interval of a run's dispatch as a one-interval plan for the plant."""
+def _plan(net: Any, inp: Any, d: dict[str, Any], rec: dict[str, Any]) -> EmpcResult:
+    """The binding interval of a run's dispatch as a one-interval plan for the plant (the
+    participants' generators and batteries from its per-participant rows)."""
     idx = {int(b): i for i, b in enumerate(net.buses.ids)}
     n, ng, nd = net.n_bus, net.gens.n, net.demand.n
     vm, va, x1 = np.zeros((1, n)), np.zeros((1, n)), np.zeros(n)
@@ -258,6 +289,17 @@ def _plan(net: Any, inp: Any, d: dict[str, Any]) -> EmpcResult:
     pg, qg = np.zeros((1, ng)), np.zeros((1, ng))
     for g in d["generators"]:
         pg[0, gi[g["generator"]]], qg[0, gi[g["generator"]]] = g["pg_mw"], g["qg_mvar"]
+    rows = {r["participant_id"]: r for r in d["participants"]}
+    gens = [p["participant_id"] for p in rec["participants"] if p.get("kind") == "generator"]
+    for j, pid in enumerate(gens):
+        pg[0, gi[f"B{j}"]], qg[0, gi[f"B{j}"]] = rows[pid]["p_mw"], rows[pid]["q_mvar"]
+    stores = [rows[p["participant_id"]] for p in rec["participants"]
+              if p.get("kind") == "storage"]
+    ch = np.array([[r["charge_mw"] for r in stores]]).reshape(1, len(stores))
+    dis = np.array([[r["discharge_mw"] for r in stores]]).reshape(1, len(stores))
+    q_st = np.array([[r["q_mvar"] for r in stores]]).reshape(1, len(stores))
+    soc = np.array([[r["soc_mwh"] for r in stores]]).reshape(1, len(stores))
+    soc0 = np.zeros((1, len(stores))) if inp.storage is None else inp.storage.soc0_mwh[None]
     pvg = np.array([[v["p_mw"] for v in d["virtual_generation"]]]).reshape(1, nd)
     z1 = np.zeros(1)
     return EmpcResult(status="optimal", method="dispatch", objective=0.0, iterations=0,
@@ -266,7 +308,9 @@ def _plan(net: Any, inp: Any, d: dict[str, Any]) -> EmpcResult:
                       pg_mw=pg, qg_mvar=qg, pvg_mw=pvg, qvg_mvar=pvg * net.demand.tan_phi,
                       x_pu_h=np.vstack([inp.x0_pu_h, x1]), pf_mw=np.zeros((1, 0)),
                       qf_mvar=np.zeros((1, 0)), pt_mw=np.zeros((1, 0)),
-                      qt_mvar=np.zeros((1, 0)), losses_mw=z1, demand_mw=z1)
+                      qt_mvar=np.zeros((1, 0)), losses_mw=z1, demand_mw=z1,
+                      storage_charge_mw=ch, storage_discharge_mw=dis, storage_q_mvar=q_st,
+                      storage_soc_mwh=np.vstack([soc0, soc]))
 
 
 def _case_demand(feeder: Feeder) -> list[tuple[int, str]]:
@@ -282,15 +326,18 @@ def _case_demand(feeder: Feeder) -> list[tuple[int, str]]:
 class Cleared:
     run: dict[str, Any]
     lmp: dict[int, float]  # binding LMP per bus
-    vg: dict[int, float]  # binding VG per participant
+    vg: dict[int, float]  # binding VG per flexible load
+    # binding dispatch rows of the generators and batteries (GET /v1/dispatch's)
+    devices: dict[int, dict[str, Any]] = field(default_factory=dict)
 
 
 def run_demo(intervals: int, start: str, speed: float, day: str = "2026-07-15",
              out: Callable[[str], None] = print, feeder_name: str = "lebanon13",
-             hold: bool = False) -> dict:
+             hold: bool = False, paper: bool = False) -> dict:
     """Run the demo for ``intervals`` cleared intervals; returns the summary and the
-    cleared intervals (``cleared``: run, LMPs, VG). With ``hold``, the market then goes on
-    (devices and all) until Ctrl-C, for a look at its dashboard."""
+    cleared intervals (``cleared``: run, LMPs, VG, the devices' rows). With ``paper``, the
+    paper's seven flexible loads alone (no battery, no generator). With ``hold``, the market
+    then goes on (devices and all) until Ctrl-C, for a look at its dashboard."""
     folder = Path(tempfile.mkdtemp(prefix="dempc-demo-"))
     op_id, op_secret = "demo-operator", secrets.token_urlsafe(24)
     env = os.environ | {
@@ -315,6 +362,17 @@ def run_demo(intervals: int, start: str, speed: float, day: str = "2026-07-15",
             p = r.json()
             api = Api(svc.url, p["client_id"], p["client_secret"])
             devices.append(Device(api, participant_poster(api, feeder, j), stop, poll))
+        kinds: dict[int, dict[str, Any]] = {}
+        if not paper:
+            for reg, body in ((GENERATOR, {"segments": GENERATOR_STEPS}),
+                              (BATTERY, {"b_usd_per_mwh": BATTERY_WEAR_USD_PER_MWH})):
+                r = op.call("POST", "/v1/participants", json=reg)
+                r.raise_for_status()
+                p = r.json()
+                kinds[p["id"]] = p
+                api = Api(svc.url, p["client_id"], p["client_secret"])
+                devices.append(Device(api, device_poster(api, reg["name"], body), stop,
+                                      poll))
         feed = Api(svc.url, op_id, op_secret)
         devices.append(Device(feed, operator_poster(feed, feeder), stop, poll))
         devices.append(FieldSimulator(Api(svc.url, op_id, op_secret), feeder, stop, poll))
@@ -323,8 +381,14 @@ def run_demo(intervals: int, start: str, speed: float, day: str = "2026-07-15",
         cleared = _follow(op, feeder, intervals, out)
         days = sorted({_parse(c.run["interval_start"]).astimezone(feeder.tz).date()
                        for c in cleared})
-        payments = sum((Decimal(op.call("GET", "/v1/settlements", params={
-            "day": d.isoformat()}).json()["payment_usd"]) for d in days), Decimal(0))
+        statements = [op.call("GET", "/v1/settlements", params={"day": d.isoformat()}).json()
+                      for d in days]
+        payments = sum((Decimal(st["payment_usd"]) for st in statements), Decimal(0))
+        by_participant: dict[int, Decimal] = {}
+        for st in statements:
+            for p in st["participants"]:
+                by_participant[p["participant_id"]] = by_participant.get(
+                    p["participant_id"], Decimal(0)) + Decimal(p["payment_usd"])
         if hold:  # (Ctrl-C in a terminal stops the service too: the summary is made)
             out(f"  the market goes on: {svc.url}/dashboard (Ctrl-C stops it)")
             try:
@@ -339,11 +403,18 @@ def run_demo(intervals: int, start: str, speed: float, day: str = "2026-07-15",
                 d.join(timeout=10)
         svc.stop()
     errors = [e for d in devices for e in getattr(d, "errors", [])]
-    summary = _summary(cleared) | {"payments_usd": str(payments)}
+    summary = _summary(cleared) | {"payments_usd": str(payments)} | _device_summary(
+        cleared, kinds, by_participant)
     out(f"  {summary['intervals']} intervals cleared, {summary['on_time']} on time, "
         f"{summary['fallbacks']} fallbacks, max deviation {summary['max_deviation']:.1e}, "
         f"VG {summary['virtual_generation_mwh']:.3f} MWh, payments "
         f"${summary['payments_usd']}" + (f", {len(errors)} device errors" if errors else ""))
+    for d in summary["devices"]:
+        out(f"  {d['name']} ({d['kind']}): " + (
+            f"{d['hours']:.2f} h running, {d['energy_mwh']:.3f} MWh" if d["kind"] == "generator"
+            else f"{d['cycles']:.2f} cycles, {d['charged_mwh']:.3f} MWh in, "
+            f"{d['discharged_mwh']:.3f} MWh out, state of charge {d['soc_min_mwh']:.3f}.."
+            f"{d['soc_max_mwh']:.3f} MWh") + f", paid ${d['payment_usd']}")
     return summary | {"cleared": cleared, "errors": errors}
 
 
@@ -379,7 +450,9 @@ def _cleared(op: Api, r: dict[str, Any]) -> Cleared:
     disp = op.call("GET", "/v1/dispatch", params={"run_id": r["id"], "binding": "true"}
                    ).json()["items"][0]
     return Cleared(r, {p["bus"]: p["lmp_usd_per_mwh"] for p in prices},
-                   {v["participant_id"]: v["p_mw"] for v in disp["virtual_generation"]})
+                   {v["participant_id"]: v["p_mw"] for v in disp["virtual_generation"]},
+                   {x["participant_id"]: x for x in disp["participants"]
+                    if x["kind"] != "flexible_load"})
 
 
 def _line(feeder: Feeder, c: Cleared) -> str:
@@ -395,9 +468,12 @@ def _line(feeder: Feeder, c: Cleared) -> str:
         timing += f", fallback ({r['attempts'][0]['status']})"
     lmp = list(c.lmp.values())
     dev_text = f"{dev:.1e}" if dev is not None else "   -   "
+    kit = "".join(f"G {x['p_mw']:.3f} MW  " if x["kind"] == "generator" else
+                  f"B {x['p_mw']:+.3f} MW soc {x['soc_mwh']:.3f}  "
+                  for x in c.devices.values())
     return (f"{when}  {r['price_source']:<11} {r['iterations'] or 0:>2} it  dev {dev_text}  "
             f"LMP {min(lmp):.1f}-{max(lmp):.1f} $/MWh  VG {sum(c.vg.values()):.3f} MW  "
-            f"{timing}")
+            f"{kit}{timing}")
 
 
 def _summary(cleared: list[Cleared]) -> dict[str, Any]:
@@ -409,3 +485,28 @@ def _summary(cleared: list[Cleared]) -> dict[str, Any]:
             "on_time": sum(1 for c in ok if not c.run["late"]),
             "fallbacks": sum(1 for c in ok if c.run["fallback"]),
             "max_deviation": max(devs, default=0.0), "virtual_generation_mwh": vg_mwh}
+
+
+def _device_summary(cleared: list[Cleared], kinds: dict[int, dict[str, Any]],
+                    paid: dict[int, Decimal]) -> dict[str, Any]:
+    """Per generator: the hours it ran and its energy; per battery: what it charged and
+    discharged, its full cycles (discharged over its usable capacity) and its range of
+    state of charge; each one's payments."""
+    dt_h = INTERVAL / timedelta(hours=1)
+    out = []
+    for pid, p in kinds.items():
+        rows = [c.devices[pid] for c in cleared if pid in c.devices]
+        row: dict[str, Any] = {"participant_id": pid, "name": p["name"], "kind": p["kind"],
+                               "payment_usd": str(paid.get(pid, Decimal(0)))}
+        if p["kind"] == "generator":
+            row |= {"hours": sum(dt_h for x in rows if x["p_mw"] > 1e-4),
+                    "energy_mwh": sum(x["p_mw"] for x in rows) * dt_h}
+        else:
+            usable = p["soc_max_mwh"] - p["soc_min_mwh"]
+            dis = sum(x["discharge_mw"] for x in rows) * dt_h
+            socs = [x["soc_mwh"] for x in rows] or [p["soc_initial_mwh"]]
+            row |= {"charged_mwh": sum(x["charge_mw"] for x in rows) * dt_h,
+                    "discharged_mwh": dis, "cycles": dis / usable if usable > 0 else 0.0,
+                    "soc_min_mwh": min(socs), "soc_max_mwh": max(socs)}
+        out.append(row)
+    return {"devices": out}

@@ -32,3 +32,5 @@ class PriceSource(StrEnum):
 
 class ParticipantKind(StrEnum):
     FLEXIBLE_LOAD = "flexible_load"  # a load at a bus that bids to reduce (docs/market.md)
+    GENERATOR = "generator"  # dispatchable generation at a bus that offers to produce
+    STORAGE = "storage"  # a battery at a bus that charges and discharges

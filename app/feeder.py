@@ -67,6 +67,20 @@ class Feeder:
                 pv[bus] = max(v)
         return BusPeaks(load_p, load_q, pv)
 
+    @cached_property
+    def peak_load_mw(self) -> float:
+        """The feeder's largest total load P: its case's nominal total, or the largest
+        interval's total in its shipped profiles, whichever is larger (MW)."""
+        total = [float(self.net.loads.p_mw.sum())]
+        if self.profiles is not None:
+            total.append(float(self.profiles.load_p_mw.sum(axis=1).max()))
+        return max(total)
+
+    @property
+    def substation_buses(self) -> list[int]:
+        """Case numbers of the reference buses (the substation: no participant device)."""
+        return sorted(int(self.net.buses.ids[i]) for i in self.net.refs)
+
     def loads_at(self, bus: int) -> np.ndarray:
         return np.flatnonzero(self.net.loads.bus == self.net.bus_index(bus))
 

@@ -77,7 +77,9 @@ class Base(DeclarativeBase):
 
 
 class Participant(Base):
-    """Flexible demand at one bus: one controllable-demand resource of the EMPC."""
+    """A market participant at one bus: flexible demand (one controllable-demand resource of
+    the EMPC), a generator or a battery (their ratings in the columns of their kind, null
+    for the other kinds)."""
 
     __tablename__ = "participants"
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -85,6 +87,23 @@ class Participant(Base):
     name: Mapped[str] = mapped_column(String(200))
     bus: Mapped[int] = mapped_column(Integer)  # the case's bus number
     kind: Mapped[str] = mapped_column(String(40), default=ParticipantKind.FLEXIBLE_LOAD)
+    # A generator's: its P and Q limits when it offers, its ramp limit (null: none).
+    p_min_mw: Mapped[float | None] = mapped_column(Float, nullable=True)
+    p_max_mw: Mapped[float | None] = mapped_column(Float, nullable=True)
+    q_min_mvar: Mapped[float | None] = mapped_column(Float, nullable=True)
+    q_max_mvar: Mapped[float | None] = mapped_column(Float, nullable=True)
+    ramp_mw_per_h: Mapped[float | None] = mapped_column(Float, nullable=True)
+    # A generator's or a battery's inverter rating, P^2 + Q^2 <= S^2 (null: none).
+    s_max_mva: Mapped[float | None] = mapped_column(Float, nullable=True)
+    # A battery's.
+    energy_mwh: Mapped[float | None] = mapped_column(Float, nullable=True)
+    soc_min_mwh: Mapped[float | None] = mapped_column(Float, nullable=True)
+    soc_max_mwh: Mapped[float | None] = mapped_column(Float, nullable=True)
+    charge_mw: Mapped[float | None] = mapped_column(Float, nullable=True)
+    discharge_mw: Mapped[float | None] = mapped_column(Float, nullable=True)
+    charge_efficiency: Mapped[float | None] = mapped_column(Float, nullable=True)
+    discharge_efficiency: Mapped[float | None] = mapped_column(Float, nullable=True)
+    soc_initial_mwh: Mapped[float | None] = mapped_column(Float, nullable=True)
     enabled: Mapped[bool] = mapped_column(Boolean, default=True)
     created_at: Mapped[datetime] = mapped_column(UtcDateTime)
     disabled_at: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)
@@ -138,6 +157,8 @@ class Bid(Base):
     c_usd_per_h: Mapped[float | None] = mapped_column(Float, nullable=True)
     p_flex_mw: Mapped[float | None] = mapped_column(Float, nullable=True)
     segments: Mapped[list[dict[str, float]] | None] = mapped_column(JSON, nullable=True)
+    p_max_mw: Mapped[float | None] = mapped_column(Float, nullable=True)  # a generator's derate
+    soc_target_mwh: Mapped[float | None] = mapped_column(Float, nullable=True)  # a battery's
     created_at: Mapped[datetime] = mapped_column(UtcDateTime)
     replaced_by: Mapped[int | None] = mapped_column(Integer, nullable=True)
     withdrawn_at: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)
@@ -182,6 +203,8 @@ class Measurement(Base):
     # {bus number: p.u.h} and {generator id: MW}
     energy_state_pu_h: Mapped[dict[str, float]] = mapped_column(JSON)
     generator_p_mw: Mapped[dict[str, float]] = mapped_column(JSON)
+    # {participant id: MWh} the batteries' states of charge (null: none measured)
+    storage_soc_mwh: Mapped[dict[str, float] | None] = mapped_column(JSON, nullable=True)
     created_at: Mapped[datetime] = mapped_column(UtcDateTime)
 
 
@@ -292,6 +315,28 @@ class ClearedVirtualGeneration(Base):
     lmp_usd_per_mwh: Mapped[float] = mapped_column(Float)
 
 
+class DeviceResult(Base):
+    """A generator's or a battery's dispatch per run and interval: its P (out of the bus
+    positive: a battery's discharge minus its charge), Q, and a battery's charge, discharge
+    and state of charge at the interval's end."""
+
+    __tablename__ = "device_results"
+    __table_args__ = (Index("ix_device_participant", "participant_id", "interval_start"),)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), primary_key=True)
+    interval_start: Mapped[datetime] = mapped_column(UtcDateTime, primary_key=True)
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id"), primary_key=True)
+    kind: Mapped[str] = mapped_column(String(40))
+    binding: Mapped[bool] = mapped_column(Boolean)
+    bus: Mapped[int] = mapped_column(Integer)
+    p_mw: Mapped[float] = mapped_column(Float)
+    q_mvar: Mapped[float] = mapped_column(Float)
+    offered_mw: Mapped[float | None] = mapped_column(Float, nullable=True)  # a generator's
+    charge_mw: Mapped[float | None] = mapped_column(Float, nullable=True)
+    discharge_mw: Mapped[float | None] = mapped_column(Float, nullable=True)
+    soc_mwh: Mapped[float | None] = mapped_column(Float, nullable=True)
+    lmp_usd_per_mwh: Mapped[float] = mapped_column(Float)
+
+
 class Settlement(Base):
     """A binding interval's settlement of one participant (exact decimals, not rounded)."""
 
@@ -307,7 +352,11 @@ class Settlement(Base):
     interval_start: Mapped[datetime] = mapped_column(UtcDateTime)
     bid_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
     lmp_usd_per_mwh: Mapped[float] = mapped_column(Float)
-    virtual_generation_mw: Mapped[float] = mapped_column(Float)
+    virtual_generation_mw: Mapped[float] = mapped_column(Float)  # a flexible load's, else 0
+    # Energy sold to the market (virtual generation, a generator's output, a battery's
+    # discharge) and bought from it (a battery's charge), MW over the interval.
+    p_out_mw: Mapped[float] = mapped_column(Float, default=0.0)
+    p_in_mw: Mapped[float] = mapped_column(Float, default=0.0)
     payment_usd: Mapped[Decimal] = mapped_column(Money)
     cost_usd: Mapped[Decimal] = mapped_column(Money)
     surplus_usd: Mapped[Decimal] = mapped_column(Money)

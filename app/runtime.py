@@ -23,7 +23,6 @@ from app.enums import RunStatus
 from app.feeder import Feeder, load_feeder
 from app.market.clearing import (
     ClearingEngine,
-    SolverKey,
     abandon_interrupted,
     execute_run,
 )
@@ -89,11 +88,12 @@ class Market:
 
     def prepare(self) -> None:
         """Compile the solvers for the current participants, so the next run does not."""
+        from app.market.inputs import network_of, roster, solver_key
         from app.market.participants import active
 
         with self.factory() as db:
-            key = SolverKey(tuple(p.bus for p in active(db, self.feeder)))
-        self.engine.prepare(key, self.feeder.with_participants(list(key.buses)))
+            parts = roster(active(db, self.feeder))
+        self.engine.prepare(solver_key(parts), network_of(self.feeder, parts))
 
     def submit_run(self, run_id: int) -> Future:
         """Solve a queued run on the solver thread (the event loop keeps answering)."""
@@ -155,7 +155,8 @@ def open_market(settings: Settings, clock: Clock | None = None) -> Market:
         abandon_interrupted(db, feeder.id, clock.now())  # only runs past their interval
     engine = ClearingEngine(feeder, settings.method, settings.horizon,
                             check=settings.centralized_check, executor=settings.executor,
-                            ray_address=settings.ray_address)
+                            ray_address=settings.ray_address,
+                            storage_value_usd_per_mwh=settings.storage_value_usd_per_mwh)
     metrics = Metrics()
     notifier = Notifier(factory, feeder, on_delivery=lambda ok: metrics.webhooks.labels(
         "delivered" if ok else "failed").inc(), private_ok=settings.webhook_private_networks)

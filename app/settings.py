@@ -90,6 +90,14 @@ class Settings(BaseSettings):
     p_flex_factor: float = Field(
         1.5, gt=0, allow_inf_nan=False, description="A bid's p_flex_mw is at most this "
         "times the largest load of its bus in the feeder's data")
+    device_rating_factor: float = Field(
+        1.0, gt=0, allow_inf_nan=False, description="A generator's or a battery's MW (and "
+        "MVA) ratings at most this times the feeder's peak load; a battery's energy at most "
+        "this times the peak load over 24 h")
+    storage_value_usd_per_mwh: float | None = Field(
+        None, allow_inf_nan=False, description="What a MWh left in a battery at the "
+        "horizon's end is worth, $/MWh (the terminal value of a battery without a target); "
+        "unset: the mean wholesale price of the run's horizon")
     wholesale_floor_usd_per_mwh: float = Field(
         -1000.0, allow_inf_nan=False, description="The lowest wholesale price accepted, "
         "$/MWh (wider than the offer range: shortage pricing and congestion)")

@@ -34,7 +34,13 @@ their B as their c1; off without an offer) and inverter ratings (``Generators.s_
 Pg^2 + Qg^2 <= S^2, a constraint family after the piecewise-linear rows); batteries
 (``Network.storage``: P_ch, P_dis, Q and the state of charge after the steps in y, its
 equation, P_ch P_dis <= ``STORAGE_EXCLUSIVE`` and the rating as constraint families of their
-own, wear and the value of what is left in the objective).
+own, wear and the value of what is left in the objective; the state of charge's bounds, a
+target's among them, widened to what the battery can reach from its measured state,
+``soc_bounds_mwh``, so that none makes a solve infeasible); participant generators' step
+offers (``Generators.bid_segments`` = K: K variables s_j in [0, MW_j] per owned participant
+generator after the batteries in y, priced c_j[k] s_j, parameters at the end of p, and the
+row Pg - sum_j s_j, a constraint family after the batteries', = 0 where the offer has steps
+and free elsewhere, where every s_j is held at 0).
 """
 
 from __future__ import annotations
@@ -82,6 +88,9 @@ class Layout:
     dis: np.ndarray | None = None
     qst: np.ndarray | None = None
     soc: np.ndarray | None = None
+    # (T, n_bid_local * K): the participant generators' offer steps (p.u.), generator-major,
+    # after the batteries (None: ``Generators.bid_segments`` = 0)
+    gseg: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -99,6 +108,8 @@ class ConstraintRows:
     soc: np.ndarray | None = None  # (T, n_storage): the state-of-charge equations
     exclusive: np.ndarray | None = None  # (T, n_storage): P_ch P_dis <= STORAGE_EXCLUSIVE
     storage_apparent: np.ndarray | None = None  # (T, n_rated_storage)
+    # (T, n_bid_local): Pg - sum_j s_j of each participant generator (with offer steps)
+    gen_steps: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -166,6 +177,8 @@ class EmpcModel:
             parts += [np.asarray(st.soc0_mwh, float)[self.sts] / base,
                       np.asarray(st.wear_usd_per_mwh, float)[:, self.sts].ravel(),
                       np.asarray(st.value_usd_per_mwh, float)[self.sts]]
+        if self.layout.gseg is not None:
+            parts.append(self._gen_steps(inp, "seg_price_usd_per_mwh").ravel())
         return np.concatenate(parts)
 
     def _storage_inputs(self, inp: EmpcInputs) -> StorageInputs:
@@ -208,6 +221,30 @@ class EmpcModel:
         if o is None:
             return np.zeros((inp.T, self.bid_gens.size), bool)
         return np.asarray(o.on, bool)[:, self.net.gens.bid[self.gens[self.bid_gens]]]
+
+    @property
+    def gen_segments(self) -> int:
+        """K, the steps a participant generator's offer may have (0: none)."""
+        return self.net.gens.bid_segments
+
+    def _gen_steps(self, inp: EmpcInputs, name: str) -> np.ndarray:
+        """(T, n_bid_local, K) a field of the owned participant generators' offer steps
+        (``seg_mw`` or ``seg_price_usd_per_mwh``), 0 where an offer is off or has none."""
+        o, K = inp.gen_offers, self.gen_segments
+        values = None if o is None else getattr(o, name)
+        if values is None:
+            return np.zeros((inp.T, self.bid_gens.size, K))
+        values = np.asarray(values, float)
+        if values.ndim != 3 or values.shape[0] != inp.T or values.shape[2] != K:
+            raise ValueError(f"gen_offers.{name} has shape {values.shape}: want (T, n_bid, K) "
+                             f"= ({inp.T}, n_bid, {K})")
+        col = self.net.gens.bid[self.gens[self.bid_gens]]
+        return np.where(self._offered(inp)[:, :, None], values[:, col, :], 0.0)
+
+    def _stepped(self, inp: EmpcInputs) -> np.ndarray:
+        """(T, n_bid_local) whether each owned participant generator's offer has steps (on,
+        with a step of more than 0 MW): there its P is the sum of the steps taken."""
+        return np.any(self._gen_steps(inp, "seg_mw") > 0, axis=2)
 
     @property
     def segments(self) -> int:
@@ -272,15 +309,18 @@ class EmpcModel:
                 and lay.qst is not None and lay.soc is not None:
             st, j = self.net.storage, self.sts
             assert st is not None
-            lbx[lay.ch], ubx[lay.ch] = 0.0, st.charge_mw[j] / base
-            lbx[lay.dis], ubx[lay.dis] = 0.0, st.discharge_mw[j] / base
+            si = self._storage_inputs(inp)
+            on = available(si, self.T, st.n)[:, j]  # idle where its owner made no offer
+            lbx[lay.ch], ubx[lay.ch] = 0.0, np.where(on, st.charge_mw[j] / base, 0.0)
+            lbx[lay.dis], ubx[lay.dis] = 0.0, np.where(on, st.discharge_mw[j] / base, 0.0)
             q = np.where(np.isfinite(st.s_max_mva[j]), st.s_max_mva[j], 0.0) / base
-            lbx[lay.qst], ubx[lay.qst] = -q, q
-            lbx[lay.soc], ubx[lay.soc] = st.soc_min_mwh[j] / base, st.soc_max_mwh[j] / base
-            target = np.asarray(self._storage_inputs(inp).soc_target_mwh, float)[j]
-            at = np.isfinite(target)  # the horizon's end at least at the target
-            lbx[lay.soc[-1, at]] = np.clip(target[at], st.soc_min_mwh[j][at],
-                                           st.soc_max_mwh[j][at]) / base
+            lbx[lay.qst], ubx[lay.qst] = np.where(on, -q, 0.0), np.where(on, q, 0.0)
+            lo, hi = soc_bounds_mwh(st, si, self.T, self.dt_h)
+            lbx[lay.soc], ubx[lay.soc] = lo[:, j] / base, hi[:, j] / base
+        if lay.gseg is not None:  # a step offer's steps; none (0 MW) where it has none
+            mw = self._gen_steps(inp, "seg_mw")
+            lbx[lay.gseg] = 0.0
+            ubx[lay.gseg] = np.where(mw > 0, mw, 0.0).reshape(inp.T, -1) / base
         return lbx, ubx
 
     def g_bounds(self, inp: EmpcInputs) -> tuple[np.ndarray, np.ndarray]:
@@ -309,6 +349,10 @@ class EmpcModel:
             s_max = self.net.storage.s_max_mva[self.sts[self.rated_sts]] / self.net.base_mva
             lbg[rows.storage_apparent] = -INF
             ubg[rows.storage_apparent] = s_max**2
+        if rows.gen_steps is not None:  # P = the steps taken where an offer has steps
+            free = ~self._stepped(inp)
+            lbg[rows.gen_steps[free]] = -INF
+            ubg[rows.gen_steps[free]] = INF
         return lbg, ubg
 
     def flat_start(self, inp: EmpcInputs) -> np.ndarray:
@@ -336,6 +380,8 @@ class EmpcModel:
                     np.where(np.isfinite(a), a + 1, np.where(np.isfinite(b), b - 1, 0.0)),
                 )
         y0[lay.x] = np.clip(0.0, lo[lay.x], hi[lay.x])
+        if lay.gseg is not None:  # steps half taken: P's mid-range for a step offer
+            y0[lay.gseg] = (lbx[lay.gseg] + ubx[lay.gseg]) / 2
         if self.pwl_seg_term.size:
             lines = self.pwl_seg_slope * y0[self.pwl_seg_x] * self.net.base_mva + self.pwl_seg_lb
             top = np.full(lay.cc.shape, -INF)
@@ -347,14 +393,14 @@ class EmpcModel:
         """Shift a solution one interval earlier (last interval repeated): the MPC warm start."""
         lay = self.layout
         groups = (lay.vm, lay.va, lay.pg, lay.qg, lay.pvg, lay.cc, lay.x, lay.seg, lay.ch,
-                  lay.dis, lay.qst, lay.soc)
+                  lay.dis, lay.qst, lay.soc, lay.gseg)
         return _shifted(y, tuple(g for g in groups if g is not None))
 
     def shift_rows(self, v: np.ndarray) -> np.ndarray:
         """The same shift of a vector over the constraint rows g (their multipliers)."""
         r = self.rows
         groups = (r.p_balance, r.q_balance, r.ramp, r.flow, r.angle, r.pwl, r.apparent, r.soc,
-                  r.exclusive, r.storage_apparent)
+                  r.exclusive, r.storage_apparent, r.gen_steps)
         return _shifted(v, tuple(g for g in groups if g is not None))
 
 
@@ -365,6 +411,48 @@ def _shifted(v: np.ndarray, groups: tuple[np.ndarray, ...]) -> np.ndarray:
         if idx.size and idx.shape[0] > 1:
             out[idx[:-1]] = v[idx[1:]]
     return out
+
+
+def available(si: StorageInputs, T: int, n: int) -> np.ndarray:
+    """(T, n) whether each battery takes part in each interval (``StorageInputs.available``;
+    None: always)."""
+    if si.available is None:
+        return np.ones((T, n), bool)
+    on = np.asarray(si.available, bool)
+    if on.shape != (T, n):
+        raise ValueError(f"available has shape {on.shape}: want ({T}, {n})")
+    return on
+
+
+def soc_bounds_mwh(st: Storage, si: StorageInputs, T: int, dt_h: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(T, n) the least and the most state of charge (MWh) each battery may have at the end
+    of each interval k (soc[k+1]): [soc_min, soc_max], the lower bound raised to a target
+    where it has one (``StorageInputs.soc_target_mwh``: (n,) at the horizon's end, or
+    (T, n) per interval; NaN none; clipped to [soc_min, soc_max]).
+
+    Neither can make the problem infeasible: the lower bound is at most soc0 + (k+1) dT
+    eta_c P_ch_max, the most the battery reaches from its measured soc0 charging at its
+    rating, and the upper at least soc0 - (k+1) dT P_dis_max / eta_d, the least it reaches
+    discharging at its rating (the ratings: P_ch and P_dis's limits, at most its inverter's
+    S; only the intervals it is ``available`` in count). Charging at the rating until at
+    min(soc_max, the bound) (or discharging until at soc_max from above it) then meets every
+    bound, so a soc0 outside [soc_min, soc_max] or a
+    target out of reach is met as soon as it can be, never a failed solve."""
+    soc0 = np.asarray(si.soc0_mwh, float)
+    target = np.asarray(si.soc_target_mwh, float)
+    if target.shape == (st.n,):  # the horizon's end
+        target = np.r_[np.full((T - 1, st.n), np.nan), target[None, :]]
+    if target.shape != (T, st.n):
+        raise ValueError(f"soc_target_mwh has shape {target.shape}: want ({st.n},) or "
+                         f"({T}, {st.n})")
+    lower = np.where(np.isfinite(target), np.clip(target, st.soc_min_mwh, st.soc_max_mwh),
+                     st.soc_min_mwh)
+    # hours from soc0 to the end of interval k in which it may charge or discharge
+    after = dt_h * np.cumsum(available(si, T, st.n), axis=0)
+    most = soc0 + after * st.charge_efficiency * np.minimum(st.charge_mw, st.s_max_mva)
+    least = soc0 - after * np.minimum(st.discharge_mw, st.s_max_mva) / st.discharge_efficiency
+    return np.minimum(lower, most), np.maximum(st.soc_max_mwh, least)
 
 
 def pwl_scales(net: Network) -> np.ndarray:
@@ -457,7 +545,8 @@ def build_model(
     """Build the EMPC problem for ``owned`` buses (default: all, the centralized problem):
     what they hold, the decision vector and parameter layouts, the constraint families in
     the order of g (P state equations, Q balances, ramps, flow limits, angle limits,
-    piecewise-linear cost rows) and the objective."""
+    piecewise-linear cost rows, then the optional families: inverter ratings, the batteries'
+    rows, the participant generators' step rows) and the objective."""
     scope = _scope(net, owned)
     layout = _layout(T, scope)
     y = ca.SX.sym("y", layout.n)
@@ -490,6 +579,10 @@ def build_model(
                 named[name] = len(families)
                 families.append(fam)
                 sizes.append(size)
+    if scope.gen_steps and scope.bid_gens.size:  # only then: without steps, as before
+        named["gen_steps"] = len(families)
+        families.append(_gen_step_rows(y, layout, scope.bid_gens))
+        sizes.append(scope.bid_gens.size)
     g, rows = _stacked(families, sizes, T, named)
     return EmpcModel(
         net=net,
@@ -540,6 +633,7 @@ class _Scope:
     rated_gens: np.ndarray  # positions in ``gens`` with an inverter rating
     sts: np.ndarray  # the owned batteries
     rated_sts: np.ndarray  # positions in ``sts`` with an inverter rating
+    gen_steps: int  # K, the steps of each participant generator's offer (0: none)
 
 
 def _scope(net: Network, owned: np.ndarray | None) -> _Scope:
@@ -586,19 +680,22 @@ def _scope(net: Network, owned: np.ndarray | None) -> _Scope:
         sts=sts,
         rated_sts=(np.flatnonzero(np.isfinite(net.storage.s_max_mva[sts]))
                    if net.storage is not None else np.zeros(0, int)),
+        gen_steps=int(net.gens.bid_segments) if net.gens.bid is not None else 0,
     )
 
 
 def _layout(T: int, scope: _Scope) -> Layout:
     """The decision vector's layout: per interval [Vm, Va, Pg, Qg, Pvg, cost variables],
     then x[1..T], then (with bid steps) each interval's steps, then (with batteries) each
-    interval's [P_ch, P_dis, Q] and soc[1..T]."""
+    interval's [P_ch, P_dis, Q] and soc[1..T], then (with offer steps) each interval's
+    participant generators' steps."""
     n_loc, n_own = scope.local.size, scope.owned.size
     ng, nd, nc = scope.gens.size, scope.dcs.size, scope.pwl_terms.size
     per_k = 2 * n_loc + 2 * ng + nd + nc
     base_k = np.arange(T)[:, None] * per_k
     ns = scope.sts.size
     st0 = T * per_k + T * n_own + T * nd * scope.bid_steps  # the batteries' block
+    gs0, n_gs = st0 + 4 * T * ns, scope.bid_gens.size * scope.gen_steps  # the offer steps'
     return Layout(
         vm=base_k + np.arange(n_loc),
         va=base_k + n_loc + np.arange(n_loc),
@@ -607,13 +704,15 @@ def _layout(T: int, scope: _Scope) -> Layout:
         pvg=base_k + 2 * n_loc + 2 * ng + np.arange(nd),
         cc=base_k + 2 * n_loc + 2 * ng + nd + np.arange(nc),
         x=T * per_k + np.arange(T)[:, None] * n_own + np.arange(n_own),
-        n=st0 + 4 * T * ns,
+        n=gs0 + T * n_gs,
         seg=(T * per_k + T * n_own + np.arange(T)[:, None] * nd * scope.bid_steps
              + np.arange(nd * scope.bid_steps)) if scope.bid_steps else None,
         ch=st0 + np.arange(T)[:, None] * 3 * ns + np.arange(ns) if ns else None,
         dis=st0 + np.arange(T)[:, None] * 3 * ns + ns + np.arange(ns) if ns else None,
         qst=st0 + np.arange(T)[:, None] * 3 * ns + 2 * ns + np.arange(ns) if ns else None,
         soc=st0 + 3 * T * ns + np.arange(T)[:, None] * ns + np.arange(ns) if ns else None,
+        gseg=(gs0 + np.arange(T)[:, None] * n_gs + np.arange(n_gs)) if scope.gen_steps
+        else None,
     )
 
 
@@ -637,19 +736,22 @@ class _Params:
     soc0: ca.SX | None  # (ns,) the batteries' measured state of charge, p.u.h (None: none)
     wear: ca.SX | None  # (T, ns) $/MWh discharged
     soc_value: ca.SX | None  # (ns,) $/MWh left at the horizon's end
+    gen_step_price: ca.SX | None  # (T, n_bid * K) offer steps' prices, $/MWh (None: none)
 
 
 def _parameters(T: int, scope: _Scope) -> _Params:
     """p: Pfix, Qfix (T x n_own), c1 (T x ng), bids A, B, C (T x nd), x0, pg_prev, with bid
     steps their prices (T x nd K), with participant generators their offers' A and C (T x
-    n_bid each; their B is their c1)."""
+    n_bid each; their B is their c1), with batteries soc0, wear (T x ns) and the value of
+    what is left, with offer steps their prices (T x n_bid K)."""
     n_own, ng, nd = scope.owned.size, scope.gens.size, scope.dcs.size
     n_steps, nb, ns = nd * scope.bid_steps, scope.bid_gens.size, scope.sts.size
+    n_gsteps = nb * scope.gen_steps
     n_p = (2 * T * n_own + T * ng + 3 * T * nd + n_own + ng + T * n_steps + 2 * T * nb
-           + ns + T * ns + ns)
+           + ns + T * ns + ns + T * n_gsteps)
     p = ca.SX.sym("p", n_p)
     offs = np.cumsum([0, T * n_own, T * n_own, T * ng, T * nd, T * nd, T * nd, n_own, ng,
-                      T * n_steps, T * nb, T * nb, ns, T * ns, ns])
+                      T * n_steps, T * nb, T * nb, ns, T * ns, ns, T * n_gsteps])
 
     def block(i: int, cols: int) -> ca.SX:
         """Block i as a (T, cols) matrix (stored row by row)."""
@@ -672,6 +774,7 @@ def _parameters(T: int, scope: _Scope) -> _Params:
         soc0=p[int(offs[11]) : int(offs[12])] if ns else None,
         wear=block(12, ns) if ns else None,
         soc_value=p[int(offs[13]) : int(offs[14])] if ns else None,
+        gen_step_price=block(14, n_gsteps) if n_gsteps else None,
     )
 
 
@@ -934,7 +1037,9 @@ def _objective(
     bid_gens: np.ndarray, dt_h: float,
 ) -> ca.SX:
     """The cost over the horizon ($/h, unscaled): per interval the generators' polynomial P
-    and Q costs, their piecewise-linear cost variables and the participants' bids."""
+    and Q costs, their piecewise-linear cost variables, the participants' bids and steps,
+    the participant generators' offers and steps, the batteries' wear (less the value of
+    what they hold at the end)."""
     cost = 0
     for k in range(layout.pg.shape[0]):
         pgk, qgk = y[layout.pg[k].tolist()], y[layout.qg[k].tolist()]
@@ -956,6 +1061,8 @@ def _objective(
             cost += ca.sum1(par.offer_a[k, :].T * pb_mw**2 + par.offer_c[k, :].T)
         if par.wear is not None and layout.dis is not None:
             cost += ca.dot(par.wear[k, :].T, y[layout.dis[k].tolist()] * base_mva)
+        if layout.gseg is not None and par.gen_step_price is not None:
+            cost += ca.dot(par.gen_step_price[k, :].T, y[layout.gseg[k].tolist()] * base_mva)
     if par.soc_value is not None and layout.soc is not None:
         # What is left at the end is worth soc_value $/MWh: in J's units ($/h summed over
         # the intervals) that is its value in $ / dT.
@@ -979,6 +1086,18 @@ def _apparent(y: ca.SX, layout: Layout, rated: np.ndarray) -> list[ca.SX]:
     for k in range(layout.pg.shape[0]):
         pgk, qgk = y[layout.pg[k].tolist()], y[layout.qg[k].tolist()]
         out.append(_pick(pgk, rated) ** 2 + _pick(qgk, rated) ** 2)
+    return out
+
+
+def _gen_step_rows(y: ca.SX, layout: Layout, bid_gens: np.ndarray) -> list[ca.SX]:
+    """Per interval, Pg - sum_j s_j of each owned participant generator (its P less the
+    steps of its offer taken)."""
+    assert layout.gseg is not None
+    nb = bid_gens.size
+    out = []
+    for k in range(layout.pg.shape[0]):
+        steps = ca.reshape(y[layout.gseg[k].tolist()], layout.gseg.shape[1] // nb, nb)
+        out.append(_pick(y[layout.pg[k].tolist()], bid_gens) - ca.sum1(steps).T)
     return out
 
 

@@ -40,7 +40,14 @@ class Profiles:
 @dataclass(frozen=True)
 class GeneratorOffers:
     """(T, n_bid) each participant generator's offer per interval (``Generators.bid``): off
-    (no offer: P = Q = 0), or on between its P limits at the cost A P^2 + B P + C ($/h)."""
+    (no offer: P = Q = 0), or on between its P limits at the cost A P^2 + B P + C ($/h).
+
+    With ``Generators.bid_segments`` = K > 0 an offer may also have steps, (T, n_bid, K):
+    step j of ``seg_mw[k, i, j]`` MW at ``seg_price_usd_per_mwh[k, i, j]`` $/MWh, a variable
+    in [0, its MW] each. Where an offer is on and has a step of more than 0 MW, its P is the
+    sum of the steps taken (and still within [p_min, p_max]) and it pays their prices on
+    top of A P^2 + B P + C: a step offer is A = B = C = 0, p_min 0 and p_max the sum of its
+    steps. None (or no step above 0 MW): no steps, a quadratic offer."""
 
     on: np.ndarray  # bool
     a_usd_per_mw2h: np.ndarray
@@ -48,18 +55,32 @@ class GeneratorOffers:
     c_usd_per_h: np.ndarray
     p_min_mw: np.ndarray
     p_max_mw: np.ndarray
+    seg_mw: np.ndarray | None = None  # (T, n_bid, K)
+    seg_price_usd_per_mwh: np.ndarray | None = None  # (T, n_bid, K)
 
 
 @dataclass(frozen=True)
 class StorageInputs:
     """Per battery (``Network.storage``): its measured state of charge, the cost of each MWh
-    it discharges (its wear, (T, n)), and what is left at the horizon's end is worth: at
-    least ``soc_target_mwh`` (NaN: no target) and ``value_usd_per_mwh`` a MWh."""
+    it discharges (its wear, (T, n)), the least state of charge it must have, and what is
+    left at the horizon's end is worth (``value_usd_per_mwh`` a MWh).
+
+    ``soc_target_mwh``: (n,) the least state of charge at the horizon's end, or (T, n) the
+    least at the end of each interval k (soc[k+1]); NaN: no target. A target above soc_max
+    is soc_max. No bound can make a solve infeasible: the lower bound at the end of interval
+    k is at most soc0 + (k+1) dT eta_c P_ch_max (the most the battery can reach charging at
+    its rating from soc0), the upper at least soc0 - (k+1) dT P_dis_max / eta_d (the least
+    it can reach discharging at its rating), so a measured soc0 outside [soc_min, soc_max]
+    or a target out of reach is met as closely as it can be: charging (discharging) at the
+    rating until within reach."""
 
     soc0_mwh: np.ndarray  # (n,)
     wear_usd_per_mwh: np.ndarray  # (T, n)
     value_usd_per_mwh: np.ndarray  # (n,)
-    soc_target_mwh: np.ndarray  # (n,)
+    soc_target_mwh: np.ndarray  # (n,) at the horizon's end, or (T, n) per interval
+    # (T, n) bool: whether the battery takes part in interval k; one that does not neither
+    # charges nor discharges there (its owner made no offer). None: every interval.
+    available: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

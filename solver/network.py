@@ -83,6 +83,11 @@ class Generators:
     bid: np.ndarray | None = None
     # (n_gen,) an inverter's rating S: P^2 + Q^2 <= S^2 (inf: none); None: none has one.
     s_max_mva: np.ndarray | None = None
+    # K, the price-quantity steps a participant generator's offer may have (the market's
+    # step offers, ``GeneratorOffers.seg_mw``): each step a variable of its own in [0, its
+    # MW] at its price, P the sum of the steps taken where an offer has steps. 0: quadratic
+    # offers only, and the model is laid out as without steps.
+    bid_segments: int = 0
 
     @property
     def n(self) -> int:
@@ -169,7 +174,10 @@ class Storage:
     """Batteries (the market's storage participants), one state of charge each:
     soc[k+1] = soc[k] + dT (eta_c P_ch - P_dis / eta_d), soc within [soc_min, soc_max], P_ch
     and P_dis within [0, their ratings] and never both at once (P_ch P_dis <= a tolerance),
-    Q within +- S where it has an inverter rating S ((P_dis - P_ch)^2 + Q^2 <= S^2), else 0."""
+    Q within +- S where it has an inverter rating S ((P_dis - P_ch)^2 + Q^2 <= S^2), else 0.
+    A measured state of charge outside [soc_min, soc_max] never makes a solve infeasible:
+    the limits are widened to what the battery can reach from it (``soc_bounds_mwh`` in
+    ``solver/formulation.py``)."""
 
     bus: np.ndarray
     soc_min_mwh: np.ndarray
@@ -230,14 +238,18 @@ class Network:
 
     def with_bid_generators(self, bus: np.ndarray, q_min_mvar: np.ndarray,
                             q_max_mvar: np.ndarray, s_max_mva: np.ndarray,
-                            ramp_mw_per_h: np.ndarray) -> Network:
+                            ramp_mw_per_h: np.ndarray, segments: int = 0) -> Network:
         """The network with a dispatchable generator appended for each market participant
         that is one (ids ``B0``, ``B1``, ...; ``bus``: bus indices): its P limits and its
         cost come with each run's offers (``EmpcInputs.gen_offers``, column j for the j-th),
-        its Q limits, inverter rating (inf: none) and ramp limit (inf: none) are its own."""
+        its Q limits, inverter rating (inf: none) and ramp limit (inf: none) are its own.
+        ``segments`` = K > 0: an offer may also be up to K price-quantity steps
+        (``GeneratorOffers.seg_mw``, ``seg_price_usd_per_mwh``; ``Generators.bid_segments``)."""
         from dataclasses import replace
 
         g, m = self.gens, len(bus)
+        if segments < 0:
+            raise ValueError(f"segments = {segments}: a count of steps, >= 0")
         if m == 0:
             return self
 
@@ -259,7 +271,8 @@ class Network:
             qc0=None if q_cost is None else q_cost[2],
             bid=np.r_[np.full(g.n, -1) if g.bid is None else g.bid, np.arange(m)],
             s_max_mva=np.r_[np.full(g.n, np.inf) if g.s_max_mva is None else g.s_max_mva,
-                            np.asarray(s_max_mva, float)]))
+                            np.asarray(s_max_mva, float)],
+            bid_segments=int(segments)))
 
     def with_areas(self, area: np.ndarray) -> Network:
         """The same network with another area map (one entry per bus)."""

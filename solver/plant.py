@@ -2,7 +2,8 @@
 
 The realized demand and solar differ from the forecasts by a seeded relative error. Each
 MPC step the plant applies the first interval of the plan (generator set-points, |V| at the
-generator buses, cleared virtual generation, the bus energy-state schedule), solves an AC
+generator buses, cleared virtual generation, the bus energy-state schedule, the batteries'
+charge and discharge), solves an AC
 power flow (Newton) at the realized injections, and returns what a SCADA system would
 measure. The slack (the substation) takes up the forecast error. With zero error the power
 flow reproduces the optimizer's first interval.
@@ -10,7 +11,7 @@ flow reproduces the optimizer's first interval.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -58,6 +59,9 @@ class Measurement:
     voltage_violation_pu: float = 0.0
     q_violation_mvar: float = 0.0
     flow_violation_mva: float = 0.0
+    # (n_storage,) the batteries' states of charge at the end of the interval (MWh): their
+    # charge and discharge applied as planned
+    storage_soc_mwh: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def loss_pct(self) -> float:
@@ -95,17 +99,27 @@ class Plant:
         np.add.at(p_fix, d.bus, pvg)
         np.add.at(q_fix, d.bus, d.tan_phi * pvg)
         p_fix -= charge_mw
+        st, soc = net.storage, np.zeros(0)
+        if st is not None and plan.storage_charge_mw.size:  # batteries: as planned
+            np.add.at(p_fix, st.bus, plan.storage_discharge_mw[0] - plan.storage_charge_mw[0])
+            np.add.at(q_fix, st.bus, plan.storage_q_mvar[0])
+            soc = plan.storage_soc_mwh[1]
         p_gen, q_gen = np.zeros(n), np.zeros(n)
         np.add.at(p_gen, g.bus, plan.pg_mw[0])
         np.add.at(q_gen, g.bus, plan.qg_mvar[0])
-        pv = np.setdiff1d(np.unique(g.bus), net.refs)
+        # Voltage-controlled: the buses of generators that run (a participant generator off,
+        # P = Q = 0 without an offer, holds no voltage).
+        off = np.zeros(g.n, bool)
+        off[g.bidding] = (np.abs(plan.pg_mw[0][g.bidding]) + np.abs(plan.qg_mvar[0][g.bidding])
+                          ) < 1e-9
+        pv = np.setdiff1d(np.unique(g.bus[~off]), net.refs)
         vm_set = plan.vm_pu[0].copy()
         pf = solve_power_flow(net, p_fix + p_gen, q_fix + q_gen, vm_set, pv, plan.va_deg[0])
         # Generators: set-points as planned; the slack's P and every generator bus's Q are
         # what the power flow needs, shared out in proportion to the plan (equally if 0).
         pg, qg = plan.pg_mw[0].copy(), plan.qg_mvar[0].copy()
-        for bus in np.unique(g.bus):
-            at = np.flatnonzero(g.bus == bus)
+        for bus in np.unique(g.bus[~off]):
+            at = np.flatnonzero((g.bus == bus) & ~off)
             q_need = pf.q_inj_mvar[bus] - q_fix[bus]
             qg[at] = _share(q_need, plan.qg_mvar[0][at])
             if bus in net.refs:
@@ -141,6 +155,7 @@ class Plant:
             voltage_violation_pu=float(max(v_viol.max(initial=0.0), 0.0)),
             q_violation_mvar=float(max(q_viol.max(initial=0.0), 0.0)),
             flow_violation_mva=float(max(f_viol.max(initial=0.0), 0.0)),
+            storage_soc_mwh=soc,
         )
 
 

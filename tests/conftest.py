@@ -249,7 +249,8 @@ def default_bounds() -> Any:
     from app.market.bounds import Bounds
 
     return Bounds(offer_floor_usd_per_mwh=-150.0, offer_cap_usd_per_mwh=2000.0,
-                  p_flex_factor=1.5, wholesale_floor_usd_per_mwh=-1000.0,
+                  p_flex_factor=1.5, device_rating_factor=1.0,
+                  wholesale_floor_usd_per_mwh=-1000.0,
                   wholesale_cap_usd_per_mwh=10000.0, participant_forecast_factor=3.0,
                   operator_forecast_factor=10.0, measurement_tolerance=0.1,
                   max_ahead=timedelta(days=7))

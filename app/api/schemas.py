@@ -160,14 +160,61 @@ class ClientSecretOut(BaseModel):
 # ------------------------------------------------------------------------ participants
 
 
-class ParticipantIn(Strict):
+def _rating(description: str, unit_example: float | None = None) -> Any:
+    return Field(None, description=description,
+                 examples=[] if unit_example is None else [unit_example])
+
+
+class Ratings(BaseModel):
+    """A generator's or a battery's ratings (null for the other kinds)."""
+
+    # A generator's
+    p_min_mw: Finite | None = _rating("A generator's least output while it offers, MW "
+                                      "(default 0; no unit commitment: without an offer it "
+                                      "is off)", 0.0)
+    p_max_mw: Finite | None = _rating("A generator's most output, MW (required for one)", 0.3)
+    q_min_mvar: Finite | None = _rating("A generator's least reactive power, Mvar (default "
+                                        "0)", -0.1)
+    q_max_mvar: Finite | None = _rating("A generator's most reactive power, Mvar (default "
+                                        "0)", 0.1)
+    ramp_mw_per_h: Finite | None = _rating("A generator's ramp limit up and down, MW/h (null: "
+                                           "none)", 3.0)
+    s_max_mva: Finite | None = _rating("A generator's or a battery's inverter rating: P^2 + "
+                                       "Q^2 <= S^2, MVA (null: none; a battery without one "
+                                       "has no reactive power)", 0.3)
+    # A battery's
+    energy_mwh: Finite | None = _rating("A battery's capacity, MWh (required for one)", 0.5)
+    soc_min_mwh: Finite | None = _rating("Its least state of charge, MWh (default 0)", 0.05)
+    soc_max_mwh: Finite | None = _rating("Its most state of charge, MWh (default "
+                                         "energy_mwh)", 0.5)
+    charge_mw: Finite | None = _rating("Its most charging power, MW (required)", 0.25)
+    discharge_mw: Finite | None = _rating("Its most discharging power, MW (required)", 0.25)
+    charge_efficiency: Finite | None = _rating("eta_c in (0, 1] (required)", 0.95)
+    discharge_efficiency: Finite | None = _rating("eta_d in (0, 1] (required)", 0.95)
+    soc_initial_mwh: Finite | None = _rating("Its state of charge until the first "
+                                             "measurement, MWh (default: the middle of "
+                                             "soc_min_mwh .. soc_max_mwh)", 0.25)
+
+
+RATING_FIELDS = tuple(Ratings.model_fields)
+
+
+class ParticipantIn(Ratings):
     name: str = Field(min_length=1, max_length=200, pattern=r"^[^\x00-\x1f\x7f]+$",
                       examples=["Lebanon High School"], description="No control characters")
-    bus: BodyId = Field(description="The case's bus number; it must have load", examples=[2])
+    bus: BodyId = Field(description="The case's bus number: a flexible load's must have "
+                        "load; a generator's or a battery's is any bus but the substation's",
+                        examples=[2])
     kind: ParticipantKind = ParticipantKind.FLEXIBLE_LOAD
 
     model_config = ConfigDict(extra="forbid", json_schema_extra={
-        "examples": [{"name": "Lebanon High School", "bus": 2, "kind": "flexible_load"}]})
+        "examples": [{"name": "Lebanon High School", "bus": 2, "kind": "flexible_load"},
+                     {"name": "Co-op battery", "bus": 9, "kind": "storage",
+                      "energy_mwh": 0.5, "charge_mw": 0.25, "discharge_mw": 0.25,
+                      "charge_efficiency": 0.95, "discharge_efficiency": 0.95,
+                      "soc_min_mwh": 0.05},
+                     {"name": "Hospital CHP", "bus": 7, "kind": "generator", "p_min_mw": 0.05,
+                      "p_max_mw": 0.3, "q_min_mvar": -0.1, "q_max_mvar": 0.15}]})
 
 
 _PARTICIPANT = {"id": 3, "name": "Lebanon High School", "bus": 6, "kind": "flexible_load",
@@ -175,7 +222,7 @@ _PARTICIPANT = {"id": 3, "name": "Lebanon High School", "bus": 6, "kind": "flexi
                 "created_at": "2026-07-15T14:40:12Z", "disabled_at": None}
 
 
-class ParticipantOut(BaseModel):
+class ParticipantOut(Ratings):
     id: int
     name: str
     bus: int
@@ -255,10 +302,18 @@ _STEP_BID_EXAMPLE = {"interval_start": "2026-07-15T15:00:00Z", "segments": [
     {"mw": 0.03, "usd_per_mwh": 40.0}, {"mw": 0.02, "usd_per_mwh": 65.0}]}
 
 
+_GENERATOR_BID_EXAMPLE = {"interval_start": "2026-07-15T15:00:00Z", "a_usd_per_mw2h": 30.0,
+                          "b_usd_per_mwh": 55.0, "c_usd_per_h": 2.0, "p_max_mw": 0.25}
+_STORAGE_BID_EXAMPLE = {"standing": True, "b_usd_per_mwh": 4.0}
+
+
 class BidIn(Strict):
-    """One bid, for one interval or standing (every interval without one): either the
-    virtual-generation cost A P^2 + B P + C ($/h, P in MW) and the most the participant gives
-    up (all four fields), or up to 10 price-quantity steps (``segments``), not both."""
+    """One bid, for one interval or standing (every interval without one), in the form of
+    the participant's kind. A flexible load: the virtual-generation cost A P^2 + B P + C ($/h,
+    P in MW) and the most it gives up (all four fields), or up to 10 price-quantity steps
+    (``segments``), not both. A generator: its cost of producing P (A, B, C) or steps it sells,
+    optionally derated by ``p_max_mw``. A battery: its wear ``b_usd_per_mwh`` and optionally
+    ``soc_target_mwh``."""
 
     interval_start: IntervalStart | None = Field(
         None, description="The interval (UTC, on the 5-minute grid); omit with standing=true")
@@ -273,11 +328,19 @@ class BidIn(Strict):
         None, description="The most it gives up in the interval, MW; a quadratic bid's")
     segments: list[BidStep] | None = Field(
         None, min_length=1, max_length=MAX_STEPS, description="A step bid instead of the "
-        "quadratic fields: it gives up step j's MW once the price reaches step j's price; "
-        "the steps' MW together are what it offers")
+        "quadratic fields: a flexible load gives up step j's MW once the price reaches step "
+        "j's price (the steps' MW together are what it offers); a generator sells step j at "
+        "or above its price")
+    p_max_mw: NonNegative | None = Field(
+        None, description="A generator's derate for the interval: at most this much, MW "
+        "(within its p_min_mw .. p_max_mw)")
+    soc_target_mwh: NonNegative | None = Field(
+        None, description="A battery's: its state of charge at the interval's end at least "
+        "this, MWh (as far as its ratings reach from its measured state)")
 
     model_config = ConfigDict(extra="forbid", json_schema_extra={
-        "examples": [_BID_EXAMPLE, _STEP_BID_EXAMPLE]})
+        "examples": [_BID_EXAMPLE, _STEP_BID_EXAMPLE, _GENERATOR_BID_EXAMPLE,
+                     _STORAGE_BID_EXAMPLE]})
 
 
 class BidBatchIn(Strict):
@@ -300,6 +363,8 @@ class BidOut(BaseModel):
     p_flex_mw: float | None
     segments: list[BidStep] | None = Field(None, description="A step bid's steps (null: a "
                                            "quadratic bid)")
+    p_max_mw: float | None = Field(None, description="A generator's derate (null: none)")
+    soc_target_mwh: float | None = Field(None, description="A battery's target (null: none)")
     status: Literal["active", "replaced", "withdrawn"]
     created_at: datetime
     replaced_by: int | None = None
@@ -403,13 +468,21 @@ class GeneratorStateIn(Strict):
     p_mw: Finite
 
 
+class StorageStateIn(Strict):
+    participant_id: BodyId = Field(description="A storage participant of this feeder")
+    soc_mwh: Finite = Field(description="Its state of charge, MWh", examples=[0.31])
+
+
 class MeasurementIn(Strict):
     """The feeder's state at the end of interval ``interval_start`` (every bus, every
-    generator)."""
+    generator of the feeder's own; any batteries')."""
 
     interval_start: IntervalStart
     buses: list[BusStateIn] = Field(min_length=1)
     generators: list[GeneratorStateIn] = Field(min_length=1)
+    storage: list[StorageStateIn] = Field(
+        [], description="Batteries' measured states of charge (optional: a battery without "
+        "one keeps its state carried through the binding plans)")
 
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
         {"interval_start": "2026-07-15T14:55:00Z",
@@ -424,6 +497,8 @@ class MeasurementOut(BaseModel):
     energy_state_pu_h: dict[str, float] = Field(description="Per bus (the bus number as "
                                                  "a string)")
     generator_p_mw: dict[str, float] = Field(description="Per generator")
+    storage_soc_mwh: dict[str, float] = Field(
+        {}, description="Per storage participant (its id as a string), MWh")
     created_at: datetime
 
     model_config = _examples({
@@ -603,7 +678,9 @@ _PARTICIPANT_DISPATCH = {"participant_id": 3, "kind": "flexible_load", "bus": 6,
 
 class ParticipantDispatchOut(BaseModel):
     """One participant's cleared response in an interval, with the quantities of its kind
-    (a flexible load's: its virtual generation and what it offered)."""
+    (null for the others): a flexible load's virtual generation and what it offered; a
+    generator's P and Q and what it offered; a battery's charge, discharge, Q, its net P
+    (discharge - charge) and its state of charge at the interval's end."""
 
     participant_id: int
     kind: ParticipantKind
@@ -612,9 +689,19 @@ class ParticipantDispatchOut(BaseModel):
     virtual_generation_mw: float | None = Field(
         description="A flexible load's cleared virtual generation (demand given up), MW")
     offered_mw: float | None = Field(
-        description="A flexible load's offer after the bus's share, MW")
+        description="What a flexible load (after the bus's share) or a generator offered, MW")
+    p_mw: float | None = Field(None, description="A generator's output, a battery's "
+                               "discharge - charge, MW")
+    q_mvar: float | None = Field(None, description="A generator's or a battery's Q, Mvar")
+    charge_mw: float | None = Field(None, description="A battery's charging, MW")
+    discharge_mw: float | None = Field(None, description="A battery's discharging, MW")
+    soc_mwh: float | None = Field(None, description="A battery's state of charge at the "
+                                  "interval's end, MWh")
 
-    model_config = _examples(_PARTICIPANT_DISPATCH)
+    model_config = _examples(_PARTICIPANT_DISPATCH, {
+        "participant_id": 8, "kind": "storage", "bus": 9, "lmp_usd_per_mwh": 71.2,
+        "virtual_generation_mw": None, "offered_mw": None, "p_mw": 0.25, "q_mvar": 0.0,
+        "charge_mw": 0.0, "discharge_mw": 0.25, "soc_mwh": 0.2281})
 
 
 class DispatchOut(BaseModel):
@@ -645,23 +732,31 @@ class SettlementIntervalOut(BaseModel):
     run_id: int
     bid_id: int | None
     lmp_usd_per_mwh: float
-    virtual_generation_mw: float
-    payment_usd: Amount = Field(description="LMP x VG x 5/60 h, unrounded")
-    cost_usd: Amount = Field(description="The bid's A VG^2 + B VG + C, x 5/60 h")
+    virtual_generation_mw: float = Field(description="A flexible load's (0 for the others)")
+    p_out_mw: float = Field(0.0, description="What it sold: virtual generation, a "
+                            "generator's output, a battery's discharge, MW")
+    p_in_mw: float = Field(0.0, description="What it bought: a battery's charge, MW")
+    payment_usd: Amount = Field(description="LMP x (P_out - P_in) x 5/60 h, unrounded "
+                                "(negative: the participant pays)")
+    cost_usd: Amount = Field(description="Its bid's cost of P_out x 5/60 h: A P^2 + B P + C "
+                             "(steps: the area under them), a battery's wear B x P_out")
     surplus_usd: Amount
 
     model_config = _examples({
         "interval_start": _T0, "interval_start_local": _T0_LOCAL, "run_id": 12, "bid_id": 17,
-        "lmp_usd_per_mwh": 62.108, "virtual_generation_mw": 0.065,
-        "payment_usd": "0.336418333333", "cost_usd": "0.226662819444",
+        "lmp_usd_per_mwh": 62.108, "virtual_generation_mw": 0.065, "p_out_mw": 0.065,
+        "p_in_mw": 0.0, "payment_usd": "0.336418333333", "cost_usd": "0.226662819444",
         "surplus_usd": "0.109755513889"})
 
 
 class ParticipantStatementOut(BaseModel):
     participant_id: int
     name: str
+    kind: ParticipantKind = ParticipantKind.FLEXIBLE_LOAD
     intervals: list[SettlementIntervalOut]
     virtual_generation_mwh: Amount
+    energy_out_mwh: Amount = Field(Decimal(0), description="What it sold over the day, MWh")
+    energy_in_mwh: Amount = Field(Decimal(0), description="What it bought over the day, MWh")
     payment_usd: Amount = Field(description="Day total, rounded to the cent")
     cost_usd: Amount
     surplus_usd: Amount
@@ -684,9 +779,11 @@ class StatementOut(BaseModel):
             "participant_id": 3, "name": "Lebanon High School", "intervals": [{
                 "interval_start": _T0, "interval_start_local": _T0_LOCAL, "run_id": 12,
                 "bid_id": 17, "lmp_usd_per_mwh": 62.108, "virtual_generation_mw": 0.065,
-                "payment_usd": "0.336418333333", "cost_usd": "0.226662819444",
-                "surplus_usd": "0.109755513889"}],
-            "virtual_generation_mwh": "0.005416666667", "payment_usd": "0.34",
+                "p_out_mw": 0.065, "p_in_mw": 0.0, "payment_usd": "0.336418333333",
+                "cost_usd": "0.226662819444", "surplus_usd": "0.109755513889"}],
+            "kind": "flexible_load", "virtual_generation_mwh": "0.005416666667",
+            "energy_out_mwh": "0.005416666667", "energy_in_mwh": "0.000000000000",
+            "payment_usd": "0.34",
             "cost_usd": "0.23", "surplus_usd": "0.11"}],
         "payment_usd": "0.34", "cost_usd": "0.23", "surplus_usd": "0.11"})
 

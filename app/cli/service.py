@@ -328,10 +328,14 @@ def demo(
     date: Annotated[str, typer.Option(help="The replayed day")] = "2026-07-15",
     hold: Annotated[bool, typer.Option("--hold", help="Then keep the market going (its "
                                        "dashboard open) until Ctrl-C")] = False,
+    paper: Annotated[bool, typer.Option("--paper", help="The paper's seven flexible loads "
+                                        "alone (no battery, no generator): the market "
+                                        "then clears what dempc simulate does")] = False,
 ) -> None:
     """The market running by itself on the shipped day: the service on a replay clock and
-    simulated devices (7 participants, an operator feed, a field simulator) that speak HTTP
-    only. Prints one line per cleared interval, the dashboard's address and a summary."""
+    simulated devices (7 flexible loads, a battery and a generator, an operator feed, a
+    field simulator) that speak HTTP only. Prints one line per cleared interval, the
+    dashboard's address and a summary."""
     from app.demo import run_demo
 
     if intervals < 1:
@@ -342,7 +346,8 @@ def demo(
     _check_market(settings_from_env(database_url="sqlite://", feeder="lebanon13",
                             operator_client_id=None, operator_client_secret=None))
     try:
-        summary = run_demo(intervals, start, speed, date, out=typer.echo, hold=hold)
+        summary = run_demo(intervals, start, speed, date, out=typer.echo, hold=hold,
+                           paper=paper)
     except RuntimeError as exc:
         fail(str(exc), 1)
     if summary["succeeded"] < summary["intervals"]:

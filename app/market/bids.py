@@ -1,8 +1,11 @@
 """Bids: accepted while the interval's gate is open; a later bid for the same interval (or a
 new standing bid) replaces the earlier one; a batch is all-or-nothing; a bid is withdrawn
 only before its gate. A bid is a quadratic cost (A P^2 + B P + C up to ``p_flex_mw``) or up
-to ``MAX_STEPS`` price-quantity steps, not both. The bid a run uses: the one for the
-interval active when the run started, else the participant's standing bid, else no offer."""
+to ``MAX_STEPS`` price-quantity steps, not both; a generator's is its cost of producing (A,
+B, C, or steps it sells at or above their prices), optionally derated by ``p_max_mw``; a
+battery's is its wear B (the cost of a MWh discharged) and optionally a state of charge to
+hold at the interval's end. The bid a run uses: the one for the interval active when the run
+started, else the participant's standing bid, else no offer."""
 
 from __future__ import annotations
 
@@ -16,8 +19,18 @@ from sqlalchemy.orm import Session
 
 from app.auth import Principal
 from app.clock import iso
+from app.enums import ParticipantKind
 from app.feeder import Feeder
-from app.market.bounds import Bounds, check_ahead, check_bid, check_steps
+from app.market.bounds import (
+    Bounds,
+    check_ahead,
+    check_bid,
+    check_curve,
+    check_steps,
+    flexible_step_limit,
+    num,
+    within,
+)
 from app.market.errors import Conflict, Forbidden, GateClosed, Invalid, NotFound
 from app.market.gate import closed, gate_open
 from app.models import Bid, Participant
@@ -46,17 +59,91 @@ class BidIn:
     c_usd_per_h: float | None = None
     p_flex_mw: float | None = None
     segments: tuple[Step, ...] | None = None
+    p_max_mw: float | None = None  # a generator's derate for the interval
+    soc_target_mwh: float | None = None  # a battery's least state of charge at its end
 
 
-def _check_form(bounds: Bounds, feeder: Feeder, bus: int, b: BidIn, where: str) -> None:
+# The fields each kind's bid may have (a field of another kind's is refused).
+FIELDS = {
+    ParticipantKind.FLEXIBLE_LOAD: (*QUADRATIC, "segments"),
+    ParticipantKind.GENERATOR: ("a_usd_per_mw2h", "b_usd_per_mwh", "c_usd_per_h", "segments",
+                                "p_max_mw"),
+    ParticipantKind.STORAGE: ("b_usd_per_mwh", "soc_target_mwh"),
+}
+OPTIONAL = (*QUADRATIC, "segments", "p_max_mw", "soc_target_mwh")  # in the body's order
+
+
+def _check_form(bounds: Bounds, feeder: Feeder, p: Participant, b: BidIn, where: str) -> None:
+    """The form of the participant's kind, within the market's bounds."""
+    allowed = FIELDS[ParticipantKind(p.kind)]
+    for name in OPTIONAL:
+        if getattr(b, name) is not None and name not in allowed:
+            raise Invalid(f"{name}: a {p.kind} participant's bid has no {name} (its fields: "
+                          f"{', '.join(allowed)})", f"{where}/{name}")
+    if p.kind == ParticipantKind.GENERATOR:
+        _check_generator(bounds, p, b, where)
+    elif p.kind == ParticipantKind.STORAGE:
+        _check_storage(bounds, p, b, where)
+    else:
+        _check_flexible(bounds, feeder, p.bus, b, where)
+
+
+def _check_generator(bounds: Bounds, p: Participant, b: BidIn, where: str) -> None:
+    """A generator's cost of producing up to its p_max_mw (or the bid's derate)."""
+    assert p.p_max_mw is not None and p.p_min_mw is not None
+    if b.p_max_mw is not None:
+        within(b.p_max_mw, p.p_min_mw, p.p_max_mw, f"p_max_mw: the derate is within its "
+                f"p_min_mw and p_max_mw ({num(p.p_min_mw)} .. {num(p.p_max_mw)} MW):",
+                f"{where}/p_max_mw")
+    size = p.p_max_mw if b.p_max_mw is None else b.p_max_mw
+    quad = ("a_usd_per_mw2h", "b_usd_per_mwh", "c_usd_per_h")
+    if b.segments is not None:
+        given = [n for n in quad if getattr(b, n) is not None]
+        if given:
+            raise Invalid(f"segments: a step offer has no {given[0]} (an offer is quadratic "
+                          "or steps, not both)", f"{where}/segments")
+        steps = [(x.mw, x.usd_per_mwh) for x in b.segments]
+        check_steps(bounds, steps, where, MAX_STEPS, p.p_max_mw,
+                    f"at most the generator's p_max_mw ({num(p.p_max_mw)} MW);")
+        if sum(mw for mw, _ in steps) < p.p_min_mw:
+            raise Invalid(f"segments: the steps' MW together are below the generator's "
+                          f"p_min_mw ({num(p.p_min_mw)} MW): it could not run", f"{where}/segments")
+        return
+    missing = [n for n in quad if getattr(b, n) is None]
+    if missing:
+        raise Invalid(f"{missing[0]}: required for a generator's quadratic offer (or give "
+                      "segments instead)", f"{where}/{missing[0]}")
+    assert b.a_usd_per_mw2h is not None and b.b_usd_per_mwh is not None
+    assert b.c_usd_per_h is not None
+    check_curve(bounds, b.a_usd_per_mw2h, b.b_usd_per_mwh, b.c_usd_per_h, size, "p_max",
+                where)
+
+
+def _check_storage(bounds: Bounds, p: Participant, b: BidIn, where: str) -> None:
+    """A battery's wear (a MWh discharged costs it b) and its optional target."""
+    if b.b_usd_per_mwh is None:
+        raise Invalid("b_usd_per_mwh: required for a battery's bid (the cost of a MWh "
+                      "discharged, its wear; 0 for none)", f"{where}/b_usd_per_mwh")
+    within(b.b_usd_per_mwh, 0.0, bounds.offer_cap_usd_per_mwh, "b_usd_per_mwh: a battery's "
+            "wear is within [0, the offer cap] (DEMPC_OFFER_CAP_USD_PER_MWH);",
+            f"{where}/b_usd_per_mwh")
+    if b.soc_target_mwh is not None:
+        assert p.soc_min_mwh is not None and p.soc_max_mwh is not None
+        within(b.soc_target_mwh, p.soc_min_mwh, p.soc_max_mwh, "soc_target_mwh: within the "
+                f"battery's soc_min_mwh and soc_max_mwh ({num(p.soc_min_mwh)} .. "
+                f"{num(p.soc_max_mwh)} MWh):", f"{where}/soc_target_mwh")
+
+
+def _check_flexible(bounds: Bounds, feeder: Feeder, bus: int, b: BidIn, where: str) -> None:
     """One form or the other, each within the market's bounds."""
     given = [n for n in QUADRATIC if getattr(b, n) is not None]
     if b.segments is not None:
         if given:
             raise Invalid(f"segments: a step bid has no {given[0]} (a bid is quadratic or "
                           "steps, not both)", f"{where}/segments")
-        check_steps(bounds, feeder, bus, [(x.mw, x.usd_per_mwh) for x in b.segments], where,
-                    MAX_STEPS)
+        most, why = flexible_step_limit(bounds, feeder, bus)
+        check_steps(bounds, [(x.mw, x.usd_per_mwh) for x in b.segments], where, MAX_STEPS,
+                    most, why)
         return
     missing = [n for n in QUADRATIC if getattr(b, n) is None]
     if missing:
@@ -112,7 +199,7 @@ def submit(db: Session, feeder: Feeder, who: Principal, bids: list[BidIn], now: 
             raise Invalid(f"{what} appears twice in this batch (bids {seen[b.interval_start]} "
                           f"and {k})", f"{where}/interval_start")
         seen[b.interval_start] = k
-        _check_form(bounds, feeder, p.bus, b, where)
+        _check_form(bounds, feeder, p, b, where)
         if b.interval_start is not None:
             check_ahead(bounds, b.interval_start, now, f"{where}/interval_start")
         if b.interval_start in shut:
@@ -130,6 +217,7 @@ def submit(db: Session, feeder: Feeder, who: Principal, bids: list[BidIn], now: 
     out = [Bid(feeder_id=feeder.id, participant_id=p.id, interval_start=b.interval_start,
                a_usd_per_mw2h=b.a_usd_per_mw2h, b_usd_per_mwh=b.b_usd_per_mwh,
                c_usd_per_h=b.c_usd_per_h, p_flex_mw=b.p_flex_mw, created_at=now,
+               p_max_mw=b.p_max_mw, soc_target_mwh=b.soc_target_mwh,
                segments=None if b.segments is None else [
                    {"mw": x.mw, "usd_per_mwh": x.usd_per_mwh} for x in b.segments])
            for b in bids]

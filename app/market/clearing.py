@@ -16,7 +16,7 @@ import threading
 import time
 from dataclasses import dataclass
 from datetime import datetime, timedelta
-from typing import Any, NamedTuple
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -24,7 +24,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.auth import Principal
-from app.clock import INTERVAL, Clock, intervals, iso
+from app.clock import DT_H, INTERVAL, Clock, intervals, iso
 from app.enums import OPEN, PriceSource, RunStatus
 from app.feeder import Feeder
 from app.market import inputs as run_inputs
@@ -33,13 +33,15 @@ from app.market.audit import audit
 from app.market.bounds import Bounds, check_ahead
 from app.market.errors import Conflict, GateClosed, NotFound
 from app.market.gate import cancelled_runs, gate_open, next_open, run_for
+from app.market.inputs import FLEX, GEN, STORE, SolverKey, kind_of
 from app.market.participants import active
 from app.market.results import MAX_HORIZON
-from app.market.settlement import interval_amounts
+from app.market.settlement import interval_amounts, storage_amounts
 from app.market.state import suspended
 from app.models import (
     BusResult,
     ClearedVirtualGeneration,
+    DeviceResult,
     GeneratorResult,
     IntervalResult,
     Run,
@@ -66,14 +68,6 @@ class _Compiled:
     build_seconds: float
 
 
-class SolverKey(NamedTuple):
-    """What a compiled solver is built for: the participants' buses, in order, and the bid
-    steps each may have (0: quadratic bids only). A run with another key rebuilds it."""
-
-    buses: tuple[int, ...]
-    steps: int = 0
-
-
 class EngineBusy(Exception):
     """The solver was still busy with an earlier run when this one's time ran out."""
 
@@ -89,8 +83,10 @@ class ClearingEngine:
 
     def __init__(self, feeder: Feeder, method: str, horizon: int,
                  max_iter: int | None = None, check: bool = False,
-                 executor: str = "serial", ray_address: str | None = None) -> None:
+                 executor: str = "serial", ray_address: str | None = None,
+                 storage_value_usd_per_mwh: float | None = None) -> None:
         self.feeder, self.method, self.horizon, self.max_iter = feeder, method, horizon, max_iter
+        self.storage_value_usd_per_mwh = storage_value_usd_per_mwh  # None: the mean price
         self.check = check  # also solve centrally, to report ALADIN's deviation
         self.executor, self.ray_address = where_agents_run(executor, ray_address)
         if self.ray_address and method != "centralized":
@@ -130,8 +126,9 @@ class ClearingEngine:
                              max_iter=self.max_iter if method == self.method else None)
         self._compiled[method] = _Compiled(key, solver, time.perf_counter() - t0)
         self._prev.pop(method, None)
-        log.info("compiled the %s solver for %d participants (%d bid steps each) in %.2f s "
-                 "(area agents: %s)", method, len(key.buses), key.steps,
+        log.info("compiled the %s solver for %d flexible loads (%d bid steps each) and %d "
+                 "generators and batteries in %.2f s (area agents: %s)", method,
+                 len(key.buses), key.steps, len(key.devices),
                  self._compiled[method].build_seconds,
                  " at ".join(w for w in where if w) if method != "centralized" else "none")
         return solver, self._compiled[method].build_seconds
@@ -343,8 +340,8 @@ class _Started:
 
     @property
     def key(self) -> SolverKey:  # which compiled solver
-        return SolverKey(tuple(int(p["bus"]) for p in self.rec["participants"]),
-                         run_inputs.bid_steps(self.rec))
+        return run_inputs.solver_key(self.rec["participants"], run_inputs.bid_steps(self.rec),
+                                     run_inputs.generator_steps(self.rec))
 
 
 @dataclass
@@ -392,7 +389,7 @@ def _start(factory: sessionmaker[Session], engine: ClearingEngine, run_id: int, 
         run.status, run.started_at = RunStatus.RUNNING, now
         participants = active(db, engine.feeder)
         run.inputs = run_inputs.resolve(db, engine.feeder, participants, run.interval_start,
-                                        run.horizon, now)
+                                        run.horizon, now, engine.storage_value_usd_per_mwh)
         return _Started(run_id=run_id, t=run.interval_start, rec=run.inputs,
                         lead_s=run.settings.get("gate_lead_seconds", 60.0),
                         n_participants=len(participants))
@@ -526,6 +523,7 @@ def shift_previous_plan(db: Session, feeder: Feeder, run: Run, rec: dict[str, An
     if prev is None:
         return None
     bids = {(b["interval_start"], b["participant_id"]): b for b in rec["bids"]}
+    roster = {p["participant_id"]: p for p in rec["participants"]}
     for k, t in enumerate(intervals(t0, run.horizon)):
         tot = db.get(IntervalResult, (prev.id, t))
         if tot is None:
@@ -559,16 +557,69 @@ def shift_previous_plan(db: Session, feeder: Feeder, run: Run, rec: dict[str, An
                 lmp_usd_per_mwh=v.lmp_usd_per_mwh))
             if binding and bid["source"] != "none":
                 _settle(db, feeder, run, t, v.participant_id, bid, v.lmp_usd_per_mwh, vg)
+        for d in db.scalars(select(DeviceResult).where(DeviceResult.run_id == prev.id,
+                                                       DeviceResult.interval_start == t)):
+            bid = bids.get((iso(t), d.participant_id))
+            if bid is None:  # no longer a participant
+                continue
+            row = _shifted_device(d, bid, roster[d.participant_id], run.id, binding)
+            db.add(row)
+            if binding and bid["source"] != "none":
+                _settle_device(db, feeder, run, row, bid)
     return prev
+
+
+def _shifted_device(d: DeviceResult, bid: dict[str, Any], part: dict[str, Any], run_id: int,
+                    binding: bool) -> DeviceResult:
+    """An earlier plan's dispatch of a generator or a battery, as the fallback's: a
+    generator never above what it offers now (off without an offer), a battery idle without
+    a bid (its state of charge what the plan had before the interval: this row's less what
+    the plan moved in it)."""
+    row = DeviceResult(run_id=run_id, interval_start=d.interval_start,
+                       participant_id=d.participant_id, kind=d.kind, binding=binding,
+                       bus=d.bus, p_mw=d.p_mw, q_mvar=d.q_mvar, offered_mw=d.offered_mw,
+                       charge_mw=d.charge_mw, discharge_mw=d.discharge_mw, soc_mwh=d.soc_mwh,
+                       lmp_usd_per_mwh=d.lmp_usd_per_mwh)
+    if d.kind == GEN:
+        p = min(d.p_mw, float(bid["offered_mw"]))
+        row.q_mvar = d.q_mvar if p > 0 or bid["source"] != "none" else 0.0
+        row.p_mw, row.offered_mw = p, float(bid["offered_mw"])
+    elif bid["source"] == "none" and d.soc_mwh is not None:
+        r = part["ratings"]
+        moved = DT_H * (r["charge_efficiency"] * (d.charge_mw or 0.0)
+                        - (d.discharge_mw or 0.0) / r["discharge_efficiency"])
+        row.soc_mwh = d.soc_mwh - moved
+        row.p_mw = row.q_mvar = row.charge_mw = row.discharge_mw = 0.0
+    return row
 
 
 def _settle(db: Session, feeder: Feeder, run: Run, t: datetime, participant_id: int,
             bid: dict[str, Any], lmp: float, vg: float) -> None:
+    """A flexible load's or a generator's binding interval (``vg``: what it sold, its
+    virtual generation or its output)."""
     amt = interval_amounts(lmp, vg, bid["a_usd_per_mw2h"], bid["b_usd_per_mwh"],
                            bid["c_usd_per_h"], bid.get("segments"))
+    flexible = kind_of(bid) == FLEX
     db.add(Settlement(feeder_id=feeder.id, run_id=run.id, participant_id=participant_id,
                       interval_start=t, bid_id=bid["bid_id"], lmp_usd_per_mwh=lmp,
-                      virtual_generation_mw=vg, payment_usd=amt.payment_usd,
+                      virtual_generation_mw=vg if flexible else 0.0, p_out_mw=vg, p_in_mw=0.0,
+                      payment_usd=amt.payment_usd, cost_usd=amt.cost_usd,
+                      surplus_usd=amt.surplus_usd))
+
+
+def _settle_device(db: Session, feeder: Feeder, run: Run, d: DeviceResult,
+                   bid: dict[str, Any]) -> None:
+    """A generator's or a battery's binding interval, from its dispatch."""
+    if d.kind == GEN:
+        _settle(db, feeder, run, d.interval_start, d.participant_id, bid, d.lmp_usd_per_mwh,
+                d.p_mw)
+        return
+    ch, dis = d.charge_mw or 0.0, d.discharge_mw or 0.0
+    amt = storage_amounts(d.lmp_usd_per_mwh, ch, dis, bid["b_usd_per_mwh"])
+    db.add(Settlement(feeder_id=feeder.id, run_id=run.id, participant_id=d.participant_id,
+                      interval_start=d.interval_start, bid_id=bid["bid_id"],
+                      lmp_usd_per_mwh=d.lmp_usd_per_mwh, virtual_generation_mw=0.0,
+                      p_out_mw=dis, p_in_mw=ch, payment_usd=amt.payment_usd,
                       cost_usd=amt.cost_usd, surplus_usd=amt.surplus_usd))
 
 
@@ -578,7 +629,9 @@ def _finite(x: float) -> float | None:
 
 def persist_results(db: Session, feeder: Feeder, run: Run, rec: dict[str, Any], net: Network,
                     res: EmpcResult) -> None:
-    """Dispatch, LMPs, cleared virtual generation per interval; settlements for t."""
+    """Dispatch, LMPs, cleared virtual generation and the generators' and batteries'
+    dispatch per interval (the case's own generators only in GeneratorResult); settlements
+    for t."""
     ts = intervals(run.interval_start, run.horizon)
     bus_ids = [int(b) for b in net.buses.ids]
     g = net.gens
@@ -592,14 +645,15 @@ def persist_results(db: Session, feeder: Feeder, run: Run, rec: dict[str, Any], 
                              lmp_usd_per_mwh=float(res.lmp_usd_per_mwh[k, j]),
                              lmp_q_usd_per_mvarh=float(res.lmp_q_usd_per_mvarh[k, j]),
                              energy_state_pu_h=float(res.x_pu_h[k + 1, j])))
-        for j, gid in enumerate(g.ids):
+        for j, gid in enumerate(g.ids[:g.n - g.bidding.size]):
             db.add(GeneratorResult(run_id=run.id, interval_start=t, generator=gid,
                                    bus=bus_ids[int(g.bus[j])], binding=binding,
                                    pg_mw=float(res.pg_mw[k, j]), qg_mvar=float(res.qg_mvar[k, j])))
         db.add(IntervalResult(run_id=run.id, interval_start=t, binding=binding,
                               losses_mw=float(res.losses_mw[k]), demand_mw=float(res.demand_mw[k]),
                               virtual_generation_mw=float(res.pvg_mw[k].sum())))
-        for j, p in enumerate(parts):
+        flex = [p for p in parts if kind_of(p) == FLEX]
+        for j, p in enumerate(flex):
             bid = bids[(iso(t), p["participant_id"])]
             lmp = float(res.lmp_usd_per_mwh[k, bus_ids.index(p["bus"])])
             vg = float(res.pvg_mw[k, j])
@@ -609,3 +663,37 @@ def persist_results(db: Session, feeder: Feeder, run: Run, rec: dict[str, Any], 
                 offered_mw=float(bid["offered_mw"]), lmp_usd_per_mwh=lmp))
             if binding and bid["source"] != "none":
                 _settle(db, feeder, run, t, p["participant_id"], bid, lmp, vg)
+        for d in device_rows(parts, res, net, k, t, run.id, bids):
+            db.add(d)
+            bid = bids[(iso(t), d.participant_id)]
+            if binding and bid["source"] != "none":
+                _settle_device(db, feeder, run, d, bid)
+
+
+def device_rows(parts: list[dict[str, Any]], res: EmpcResult, net: Network, k: int,
+                t: datetime, run_id: int, bids: dict[tuple[str, int], dict[str, Any]]
+                ) -> list[DeviceResult]:
+    """The generators' and batteries' dispatch in interval k of a result: a generator's P
+    and Q (its column after the case's generators), a battery's charge, discharge, Q and
+    its state of charge at the interval's end."""
+    bus_ids = [int(b) for b in net.buses.ids]
+    n_case = net.gens.n - net.gens.bidding.size
+    rows = []
+    gens = [p for p in parts if kind_of(p) == GEN]
+    for j, p in enumerate(gens):
+        bid = bids[(iso(t), p["participant_id"])]
+        rows.append(DeviceResult(
+            run_id=run_id, interval_start=t, participant_id=p["participant_id"], kind=GEN,
+            binding=k == 0, bus=p["bus"], p_mw=float(res.pg_mw[k, n_case + j]),
+            q_mvar=float(res.qg_mvar[k, n_case + j]), offered_mw=float(bid["offered_mw"]),
+            lmp_usd_per_mwh=float(res.lmp_usd_per_mwh[k, bus_ids.index(p["bus"])])))
+    stores = [p for p in parts if kind_of(p) == STORE]
+    for j, p in enumerate(stores):
+        ch, dis = float(res.storage_charge_mw[k, j]), float(res.storage_discharge_mw[k, j])
+        rows.append(DeviceResult(
+            run_id=run_id, interval_start=t, participant_id=p["participant_id"], kind=STORE,
+            binding=k == 0, bus=p["bus"], p_mw=dis - ch,
+            q_mvar=float(res.storage_q_mvar[k, j]),
+            charge_mw=ch, discharge_mw=dis, soc_mwh=float(res.storage_soc_mwh[k + 1, j]),
+            lmp_usd_per_mwh=float(res.lmp_usd_per_mwh[k, bus_ids.index(p["bus"])])))
+    return rows

@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session
 
 from app.auth import Principal
 from app.clock import INTERVAL, iso
+from app.enums import ParticipantKind
 from app.feeder import Feeder
 from app.market.audit import audit
 from app.market.bounds import (
@@ -18,6 +19,7 @@ from app.market.bounds import (
     check_ahead,
     check_forecast,
     check_measurement,
+    check_soc,
     check_wholesale_price,
 )
 from app.market.errors import Conflict, Forbidden, Invalid, NotFound
@@ -113,11 +115,20 @@ def post_prices(db: Session, feeder: Feeder, who: Principal,
 
 def post_measurement(db: Session, feeder: Feeder, who: Principal, t: datetime,
                      energy: dict[int, float], gen_p: dict[str, float], now: datetime,
-                     bounds: Bounds) -> Measurement:
+                     bounds: Bounds, soc: dict[int, float] | None = None) -> Measurement:
     """The state at the end of interval t: every bus's energy state, every generator's P,
-    of an interval that ended within the last day and within the elements' limits plus the
+    and any batteries' states of charge (``soc``: storage participant id -> MWh), of an
+    interval that ended within the last day and within the elements' limits plus the
     tolerance; audited."""
     check_measurement(bounds, feeder, t, energy, gen_p, now)
+    soc = soc or {}
+    for k, (pid, v) in enumerate(soc.items()):
+        p = db.get(Participant, pid)
+        if p is None or p.feeder_id != feeder.id or p.kind != ParticipantKind.STORAGE:
+            raise Invalid(f"participant {pid} is not a storage participant of feeder "
+                          f"{feeder.id}", f"/storage/{k}/participant_id")
+        assert p.energy_mwh is not None
+        check_soc(v, p.energy_mwh, f"/storage/{k}/soc_mwh")
     buses, gens = feeder.bus_ids, list(feeder.net.gens.ids)
     for k, b in enumerate(energy):
         if b not in buses:
@@ -135,7 +146,9 @@ def post_measurement(db: Session, feeder: Feeder, who: Principal, t: datetime,
                       "/generators")
     m = Measurement(feeder_id=feeder.id, interval_start=t,
                     energy_state_pu_h={str(b): float(energy[b]) for b in buses},
-                    generator_p_mw={g: float(gen_p[g]) for g in gens}, created_at=now)
+                    generator_p_mw={g: float(gen_p[g]) for g in gens},
+                    storage_soc_mwh={str(p): float(v) for p, v in soc.items()} or None,
+                    created_at=now)
     db.add(m)
     db.flush()
     audit(db, who, "measurement.post", f"measurement/{m.id}", now,

@@ -7,29 +7,37 @@
 - the wholesale price: posted; else the shipped profile; else persistence; else the case's;
 - each participant's bid: the one for the interval active when the run started; else its
   standing bid then; else no offer.
-  It may give up at most min(p_flex_mw, its share of the bus's forecast load), the share in
-  proportion to the offers of the participants at that bus;
+  A flexible load may give up at most min(p_flex_mw, its share of the bus's forecast load),
+  the share in proportion to the offers of the participants at that bus; a generator
+  without an offer is off, a battery without one idle;
 - the measured state at the start of t: the latest measurement carried forward through the
-  binding plans of the runs since; without one, the last run's plan; else zero.
+  binding plans of the runs since; without one, the last run's plan; else zero (a battery:
+  its ``soc_initial_mwh``);
+- what a MWh left in a battery at the horizon's end is worth: DEMPC_STORAGE_VALUE_USD_PER_MWH,
+  else the mean wholesale price of the horizon (none where the last interval has a target).
 The record is plain JSON, stored with the run, so ``to_empc`` (a rerun) rebuilds exactly the
 same problem.
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
 from datetime import datetime
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from sqlalchemy import or_, select
 from sqlalchemy.orm import Session
 
 from app.clock import DT_H, INTERVAL, intervals, iso
-from app.enums import RunStatus
+from app.enums import ParticipantKind, RunStatus
 from app.feeder import Feeder
 from app.market.bids import MAX_STEPS, bid_for, steps_of, taken
+from app.market.participants import ratings
 from app.models import (
+    Bid,
     BusResult,
+    DeviceResult,
     Forecast,
     GeneratorResult,
     Measurement,
@@ -37,8 +45,29 @@ from app.models import (
     Run,
     WholesalePrice,
 )
-from solver.inputs import EmpcInputs
-from solver.network import Network
+from solver.inputs import EmpcInputs, GeneratorOffers, StorageInputs
+from solver.network import Network, Storage
+
+FLEX, GEN, STORE = (ParticipantKind.FLEXIBLE_LOAD, ParticipantKind.GENERATOR,
+                    ParticipantKind.STORAGE)
+
+
+def kind_of(rec: dict[str, Any]) -> ParticipantKind:
+    """A record's participant's (or bid's) kind (records before generators and batteries
+    have none: a flexible load)."""
+    return ParticipantKind(rec.get("kind", FLEX))
+
+
+class SolverKey(NamedTuple):
+    """What a compiled solver is built for: the flexible loads' buses, in order, and the bid
+    steps each may have (0: quadratic bids only); the generators and batteries with their
+    ratings, in order, and the steps a generator's offer may have. A run with another key
+    rebuilds it."""
+
+    buses: tuple[int, ...]
+    steps: int = 0
+    devices: tuple[tuple[Any, ...], ...] = ()
+    gen_steps: int = 0
 
 
 def _parse(t: str) -> datetime:
@@ -128,22 +157,25 @@ def _bids(db: Session, participants: list[Participant], t: datetime, as_of: date
     for p in participants:
         b = bid_for(db, p.id, t, as_of)
         rec: dict[str, Any] = {"interval_start": iso(t), "participant_id": p.id, "bus": p.bus}
-        if b is None:
-            rec |= {"bid_id": None, "source": "none", "a_usd_per_mw2h": 0.0,
-                    "b_usd_per_mwh": 0.0, "c_usd_per_h": 0.0, "p_flex_mw": 0.0,
-                    "segments": None}
+        if p.kind != FLEX:
+            recs.append(_device_bid(rec | {"kind": p.kind}, p, b))
+        elif b is None:
+            recs.append(rec | {"bid_id": None, "source": "none", "a_usd_per_mw2h": 0.0,
+                               "b_usd_per_mwh": 0.0, "c_usd_per_h": 0.0, "p_flex_mw": 0.0,
+                               "segments": None})
         else:
             steps = steps_of(b)
-            rec |= {"bid_id": b.id, "source": "standing" if b.interval_start is None
-                    else "interval", "a_usd_per_mw2h": b.a_usd_per_mw2h,
-                    "b_usd_per_mwh": b.b_usd_per_mwh, "c_usd_per_h": b.c_usd_per_h,
-                    "p_flex_mw": b.p_flex_mw if steps is None else sum(x.mw for x in steps),
-                    "segments": None if steps is None else [
-                        {"mw": x.mw, "usd_per_mwh": x.usd_per_mwh} for x in steps]}
-        recs.append(rec)
-    # Participants at one bus share its forecast load in proportion to their offers.
-    for bus in {r["bus"] for r in recs}:
-        at = [r for r in recs if r["bus"] == bus]
+            recs.append(rec | {
+                "bid_id": b.id, "source": "standing" if b.interval_start is None
+                else "interval", "a_usd_per_mw2h": b.a_usd_per_mw2h,
+                "b_usd_per_mwh": b.b_usd_per_mwh, "c_usd_per_h": b.c_usd_per_h,
+                "p_flex_mw": b.p_flex_mw if steps is None else sum(x.mw for x in steps),
+                "segments": None if steps is None else [
+                    {"mw": x.mw, "usd_per_mwh": x.usd_per_mwh} for x in steps]})
+    # Flexible loads at one bus share its forecast load in proportion to their offers.
+    flex = [r for r in recs if kind_of(r) == FLEX]
+    for bus in {r["bus"] for r in flex}:
+        at = [r for r in flex if r["bus"] == bus]
         total = sum(r["p_flex_mw"] for r in at)
         load = max(bus_load_mw.get(bus, 0.0), 0.0)
         for r in at:
@@ -152,6 +184,31 @@ def _bids(db: Session, participants: list[Participant], t: datetime, as_of: date
             if r["segments"] is not None:  # the cheapest steps, as far as the offer goes
                 r["offered_segments"] = offered_steps(r["segments"], r["offered_mw"])
     return recs
+
+
+def _device_bid(rec: dict[str, Any], p: Participant, b: Bid | None) -> dict[str, Any]:
+    """A generator's offer (what it may produce: its rating, the bid's derate, its steps'
+    MW) or a battery's bid (its wear and target); without a bid, none (off, idle)."""
+    if b is None:
+        rec |= {"bid_id": None, "source": "none", "b_usd_per_mwh": 0.0}
+        if p.kind == GEN:
+            return rec | {"a_usd_per_mw2h": 0.0, "c_usd_per_h": 0.0, "p_max_mw": None,
+                          "segments": None, "offered_mw": 0.0}
+        return rec | {"soc_target_mwh": None}
+    rec |= {"bid_id": b.id, "source": "standing" if b.interval_start is None else "interval",
+            "b_usd_per_mwh": b.b_usd_per_mwh}
+    if p.kind == STORE:
+        return rec | {"soc_target_mwh": b.soc_target_mwh}
+    assert p.p_max_mw is not None
+    cap = p.p_max_mw if b.p_max_mw is None else min(b.p_max_mw, p.p_max_mw)
+    steps = steps_of(b)
+    rec |= {"a_usd_per_mw2h": b.a_usd_per_mw2h, "c_usd_per_h": b.c_usd_per_h,
+            "p_max_mw": b.p_max_mw, "segments": None if steps is None else [
+                {"mw": x.mw, "usd_per_mwh": x.usd_per_mwh} for x in steps]}
+    if steps is None:
+        return rec | {"offered_mw": cap}
+    rec["offered_mw"] = min(cap, sum(x.mw for x in steps))
+    return rec | {"offered_segments": offered_steps(rec["segments"], rec["offered_mw"])}
 
 
 def offered_steps(steps: list[dict[str, float]], offered_mw: float) -> list[dict[str, float]]:
@@ -163,13 +220,72 @@ def offered_steps(steps: list[dict[str, float]], offered_mw: float) -> list[dict
 
 
 def bid_steps(rec: dict[str, Any]) -> int:
-    """K, the steps per participant the run's solver has: ``MAX_STEPS`` if any bid of the
-    record is a step bid, else 0 (the paper's model)."""
-    return MAX_STEPS if any(b.get("segments") for b in rec["bids"]) else 0
+    """K, the steps per flexible load the run's solver has: ``MAX_STEPS`` if any flexible
+    load's bid of the record is a step bid, else 0 (the paper's model)."""
+    return MAX_STEPS if any(b.get("segments") for b in rec["bids"]
+                            if kind_of(b) == FLEX) else 0
 
 
-def _state(db: Session, feeder: Feeder, t: datetime, as_of: datetime) -> dict[str, Any]:
-    """The bus energy state at the start of t and the last applied generator set-points."""
+def generator_steps(rec: dict[str, Any]) -> int:
+    """The steps per participant generator the run's solver has (0: quadratic offers only)."""
+    return MAX_STEPS if any(b.get("segments") for b in rec["bids"]
+                            if kind_of(b) == GEN) else 0
+
+
+def roster(participants: list[Participant]) -> list[dict[str, Any]]:
+    """The record's participants: id, bus, name, kind, and a device's ratings."""
+    out = []
+    for p in participants:
+        r = {"participant_id": p.id, "bus": p.bus, "name": p.name, "kind": p.kind}
+        out.append(r | ({"ratings": ratings(p)} if p.kind != FLEX else {}))
+    return out
+
+
+def solver_key(parts: list[dict[str, Any]], steps: int = 0, gen_steps: int = 0) -> SolverKey:
+    """The compiled solver a roster (``roster``) needs."""
+    devices = tuple((str(kind_of(p)), int(p["bus"]), *sorted(p["ratings"].items()))
+                    for p in parts if kind_of(p) != FLEX)
+    return SolverKey(tuple(int(p["bus"]) for p in parts if kind_of(p) == FLEX), steps,
+                     devices, gen_steps)
+
+
+def _of(parts: list[dict[str, Any]], kind: ParticipantKind) -> list[dict[str, Any]]:
+    return [p for p in parts if kind_of(p) == kind]
+
+
+def network_of(feeder: Feeder, parts: list[dict[str, Any]], steps: int = 0,
+               gen_steps: int = 0) -> Network:
+    """The feeder's network with the roster's resources: one controllable demand per
+    flexible load, one dispatchable generator per generator participant, one battery per
+    storage participant (each kind in the roster's order)."""
+    net = feeder.with_participants([p["bus"] for p in _of(parts, FLEX)], steps=steps)
+    gens = [p["ratings"] | {"bus": p["bus"]} for p in _of(parts, GEN)]
+    if gens:
+        def col(name: str, absent: float) -> np.ndarray:
+            return np.array([absent if g[name] is None else g[name] for g in gens], float)
+
+        net = net.with_bid_generators(
+            np.array([net.bus_index(g["bus"]) for g in gens]), col("q_min_mvar", 0.0),
+            col("q_max_mvar", 0.0), col("s_max_mva", np.inf), col("ramp_mw_per_h", np.inf),
+            **({"segments": gen_steps} if gen_steps else {}))
+    st = [p["ratings"] | {"bus": p["bus"]} for p in _of(parts, STORE)]
+    if st:
+        def arr(name: str, absent: float = np.nan) -> np.ndarray:
+            return np.array([absent if x[name] is None else x[name] for x in st], float)
+
+        net = replace(net, storage=Storage(
+            bus=np.array([net.bus_index(x["bus"]) for x in st]), soc_min_mwh=arr("soc_min_mwh"),
+            soc_max_mwh=arr("soc_max_mwh"), charge_mw=arr("charge_mw"),
+            discharge_mw=arr("discharge_mw"), charge_efficiency=arr("charge_efficiency"),
+            discharge_efficiency=arr("discharge_efficiency"),
+            s_max_mva=arr("s_max_mva", np.inf)))
+    return net
+
+
+def _state(db: Session, feeder: Feeder, participants: list[Participant], t: datetime,
+           as_of: datetime) -> dict[str, Any]:
+    """The bus energy state at the start of t and the last applied generator set-points; the
+    batteries' states of charge and the participant generators' last set-points."""
     buses, gens = feeder.bus_ids, list(feeder.net.gens.ids)
     prev = t - INTERVAL
     m = db.scalar(select(Measurement).where(
@@ -178,9 +294,11 @@ def _state(db: Session, feeder: Feeder, t: datetime, as_of: datetime) -> dict[st
     ).order_by(Measurement.interval_start.desc(), Measurement.id.desc()).limit(1))
     runs_q = select(Run).where(Run.feeder_id == feeder.id, Run.status == RunStatus.SUCCEEDED,
                                Run.interval_start <= prev)
+    stores = [p for p in participants if p.kind == STORE]
     if m is not None:
         x = {b: float(m.energy_state_pu_h[str(b)]) for b in buses}
         pg: dict[str, float | None] = {g: float(m.generator_p_mw[g]) for g in gens}
+        soc = _storage_carried(db, stores, m, None)
         known, source = m.interval_start, "measured"
         carried = []
         for r in db.scalars(runs_q.where(Run.interval_start > m.interval_start)
@@ -190,6 +308,7 @@ def _state(db: Session, feeder: Feeder, t: datetime, as_of: datetime) -> dict[st
             for b in buses:
                 x[b] += x1[b] - x0[b]
             pg = _binding_pg(db, r)
+            soc = _storage_carried(db, stores, soc, r)
             known = r.interval_start
             carried.append(r.id)
         if carried:
@@ -200,13 +319,73 @@ def _state(db: Session, feeder: Feeder, t: datetime, as_of: datetime) -> dict[st
         if r is None:
             return {"source": "initial", "measurement_id": None, "carried_through_run_ids": [],
                     "energy_state_pu_h": {str(b): 0.0 for b in buses},
-                    "generator_p_mw": {g: None for g in gens}}
+                    "generator_p_mw": {g: None for g in gens}} | _devices(
+                        {str(p.id): {"soc_mwh": p.soc_initial_mwh, "source": "initial"}
+                         for p in stores}, {})
         x, pg, known = _binding_state(db, r), _binding_pg(db, r), r.interval_start
+        soc = _storage_carried(db, stores, None, r)
         rec = {"source": "previous_plan", "measurement_id": None,
                "carried_through_run_ids": [r.id]}
     if known < prev:  # no set-point of t - 1 is known: no ramp limit on the first interval
         pg = {g: None for g in gens}
-    return rec | {"energy_state_pu_h": {str(b): x[b] for b in buses}, "generator_p_mw": pg}
+    generators = _participant_pg(db, feeder, prev) if any(
+        p.kind == GEN for p in participants) else {}
+    return rec | {"energy_state_pu_h": {str(b): x[b] for b in buses},
+                  "generator_p_mw": pg} | _devices(soc, generators)
+
+
+def _devices(soc: dict[str, Any], generators: dict[str, float]) -> dict[str, Any]:
+    """The state's batteries and participant generators, where there are any (a record
+    without either is as it was before they existed)."""
+    return ({"storage": soc} if soc else {}) | (
+        {"participant_p_mw": generators} if generators else {})
+
+
+def _storage_carried(db: Session, stores: list[Participant],
+                     before: Measurement | dict[str, dict[str, Any]] | None, r: Run | None
+                     ) -> dict[str, dict[str, Any]]:
+    """Each battery's state of charge, {id: {"soc_mwh", "source"}}: from a measurement
+    (``before`` a Measurement), or carried through run r's binding plan (``before`` the
+    states so far: soc + what r's plan changed; a battery r did not know takes r's plan, or
+    keeps its state), or a battery's initial one."""
+    out: dict[str, dict[str, Any]] = {}
+    planned = {} if r is None else {d.participant_id: d.soc_mwh for d in db.scalars(
+        select(DeviceResult).where(DeviceResult.run_id == r.id,
+                                   DeviceResult.interval_start == r.interval_start,
+                                   DeviceResult.soc_mwh.is_not(None)))}
+    was = {} if r is None else (r.inputs or {}).get("state", {}).get("storage", {})
+    for p in stores:
+        key = str(p.id)
+        if isinstance(before, Measurement):
+            v = (before.storage_soc_mwh or {}).get(key)
+            out[key] = ({"soc_mwh": float(v), "source": "measured"} if v is not None else
+                        {"soc_mwh": p.soc_initial_mwh, "source": "initial"})
+            continue
+        so_far = None if before is None else before.get(key)
+        if p.id in planned:
+            start = was.get(key, {}).get("soc_mwh")
+            if so_far is not None and start is not None and so_far["source"] != "initial":
+                v = so_far["soc_mwh"] + planned[p.id] - start
+                out[key] = {"soc_mwh": v, "source": "measured_carried_forward"
+                            if so_far["source"].startswith("measured") else "previous_plan"}
+            else:
+                out[key] = {"soc_mwh": planned[p.id], "source": "previous_plan"}
+        else:
+            out[key] = so_far or {"soc_mwh": p.soc_initial_mwh, "source": "initial"}
+    return out
+
+
+def _participant_pg(db: Session, feeder: Feeder, prev: datetime) -> dict[str, float]:
+    """The participant generators' set-points in t - 1 (the run that cleared it), for their
+    ramp limits; none: no limit in t."""
+    r = db.scalar(select(Run).where(Run.feeder_id == feeder.id,
+                                    Run.status == RunStatus.SUCCEEDED,
+                                    Run.interval_start == prev))
+    if r is None:
+        return {}
+    return {str(d.participant_id): d.p_mw for d in db.scalars(select(DeviceResult).where(
+        DeviceResult.run_id == r.id, DeviceResult.interval_start == prev,
+        DeviceResult.kind == GEN))}
 
 
 def _binding_state(db: Session, r: Run) -> dict[int, float]:
@@ -222,15 +401,16 @@ def _binding_pg(db: Session, r: Run) -> dict[str, float | None]:
 
 
 def resolve(db: Session, feeder: Feeder, participants: list[Participant], t: datetime, T: int,
-            as_of: datetime) -> dict[str, Any]:
+            as_of: datetime, storage_value_usd_per_mwh: float | None = None
+            ) -> dict[str, Any]:
     """Every input of the run that clears t (intervals t .. t+T-1), with its provenance."""
     ts = intervals(t, T)
     load_buses = sorted({int(feeder.net.buses.ids[i]) for i in feeder.net.loads.bus})
     forecasts, bids = [], []
-    # A bus's forecasts by participants: those of the enabled participants at that bus now
+    # A bus's forecasts by participants: those of the enabled flexible loads at that bus now
     # (a disabled one's are not used, nor those a moved one posted for its former bus).
     def at(bus: int) -> list[int]:
-        return [p.id for p in participants if p.bus == bus]
+        return [p.id for p in participants if p.bus == bus and p.kind == FLEX]
 
     for k in ts:
         load_p: dict[int, float] = {}
@@ -243,24 +423,32 @@ def resolve(db: Session, feeder: Feeder, participants: list[Participant], t: dat
         for bus in feeder.solar_buses:
             forecasts.append(_forecast(db, feeder, bus, "pv_p_mw", k, as_of, at(bus)))
         bids.extend(_bids(db, participants, k, as_of, load_p))
-    return {
+    prices = [_price(db, feeder, k, as_of) for k in ts]
+    out = {
         "intervals": [iso(k) for k in ts],
         "dt_h": DT_H,
         "as_of": iso(as_of),
-        "participants": [{"participant_id": p.id, "bus": p.bus, "name": p.name}
-                         for p in participants],
+        "participants": roster(participants),
         "forecasts": forecasts,
-        "wholesale_prices": [_price(db, feeder, k, as_of) for k in ts],
+        "wholesale_prices": prices,
         "bids": bids,
-        "state": _state(db, feeder, t, as_of),
+        "state": _state(db, feeder, participants, t, as_of),
     }
+    if any(p.kind == STORE for p in participants):
+        value = storage_value_usd_per_mwh
+        out["storage_value"] = {
+            "usd_per_mwh": float(np.mean([p["price_usd_per_mwh"] for p in prices]))
+            if value is None else float(value),
+            "source": "mean_wholesale_price" if value is None else "setting"}
+    return out
 
 
 def to_empc(feeder: Feeder, rec: dict[str, Any]) -> tuple[Network, EmpcInputs]:
-    """The network (one controllable-demand resource per participant) and the solver's
-    inputs of a run's record."""
-    K = bid_steps(rec)
-    net = feeder.with_participants([p["bus"] for p in rec["participants"]], steps=K)
+    """The network (the participants' resources of every kind) and the solver's inputs of a
+    run's record."""
+    K, KG = bid_steps(rec), generator_steps(rec)
+    parts = rec["participants"]
+    net = network_of(feeder, parts, K, KG)
     ts = [_parse(s) for s in rec["intervals"]]
     pos = {t: k for k, t in enumerate(ts)}
     T, nl, ns, nd = len(ts), net.loads.n, net.solar.n, net.demand.n
@@ -278,10 +466,12 @@ def to_empc(feeder: Feeder, rec: dict[str, Any]) -> tuple[Network, EmpcInputs]:
             w = nom[at] / nom[at].sum() if nom[at].sum() > 0 else np.full(at.size, 1 / at.size)
             (load_p if f["quantity"] == "load_p_mw" else load_q)[k, at] = v * w
     price = np.array([p["price_usd_per_mwh"] for p in rec["wholesale_prices"]], float)
-    col = {p["participant_id"]: j for j, p in enumerate(rec["participants"])}
+    col = {p["participant_id"]: j for j, p in enumerate(_of(parts, FLEX))}
     bid = {n: np.zeros((T, nd)) for n in ("a", "b", "c", "cap")}
     seg_mw, seg_price = np.zeros((T, nd, K)), np.zeros((T, nd, K))
     for b in rec["bids"]:
+        if kind_of(b) != FLEX:
+            continue
         k, j = pos[_parse(b["interval_start"])], col[b["participant_id"]]
         if b.get("segments"):  # steps only: the quadratic part offers nothing
             for i, x in enumerate(b["offered_segments"]):
@@ -293,11 +483,66 @@ def to_empc(feeder: Feeder, rec: dict[str, Any]) -> tuple[Network, EmpcInputs]:
         bid["cap"][k, j] = b["offered_mw"]
     st = rec["state"]
     x0 = np.array([st["energy_state_pu_h"][str(int(b))] for b in net.buses.ids], float)
-    pg = np.array([np.nan if st["generator_p_mw"].get(g) is None else st["generator_p_mw"][g]
-                   for g in net.gens.ids], float)
+    gens = _of(parts, GEN)
+    pg_of = st["generator_p_mw"] | {f"B{j}": st.get("participant_p_mw", {}).get(
+        str(p["participant_id"])) for j, p in enumerate(gens)}
+    pg = np.array([np.nan if pg_of.get(g) is None else pg_of[g] for g in net.gens.ids], float)
     inp = EmpcInputs(dt_h=rec["dt_h"], load_p_mw=load_p, load_q_mvar=load_q,
                      solar_p_mw=solar, price_usd_per_mwh=price, bid_a=bid["a"],
                      bid_b=bid["b"], bid_c=bid["c"], x0_pu_h=x0, pg_prev_mw=pg,
                      vg_max_mw=bid["cap"], seg_mw=seg_mw if K else None,
-                     seg_price_usd_per_mwh=seg_price if K else None)
+                     seg_price_usd_per_mwh=seg_price if K else None,
+                     gen_offers=_generator_offers(rec, gens, pos, KG) if gens else None,
+                     storage=_storage_inputs(rec, pos) if _of(parts, STORE) else None)
     return net, inp
+
+
+def _generator_offers(rec: dict[str, Any], gens: list[dict[str, Any]],
+                      pos: dict[datetime, int], KG: int) -> GeneratorOffers:
+    T, m = len(pos), len(gens)
+    col = {p["participant_id"]: j for j, p in enumerate(gens)}
+    on = np.zeros((T, m), bool)
+    f = {n: np.zeros((T, m)) for n in ("a", "b", "c", "p_min", "p_max")}
+    seg_mw, seg_price = np.zeros((T, m, KG)), np.zeros((T, m, KG))
+    for b in rec["bids"]:
+        if kind_of(b) != GEN or b["source"] == "none":
+            continue
+        k, j = pos[_parse(b["interval_start"])], col[b["participant_id"]]
+        on[k, j] = True
+        f["p_min"][k, j] = gens[j]["ratings"]["p_min_mw"]
+        f["p_max"][k, j] = b["offered_mw"]
+        if b.get("segments"):
+            for i, x in enumerate(b["offered_segments"]):
+                seg_mw[k, j, i], seg_price[k, j, i] = x["mw"], x["usd_per_mwh"]
+            continue
+        f["a"][k, j], f["b"][k, j] = b["a_usd_per_mw2h"], b["b_usd_per_mwh"]
+        f["c"][k, j] = b["c_usd_per_h"]
+    steps = {"seg_mw": seg_mw, "seg_price_usd_per_mwh": seg_price} if KG else {}
+    return GeneratorOffers(on=on, a_usd_per_mw2h=f["a"], b_usd_per_mwh=f["b"],
+                           c_usd_per_h=f["c"], p_min_mw=f["p_min"], p_max_mw=f["p_max"],
+                           **steps)
+
+
+def _storage_inputs(rec: dict[str, Any], pos: dict[datetime, int]) -> StorageInputs:
+    """The batteries' measured states, wear, targets and availability (a battery without a
+    bid in an interval is idle there); what is left at the end is worth the record's value,
+    except where the horizon's last interval has a target."""
+    stores = _of(rec["participants"], STORE)
+    T, n = len(pos), len(stores)
+    col = {p["participant_id"]: j for j, p in enumerate(stores)}
+    wear, target = np.zeros((T, n)), np.full((T, n), np.nan)
+    available = np.zeros((T, n), bool)
+    for b in rec["bids"]:
+        if kind_of(b) != STORE or b["source"] == "none":
+            continue
+        k, j = pos[_parse(b["interval_start"])], col[b["participant_id"]]
+        available[k, j] = True
+        wear[k, j] = b["b_usd_per_mwh"]
+        if b.get("soc_target_mwh") is not None:
+            target[k, j] = b["soc_target_mwh"]
+    state = rec["state"]["storage"]
+    value = rec["storage_value"]["usd_per_mwh"]
+    return StorageInputs(
+        soc0_mwh=np.array([state[str(p["participant_id"])]["soc_mwh"] for p in stores], float),
+        wear_usd_per_mwh=wear, soc_target_mwh=target, available=available,
+        value_usd_per_mwh=np.where(np.isnan(target[-1]), value, 0.0))

@@ -1,4 +1,5 @@
-"""Participants: register (at a bus with load), read, edit, disable and enable; rotate
+"""Participants: register (a flexible load at a bus with load; a generator or a battery, with
+its ratings, at any bus but the substation's), read, edit, disable and enable; rotate
 credentials (a participant's by the operator, or any client's own)."""
 
 from __future__ import annotations
@@ -20,32 +21,52 @@ from app.auth import (
 from app.enums import ParticipantKind
 from app.feeder import Feeder
 from app.market.audit import audit
+from app.market.bounds import RATINGS, Bounds, check_ratings
 from app.market.errors import Forbidden, Invalid, NotFound
 from app.models import Client, Participant
 
 
 def register(db: Session, feeder: Feeder, actor: Principal, name: str, bus: int, kind: str,
-             now: datetime) -> tuple[Participant, Client, str]:
-    """A new participant with its client credentials; returns the secret (shown once)."""
-    check_bus(feeder, bus)
+             now: datetime, bounds: Bounds | None = None,
+             ratings: dict[str, float | None] | None = None
+             ) -> tuple[Participant, Client, str]:
+    """A new participant with its client credentials; returns the secret (shown once).
+    ``ratings``: a generator's or a battery's (``app.market.bounds.RATINGS``), checked
+    against ``bounds`` (required for those kinds) and stored with their defaults."""
     kinds = [k.value for k in ParticipantKind]
     if kind not in kinds:
         raise Invalid(f"kind must be one of {', '.join(kinds)}", "/kind")
+    check_bus(feeder, bus, kind)
+    given = {k: v for k, v in (ratings or {}).items() if v is not None}
+    if given and bounds is None:
+        raise ValueError("ratings are checked against the market's bounds")
+    r = check_ratings(bounds, feeder, kind, given) if bounds is not None else {}
     p = Participant(feeder_id=feeder.id, name=name, bus=bus, kind=kind, enabled=True,
-                    created_at=now)
+                    created_at=now, **r)
     db.add(p)
     db.flush()
     client, secret = create_client(db, f"participant-{p.id}-{secrets.token_hex(4)}",
                                    PARTICIPANT, now, participant_id=p.id)
     audit(db, actor, "participant.register", f"participant/{p.id}", now,
-          {"name": name, "bus": bus, "client_id": client.client_id})
+          {"name": name, "bus": bus, "kind": kind, "client_id": client.client_id} | r)
     return p, client, secret
 
 
-def check_bus(feeder: Feeder, bus: int) -> None:
-    """A participant's bus is one of the feeder's with load (Invalid at /bus otherwise)."""
+def ratings(p: Participant) -> dict[str, float | None]:
+    """A participant's ratings of its kind (none for a flexible load)."""
+    return {n: getattr(p, n) for n in RATINGS.get(p.kind, ())}
+
+
+def check_bus(feeder: Feeder, bus: int, kind: str = ParticipantKind.FLEXIBLE_LOAD) -> None:
+    """A flexible load's bus is one of the feeder's with load; a generator's or a battery's
+    any of its buses but the substation's (Invalid at /bus otherwise)."""
     if bus not in feeder.bus_ids:
         raise Invalid(f"bus {bus} is not a bus of feeder {feeder.id}", "/bus")
+    if kind != ParticipantKind.FLEXIBLE_LOAD:
+        if bus in feeder.substation_buses:
+            raise Invalid(f"bus {bus} is the substation's: a {kind} sits at any other bus",
+                          "/bus")
+        return
     if bus not in feeder.load_buses:
         raise Invalid(f"bus {bus} has no load to offer as flexible demand (buses with load: "
                       f"{', '.join(map(str, feeder.load_buses))})", "/bus")
@@ -86,7 +107,7 @@ def edit(db: Session, feeder: Feeder, actor: Principal, participant_id: int, now
     when something changed (each field from and to)."""
     p = get(db, feeder, actor, participant_id)
     if bus is not None:
-        check_bus(feeder, bus)
+        check_bus(feeder, bus, p.kind)
     changes = {k: {"from": getattr(p, k), "to": v} for k, v in (("name", name), ("bus", bus))
                if v is not None and v != getattr(p, k)}
     for k, change in changes.items():
@@ -155,7 +176,7 @@ def rotate_own(db: Session, who: Principal, current_secret: str, now: datetime,
 
 
 def active(db: Session, feeder: Feeder) -> list[Participant]:
-    """The market's controllable demand, in a fixed order (by id)."""
+    """The market's enabled participants of every kind, in a fixed order (by id)."""
     return list(db.scalars(select(Participant).where(
         Participant.feeder_id == feeder.id, Participant.enabled.is_(True)
     ).order_by(Participant.id)))

@@ -18,6 +18,7 @@ from app.enums import FINAL, RunStatus
 from app.models import (
     BusResult,
     ClearedVirtualGeneration,
+    DeviceResult,
     GeneratorResult,
     IntervalResult,
     Participant,
@@ -101,20 +102,25 @@ class IntervalDispatch:
     buses: list[BusResult]
     generators: list[GeneratorResult]
     virtual_generation: list[ClearedVirtualGeneration]
+    devices: list[DeviceResult]  # the generators' and batteries'
 
 
 def dispatch(db: Session, feeder_id: str, start: datetime, end: datetime,
              binding: bool | None, participant_id: int | None, run_id: int | None = None
              ) -> list[IntervalDispatch]:
-    """Per interval; for a participant (``participant_id``) only its own virtual generation."""
+    """Per interval; for a participant (``participant_id``) only its own cleared response."""
     out = []
     for t, s in _in(sources(db, feeder_id, start, end, run_id), binding).items():
         vg = select(ClearedVirtualGeneration).where(
             ClearedVirtualGeneration.run_id == s.run.id,
             ClearedVirtualGeneration.interval_start == t)
+        dev = select(DeviceResult).where(DeviceResult.run_id == s.run.id,
+                                         DeviceResult.interval_start == t)
         if participant_id is not None:
             vg = vg.where(ClearedVirtualGeneration.participant_id == participant_id)
-            out.append(IntervalDispatch(t, s, None, [], [], list(db.scalars(vg))))
+            dev = dev.where(DeviceResult.participant_id == participant_id)
+            out.append(IntervalDispatch(t, s, None, [], [], list(db.scalars(vg)),
+                                        list(db.scalars(dev))))
             continue
         out.append(IntervalDispatch(
             t, s, db.get(IntervalResult, (s.run.id, t)),
@@ -124,6 +130,7 @@ def dispatch(db: Session, feeder_id: str, start: datetime, end: datetime,
             list(db.scalars(select(GeneratorResult).where(
                 GeneratorResult.run_id == s.run.id, GeneratorResult.interval_start == t))),
             list(db.scalars(vg.order_by(ClearedVirtualGeneration.participant_id))),
+            list(db.scalars(dev.order_by(DeviceResult.participant_id))),
         ))
     return out
 

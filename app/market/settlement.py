@@ -1,8 +1,11 @@
 """Settlement of binding intervals (docs/market.md), in exact decimals.
 
-payment = LMP(bus, t) x VG x 5/60 h: what the CCA pays for the demand given up;
-cost = (A VG^2 + B VG + C) x 5/60 h from the participant's bid: its own valuation (a step
-bid's: the area under its steps up to VG, cheapest first, x 5/60 h);
+payment = LMP(bus, t) x (P_out - P_in) x 5/60 h: what the CCA pays for what the participant
+sold (a flexible load's virtual generation, a generator's output, a battery's discharge) less
+what it bought (a battery's charge);
+cost = the participant's own valuation from its bid, x 5/60 h: a flexible load's or a
+generator's A P^2 + B P + C (a step bid's: the area under its steps up to P, cheapest first),
+a battery's wear B x its discharge;
 surplus = payment - cost. Interval amounts are kept unrounded; a day statement sums them and
 rounds each total to the cent (half up) only there.
 """
@@ -52,6 +55,16 @@ def interval_amounts(lmp_usd_per_mwh: float, vg_mw: float, a: float | None, b: f
     return Amounts(payment, cost, payment - cost)
 
 
+def storage_amounts(lmp_usd_per_mwh: float, charge_mw: float, discharge_mw: float,
+                    wear_usd_per_mwh: float) -> Amounts:
+    """A battery's binding interval: paid for its discharge, paying for its charge, its
+    wear on what it discharged."""
+    payment = (dec(lmp_usd_per_mwh) * (dec(discharge_mw) - dec(charge_mw)) * HOURS
+               ).quantize(STORED)
+    cost = (dec(wear_usd_per_mwh) * dec(discharge_mw) * HOURS).quantize(STORED)
+    return Amounts(payment, cost, payment - cost)
+
+
 def step_cost_usd_per_h(p_mw: Decimal, steps: list[dict[str, float]]) -> Decimal:
     """The area under a step curve from 0 to ``p_mw``: each step's price times the MW of it
     taken, the cheapest first ($/h)."""
@@ -83,7 +96,7 @@ def statement(db: Session, feeder_id: str, tz: ZoneInfo, day: date,
     if participant_id is not None:
         q = q.where(Settlement.participant_id == participant_id)
     rows = list(db.scalars(q.order_by(Settlement.participant_id, Settlement.interval_start)))
-    names = {p.id: p.name for p in db.scalars(select(Participant).where(
+    who = {p.id: p for p in db.scalars(select(Participant).where(
         Participant.id.in_({r.participant_id for r in rows})))}
     per: dict[int, list[Settlement]] = {}
     for r in rows:
@@ -91,9 +104,12 @@ def statement(db: Session, feeder_id: str, tz: ZoneInfo, day: date,
     parts = []
     for pid, rs in per.items():
         parts.append({
-            "participant_id": pid, "name": names.get(pid, ""), "intervals": rs,
+            "participant_id": pid, "name": who[pid].name if pid in who else "",
+            "kind": who[pid].kind if pid in who else "flexible_load", "intervals": rs,
             "virtual_generation_mwh": (sum(dec(r.virtual_generation_mw) for r in rs)
                                        * HOURS).quantize(STORED),
+            "energy_out_mwh": (sum(dec(r.p_out_mw) for r in rs) * HOURS).quantize(STORED),
+            "energy_in_mwh": (sum(dec(r.p_in_mw) for r in rs) * HOURS).quantize(STORED),
             "payment_usd": cents(sum((r.payment_usd for r in rs), Decimal(0))),
             "cost_usd": cents(sum((r.cost_usd for r in rs), Decimal(0))),
             "surplus_usd": cents(sum((r.surplus_usd for r in rs), Decimal(0))),

@@ -9,6 +9,12 @@ value or held to a target.
   full when it is worth more than any price of the horizon, at its target when it has one.
 - At negative prices a full battery would charge and discharge at once to burn energy if it
   could (shown with the exclusion taken out); with it, it never does both.
+- A target per interval ((T, n): the least state of charge at the end of interval k) is met
+  at that interval's end and binds nowhere else; one at the horizon's end only is the
+  (n,) target.
+- No bound makes a solve infeasible: a target out of reach, a measured state of charge
+  below soc_min or above soc_max still solve, the battery charging (discharging) at its
+  rating until within reach, at the bound from then on.
 - ALADIN meets the centralized solve with a battery in each area."""
 
 from __future__ import annotations
@@ -51,11 +57,13 @@ def day() -> tuple:
 
 def _inputs(inp: EmpcInputs, n: int, prices, soc0=0.25, value=0.0, target=np.nan,
             wear=2.0) -> EmpcInputs:
+    """A target: a number (every battery's at the horizon's end) or an array as is."""
+    target = np.full(n, target) if np.ndim(target) == 0 else np.asarray(target, float)
     return replace(inp, price_usd_per_mwh=np.asarray(prices, float),
                    storage=StorageInputs(soc0_mwh=np.full(n, soc0),
                                          wear_usd_per_mwh=np.full((T, n), wear),
                                          value_usd_per_mwh=np.full(n, value),
-                                         soc_target_mwh=np.full(n, target)))
+                                         soc_target_mwh=target))
 
 
 LOW_HIGH = [20.0] * 6 + [120.0] * 6
@@ -91,6 +99,27 @@ def test_arbitrage_charges_low_discharges_high_and_ends_empty(day):
     assert np.all(ch <= 0.25 + 1e-9) and np.all(dis <= 0.25 + 1e-9)
 
 
+def test_a_battery_is_idle_where_it_is_not_available(day):
+    """The arbitrage above with the battery taking part only in intervals 2..9 (its owner
+    offered nothing in the others): it neither charges nor discharges in 0, 1, 10 and 11
+    (its state of charge unchanged there) and still charges while cheap and sells when
+    dear where it may."""
+    net, inp = day
+    bnet = replace(net, storage=_battery(net))
+    on = np.zeros((T, 1), bool)
+    on[2:10] = True
+    res = _solve(bnet, replace(_inputs(inp, 1, LOW_HIGH, soc0=0.05), storage=replace(
+        _inputs(inp, 1, LOW_HIGH, soc0=0.05).storage, available=on)))
+    ch, dis = res.storage_charge_mw[:, 0], res.storage_discharge_mw[:, 0]
+    soc = res.storage_soc_mwh[:, 0]
+    off = ~on[:, 0]
+    np.testing.assert_allclose(ch[off], 0.0, atol=1e-9)
+    np.testing.assert_allclose(dis[off], 0.0, atol=1e-9)
+    np.testing.assert_allclose(res.storage_q_mvar[off, 0], 0.0, atol=1e-9)
+    assert soc[1] == pytest.approx(0.05, abs=1e-9) and soc[-1] == pytest.approx(soc[10])
+    assert ch[2:5].min() > 0.2 and dis[6:10].min() > 1e-3
+
+
 def test_what_is_left_is_worth_its_value_or_held_to_its_target(day):
     net, inp = day
     bnet = replace(net, storage=_battery(net))
@@ -100,6 +129,62 @@ def test_what_is_left_is_worth_its_value_or_held_to_its_target(day):
                                                         abs=1e-6)
     held = _solve(bnet, _inputs(inp, 1, LOW_HIGH, target=0.4))
     assert held.storage_soc_mwh[-1, 0] == pytest.approx(0.4, abs=1e-6)
+
+
+DEAR = [120.0] * T
+STEP_IN = 5 / 60 * ETA * 0.25  # MWh a 5-minute interval at the 0.25 MW rating adds
+STEP_OUT = 5 / 60 * 0.25 / ETA  # MWh one at the rating takes out
+
+
+def test_a_target_per_interval_is_met_at_its_intervals_end(day):
+    """At 120 $/MWh throughout, what is left worth nothing: without a target it sells;
+    held to 0.3 MWh at the end of interval 3 (soc[4]) it buys just that much by then
+    (starting at 0.25: reachable, 0.25 + 4 x 0.0198 = 0.329), and sells after."""
+    net, inp = day
+    bnet = replace(net, storage=_battery(net))
+    target = np.full((T, 1), np.nan)
+    target[3] = 0.3
+    res = _solve(bnet, _inputs(inp, 1, DEAR, target=target))
+    soc = res.storage_soc_mwh[:, 0]
+    assert soc[4] == pytest.approx(0.3, abs=1e-6)  # met, and no more (buying costs)
+    assert np.all(soc[:4] < 0.3)
+    # After it, nothing holds it: it sells at its rating to the end.
+    np.testing.assert_allclose(soc[5:], 0.3 - np.arange(1, T - 3) * STEP_OUT, atol=1e-6)
+    free = _solve(bnet, _inputs(inp, 1, DEAR))
+    assert free.storage_soc_mwh[4, 0] < 0.2  # the target binds: not a test of a free end
+    # A (T, n) target only at the last interval is the (n,) target at the horizon's end.
+    last = np.full((T, 1), np.nan)
+    last[-1] = 0.4
+    per_k = _solve(bnet, _inputs(inp, 1, LOW_HIGH, target=last))
+    at_end = _solve(bnet, _inputs(inp, 1, LOW_HIGH, target=0.4))
+    assert per_k.objective == pytest.approx(at_end.objective, rel=1e-9)
+    np.testing.assert_allclose(per_k.storage_soc_mwh, at_end.storage_soc_mwh, atol=1e-7)
+
+
+def test_bounds_out_of_reach_still_solve_and_charge_as_fast_as_allowed(day):
+    """Each infeasible with the bounds as given; each solves, the battery at its rating
+    until within reach (worth nothing at the end and 120 $/MWh a MWh to buy: it would not
+    charge if it need not)."""
+    net, inp = day
+    bnet = replace(net, storage=_battery(net))
+    k = np.arange(1, T + 1)
+    # A target out of reach (0.5 MWh from 0.05: at most 0.05 + 12 x 0.0198 = 0.2875).
+    res = _solve(bnet, _inputs(inp, 1, DEAR, soc0=0.05, target=0.5))
+    np.testing.assert_allclose(res.storage_charge_mw[:, 0], 0.25, atol=1e-6)
+    np.testing.assert_allclose(res.storage_soc_mwh[1:, 0], 0.05 + k * STEP_IN, atol=1e-6)
+    # Empty below its minimum (0 < soc_min = 0.05): at its rating for the first two
+    # intervals (0.0198, 0.0396), the third only up to soc_min, then held there.
+    res = _solve(bnet, _inputs(inp, 1, DEAR, soc0=0.0))
+    soc = res.storage_soc_mwh[1:, 0]
+    np.testing.assert_allclose(res.storage_charge_mw[:2, 0], 0.25, atol=1e-6)
+    np.testing.assert_allclose(soc, np.minimum(0.05, k * STEP_IN), atol=1e-6)
+    assert 0.0 < res.storage_charge_mw[2, 0] < 0.25
+    # Above its maximum (0.6 > soc_max = 0.5), cheap power and what is left worth much:
+    # it keeps all it may, discharging at its rating until at soc_max.
+    res = _solve(bnet, _inputs(inp, 1, [20.0] * T, soc0=0.6, value=1000.0))
+    np.testing.assert_allclose(res.storage_soc_mwh[1:, 0], np.maximum(0.5, 0.6 - k * STEP_OUT),
+                               atol=1e-6)
+    np.testing.assert_allclose(res.storage_discharge_mw[:4, 0], 0.25, atol=1e-6)
 
 
 def test_a_battery_never_charges_and_discharges_at_once_at_negative_prices(day, monkeypatch):

@@ -15,7 +15,7 @@ N = 6
 
 def test_the_demo_at_speed_0_clears_what_simulate_does(lebanon13, lebanon13_profiles):
     lines: list[str] = []
-    demo = run_demo(N, "11:00", 0.0, out=lines.append)
+    demo = run_demo(N, "11:00", 0.0, out=lines.append, paper=True)
     assert demo["errors"] == [] and demo["succeeded"] == N and demo["on_time"] == N
     assert demo["fallbacks"] == 0 and demo["max_deviation"] < 1e-6
     row = lebanon13_profiles.timestamps.index("2026-07-15T11:00:00-04:00")

@@ -46,6 +46,7 @@ def out(b: Bid, tz: object) -> BidOut:
                   b_usd_per_mwh=b.b_usd_per_mwh, c_usd_per_h=b.c_usd_per_h,
                   p_flex_mw=b.p_flex_mw, segments=None if steps is None else [
                       BidStep(mw=x.mw, usd_per_mwh=x.usd_per_mwh) for x in steps],
+                  p_max_mw=b.p_max_mw, soc_target_mwh=b.soc_target_mwh,
                   status=svc.status(b), created_at=b.created_at,
                   replaced_by=b.replaced_by, withdrawn_at=b.withdrawn_at)
 
@@ -56,13 +57,18 @@ def _to_market(b: BidIn, where: str) -> svc.BidIn:
                       f"{where}/interval_start")
     return svc.BidIn(b.interval_start, b.a_usd_per_mw2h, b.b_usd_per_mwh, b.c_usd_per_h,
                      b.p_flex_mw, None if b.segments is None else tuple(
-                         svc.Step(x.mw, x.usd_per_mwh) for x in b.segments))
+                         svc.Step(x.mw, x.usd_per_mwh) for x in b.segments),
+                     b.p_max_mw, b.soc_target_mwh)
 
 
 @router.post(
     "/bids", status_code=201, response_model=BidsOut, operation_id="post_bids",
     summary="Post a bid or a batch",
-    description="One bid, or `{\"bids\": [...]}` accepted all together or not at all. A bid "
+    description="One bid, or `{\"bids\": [...]}` accepted all together or not at all. The "
+    "fields are the participant's kind's: a flexible load's cost of giving up demand (A, B, "
+    "C and `p_flex_mw`, or `segments`), a generator's cost of producing (A, B, C, or "
+    "`segments` it sells at or above their prices; `p_max_mw` derates it), a battery's wear "
+    "`b_usd_per_mwh` and optional `soc_target_mwh`; another kind's field is 422. A bid "
     "for an interval replaces the participant's earlier one for it; a standing bid replaces "
     "the earlier standing bid. Refused with 409 once the interval's gate has closed. With "
     "`Idempotency-Key`, a retry returns the first answer and stores nothing again. "

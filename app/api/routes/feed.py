@@ -111,7 +111,8 @@ def _mout(m: Measurement, tz: object) -> MeasurementOut:
     return MeasurementOut(id=m.id, interval_start=m.interval_start,
                           interval_start_local=local(m.interval_start, tz),
                           energy_state_pu_h=m.energy_state_pu_h,
-                          generator_p_mw=m.generator_p_mw, created_at=m.created_at)
+                          generator_p_mw=m.generator_p_mw,
+                          storage_soc_mwh=m.storage_soc_mwh or {}, created_at=m.created_at)
 
 
 @router.get("/prices/wholesale", response_model=Page[WholesalePriceOut],
@@ -191,8 +192,9 @@ def post_prices(body: Annotated[WholesalePriceBody, Body(
     operation_id="post_measurement",
     summary="Post the measured state at the end of an interval (operator)",
     description="Every bus's energy state and every generator's P at the end of "
-    "`interval_start` (SCADA). Runs start from the latest one, carried forward through "
-    "the binding plans since.",
+    "`interval_start` (SCADA), and optionally batteries' states of charge (`storage`: "
+    "storage participants of this feeder, each within [0, its energy_mwh]). Runs start from "
+    "the latest one, carried forward through the binding plans since.",
     responses=errors(*AUTH_ERRORS, 409, 413, 422) | located(
         "The measurement's URL, `/v1/measurements/{id}`", "/v1/measurements/5"),
 )
@@ -211,10 +213,16 @@ def post_measurement(body: MeasurementIn, db: DbDep, market: MarketDep, who: Ope
             raise Invalid(f"generator {g.generator!r} appears twice",
                           f"/generators/{k}/generator")
         gens[g.generator] = g.p_mw
+    soc: dict[int, float] = {}
+    for k, x in enumerate(body.storage):
+        if x.participant_id in soc:
+            raise Invalid(f"participant {x.participant_id} appears twice",
+                          f"/storage/{k}/participant_id")
+        soc[x.participant_id] = x.soc_mwh
 
     def produce() -> MeasurementOut:
         m = svc.post_measurement(db, market.feeder, who, body.interval_start, energy, gens,
-                                 now, Bounds.of(market.settings))
+                                 now, Bounds.of(market.settings), soc)
         return _mout(m, market.feeder.tz)
 
     return idempotent(db, who, idempotency_key, body.model_dump(mode="json"), 201, now,

@@ -10,6 +10,7 @@ from fastapi import APIRouter, Body, Query, Response
 from app.api.common import AUTH_ERRORS, cursor_of, errors, located, page
 from app.api.deps import DbDep, MarketDep, OperatorDep, PrincipalDep
 from app.api.schemas import (
+    RATING_FIELDS,
     DisableBody,
     EnableBody,
     Id,
@@ -20,6 +21,7 @@ from app.api.schemas import (
     ParticipantPatch,
 )
 from app.market import participants as svc
+from app.market.bounds import Bounds
 from app.models import Client, Participant
 
 router = APIRouter(tags=["participants"])
@@ -29,13 +31,16 @@ MERGE_PATCH = "application/merge-patch+json"  # RFC 7396
 def out(p: Participant, c: Client) -> ParticipantOut:
     return ParticipantOut(id=p.id, name=p.name, bus=p.bus, kind=p.kind, enabled=p.enabled,
                           client_id=c.client_id, created_at=p.created_at,
-                          disabled_at=p.disabled_at)
+                          disabled_at=p.disabled_at, **svc.ratings(p))
 
 
 @router.post("/participants", status_code=201, response_model=ParticipantCredentials,
              operation_id="register_participant",
              summary="Register a participant (operator)",
-             description="Flexible demand at one bus that has load. The answer carries the "
+             description="A flexible load at one bus that has load, or a generator or a "
+             "battery (`kind`) with its ratings at any bus but the substation's (each rating "
+             "at most DEMPC_DEVICE_RATING_FACTOR times the feeder's peak load; a rating of "
+             "another kind is 422). The answer carries the "
              "participant's `client_id` and `client_secret`; the secret is shown only here. "
              "`Location` is the participant's URL.",
              responses=errors(*AUTH_ERRORS, 413, 422) | located(
@@ -43,7 +48,8 @@ def out(p: Participant, c: Client) -> ParticipantOut:
 def register(body: ParticipantIn, response: Response, db: DbDep, market: MarketDep,
              who: OperatorDep) -> ParticipantCredentials:
     p, c, secret = svc.register(db, market.feeder, who, body.name, body.bus, body.kind,
-                                market.clock.now())
+                                market.clock.now(), Bounds.of(market.settings),
+                                {n: getattr(body, n) for n in RATING_FIELDS})
     response.headers["Location"] = f"/v1/participants/{p.id}"
     return ParticipantCredentials(**out(p, c).model_dump(), client_secret=secret)
 

@@ -150,9 +150,15 @@ def dispatch(db: DbDep, market: MarketDep, who: PrincipalDep,
                 participant_id=v.participant_id, bus=v.bus, p_mw=v.p_mw, q_mvar=v.q_mvar,
                 offered_mw=v.offered_mw, lmp_usd_per_mwh=v.lmp_usd_per_mwh)
                 for v in d.virtual_generation],
-            participants=[ParticipantDispatchOut(  # every cleared VG row is a flexible load's
+            participants=sorted([ParticipantDispatchOut(  # every VG row is a flexible load's
                 participant_id=v.participant_id, kind=ParticipantKind.FLEXIBLE_LOAD, bus=v.bus,
                 lmp_usd_per_mwh=v.lmp_usd_per_mwh, virtual_generation_mw=v.p_mw,
-                offered_mw=v.offered_mw) for v in d.virtual_generation]))
+                offered_mw=v.offered_mw) for v in d.virtual_generation] + [
+                ParticipantDispatchOut(
+                    participant_id=x.participant_id, kind=ParticipantKind(x.kind), bus=x.bus,
+                    lmp_usd_per_mwh=x.lmp_usd_per_mwh, offered_mw=x.offered_mw,
+                    virtual_generation_mw=None, p_mw=x.p_mw, q_mvar=x.q_mvar,
+                    charge_mw=x.charge_mw, discharge_mw=x.discharge_mw, soc_mwh=x.soc_mwh)
+                for x in d.devices], key=lambda r: r.participant_id)))
     nxt = str(off + limit) if off + limit < len(rows) else None
     return Page[DispatchOut](items=items, next_cursor=nxt)

@@ -46,14 +46,17 @@ def settlements(db: DbDep, market: MarketDep, who: PrincipalDep,
         hours=st["hours"], payment_usd=st["payment_usd"], cost_usd=st["cost_usd"],
         surplus_usd=st["surplus_usd"],
         participants=[ParticipantStatementOut(
-            participant_id=p["participant_id"], name=p["name"],
-            virtual_generation_mwh=p["virtual_generation_mwh"], payment_usd=p["payment_usd"],
+            participant_id=p["participant_id"], name=p["name"], kind=p["kind"],
+            virtual_generation_mwh=p["virtual_generation_mwh"],
+            energy_out_mwh=p["energy_out_mwh"], energy_in_mwh=p["energy_in_mwh"],
+            payment_usd=p["payment_usd"],
             cost_usd=p["cost_usd"], surplus_usd=p["surplus_usd"],
             intervals=[SettlementIntervalOut(
                 interval_start=r.interval_start,
                 interval_start_local=local(r.interval_start, tz), run_id=r.run_id,
                 bid_id=r.bid_id, lmp_usd_per_mwh=r.lmp_usd_per_mwh,
-                virtual_generation_mw=r.virtual_generation_mw, payment_usd=r.payment_usd,
+                virtual_generation_mw=r.virtual_generation_mw, p_out_mw=r.p_out_mw,
+                p_in_mw=r.p_in_mw, payment_usd=r.payment_usd,
                 cost_usd=r.cost_usd, surplus_usd=r.surplus_usd) for r in p["intervals"]],
         ) for p in st["participants"]])
     want_csv = as_format == "csv" or (as_format is None and accept is not None
@@ -63,17 +66,18 @@ def settlements(db: DbDep, market: MarketDep, who: PrincipalDep,
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["participant_id", "name", "interval_start", "interval_start_local", "run_id",
-                "bid_id", "lmp_usd_per_mwh", "virtual_generation_mw", "payment_usd",
-                "cost_usd", "surplus_usd"])
+                "bid_id", "lmp_usd_per_mwh", "virtual_generation_mw", "p_out_mw", "p_in_mw",
+                "payment_usd", "cost_usd", "surplus_usd"])
     for p in body.participants:
         for r in p.intervals:
             w.writerow([p.participant_id, p.name, r.interval_start.isoformat(),
                         r.interval_start_local.isoformat(), r.run_id, r.bid_id,
                         repr(r.lmp_usd_per_mwh), repr(r.virtual_generation_mw),
+                        repr(r.p_out_mw), repr(r.p_in_mw),
                         *(format(x, "f") for x in (r.payment_usd, r.cost_usd, r.surplus_usd))])
-        w.writerow([p.participant_id, p.name, "day total", "", "", "", "", "",
+        w.writerow([p.participant_id, p.name, "day total", "", "", "", "", "", "", "",
                     *(format(x, "f") for x in (p.payment_usd, p.cost_usd, p.surplus_usd))])
-    w.writerow(["", "all participants", "day total", "", "", "", "", "",
+    w.writerow(["", "all participants", "day total", "", "", "", "", "", "", "",
                 *(format(x, "f") for x in (body.payment_usd, body.cost_usd, body.surplus_usd))])
     return Response(buf.getvalue(), media_type="text/csv",
                     headers={"Content-Disposition": f'attachment; filename="settlements-'

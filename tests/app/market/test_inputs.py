@@ -313,7 +313,8 @@ def test_each_participants_bid_and_what_it_may_give_up(db):
         _forecast(db, 6, 0.3, T_1, t=T0 + k * STEP)
     _forecast(db, 9, 0.25, T_1)
     inp = _resolve(db, T=2)
-    assert inp["participants"] == [{"participant_id": p.id, "bus": p.bus, "name": p.name}
+    assert inp["participants"] == [{"participant_id": p.id, "bus": p.bus, "name": p.name,
+                                   "kind": "flexible_load"}
                                    for p in (a, b, c, d, e)]
     recs = {(r["participant_id"], r["interval_start"]): r for r in inp["bids"]}
     assert len(inp["bids"]) == 10

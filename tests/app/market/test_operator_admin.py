@@ -112,7 +112,8 @@ def test_the_operator_edits_a_participants_name_and_bus(tmp_path, database_url):
         assert run["status"] == "succeeded", run
         r = m.client.get(f"/v1/runs/{run['id']}/inputs", headers=op)
         assert r.json()["inputs"]["participants"] == [
-            {"participant_id": p["id"], "bus": 6, "name": "Lebanon High School (gym)"}]
+            {"participant_id": p["id"], "bus": 6, "name": "Lebanon High School (gym)",
+             "kind": "flexible_load"}]
 
 
 @pytest.mark.parametrize(("body", "pointer"), [
