@@ -130,9 +130,11 @@ class Device(threading.Thread):
     """A simulated device: every poll, it posts for the open intervals it has not yet."""
 
     def __init__(self, api: Api, post: Callable[[datetime], None], stop: threading.Event,
-                 poll_s: float) -> None:
+                 poll_s: float, name: str = "device",
+                 out: Callable[[str], None] | None = None) -> None:
         super().__init__(daemon=True)
         self.api, self.post, self.stop_event, self.poll_s = api, post, stop, poll_s
+        self.name, self.out = name, out  # where its first error is said at once
         self.done: set[datetime] = set()
         self.errors: list[str] = []
 
@@ -146,6 +148,9 @@ class Device(threading.Thread):
                         self.post(t)
                         self.done.add(t)
             except Exception as exc:  # a device that fails says so and keeps trying
+                if not self.errors and self.out is not None:
+                    self.out(f"  {self.name}: {str(exc)[:300]} (it keeps trying; the clock "
+                             "waits up to 30 s an interval for its posts)")
                 self.errors.append(str(exc))
             self.stop_event.wait(self.poll_s)
 
@@ -361,7 +366,8 @@ def run_demo(intervals: int, start: str, speed: float, day: str = "2026-07-15",
             r.raise_for_status()
             p = r.json()
             api = Api(svc.url, p["client_id"], p["client_secret"])
-            devices.append(Device(api, participant_poster(api, feeder, j), stop, poll))
+            devices.append(Device(api, participant_poster(api, feeder, j), stop, poll,
+                                  f"DC{j + 1}", out))
         kinds: dict[int, dict[str, Any]] = {}
         if not paper:
             for reg, body in ((GENERATOR, {"segments": GENERATOR_STEPS}),
@@ -372,9 +378,10 @@ def run_demo(intervals: int, start: str, speed: float, day: str = "2026-07-15",
                 kinds[p["id"]] = p
                 api = Api(svc.url, p["client_id"], p["client_secret"])
                 devices.append(Device(api, device_poster(api, reg["name"], body), stop,
-                                      poll))
+                                      poll, reg["name"], out))
         feed = Api(svc.url, op_id, op_secret)
-        devices.append(Device(feed, operator_poster(feed, feeder), stop, poll))
+        devices.append(Device(feed, operator_poster(feed, feeder), stop, poll,
+                              "operator feed", out))
         devices.append(FieldSimulator(Api(svc.url, op_id, op_secret), feeder, stop, poll))
         for d in devices:
             d.start()

@@ -135,8 +135,9 @@ def check_steps(b: Bounds, steps: list[tuple[float, float]], where: str, max_ste
             raise Invalid(f"segments[{j}].usd_per_mwh: the steps' prices must increase "
                           f"strictly ({num(price)} after {num(steps[j - 1][1])})",
                           f"{at}/usd_per_mwh")
-    within(sum(mw for mw, _ in steps), 0.0, most_mw, f"segments: the steps' MW together: "
-            f"{why}", f"{where}/segments")
+    # Their sum within rounding of the limit: 0.1 + 0.1 + 0.1 MW is a 0.3 MW rating's.
+    within(math.fsum(mw for mw, _ in steps), 0.0, most_mw * (1 + 1e-12),
+           f"segments: the steps' MW together: {why}", f"{where}/segments")
 
 
 def flexible_step_limit(b: Bounds, feeder: Feeder, bus: int) -> tuple[float, str]:

@@ -202,6 +202,30 @@ def dashboard(request: Request) -> Response:
                  script="dashboard.js")
 
 
+KIND_LABELS = {"flexible_load": "flexible load", "generator": "generator", "storage": "battery"}
+# The ratings a generator's or a battery's page shows (label, unit, column); a flexible load
+# has none.
+RATINGS = {
+    "generator": (("Least output", "MW", "p_min_mw"), ("Most output", "MW", "p_max_mw"),
+                  ("Least reactive power", "Mvar", "q_min_mvar"),
+                  ("Most reactive power", "Mvar", "q_max_mvar"),
+                  ("Ramp limit", "MW/h", "ramp_mw_per_h"), ("Inverter rating", "MVA", "s_max_mva")),
+    "storage": (("Capacity", "MWh", "energy_mwh"), ("Least state of charge", "MWh", "soc_min_mwh"),
+                ("Most state of charge", "MWh", "soc_max_mwh"),
+                ("Most charging", "MW", "charge_mw"), ("Most discharging", "MW", "discharge_mw"),
+                ("Charging efficiency", "", "charge_efficiency"),
+                ("Discharging efficiency", "", "discharge_efficiency"),
+                ("Initial state of charge", "MWh", "soc_initial_mwh"),
+                ("Inverter rating", "MVA", "s_max_mva")),
+}
+
+
+def _ratings(p: Participant) -> list[dict[str, Any]]:
+    """Its kind's ratings, in the page's order (a null one: none, e.g. no ramp limit)."""
+    return [{"label": label, "unit": unit, "field": field, "value": getattr(p, field)}
+            for label, unit, field in RATINGS.get(p.kind, ())]
+
+
 @router.get("/portal")
 def portal(request: Request) -> Response:
     s = _signed_in(request, "/portal", operator=False)
@@ -212,6 +236,9 @@ def portal(request: Request) -> Response:
     with m.factory() as db:
         p = db.get(Participant, who.participant_id)
         assert p is not None
-        participant = {"id": p.id, "name": p.name, "bus": p.bus}
+        ratings = _ratings(p)
+        participant = {"id": p.id, "name": p.name, "bus": p.bus, "kind": p.kind,
+                       "kind_label": KIND_LABELS.get(p.kind, p.kind), "ratings": ratings,
+                       "rating": {r["field"]: r["value"] for r in ratings}}
     return _page(request, "portal.html", csrf=csrf_token(token), who=who,
                  participant=participant, script="portal.js")

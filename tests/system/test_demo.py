@@ -38,3 +38,31 @@ def test_dempc_demo_checks_its_options():
     assert out.returncode == 2 and "5-minute grid" in out.stderr
     out = run_cli("demo", "--intervals", "0")
     assert out.returncode == 2 and "--intervals" in out.stderr
+
+
+def test_the_demos_battery_and_generator_bid_over_http_and_are_settled():
+    """Without --paper the demo's battery (0.25 MW / 0.5 MWh at bus 9) and generator (three
+    0.1 MW steps at 55, 70 and 90 $/MWh at bus 4) bid through HTTP with the seven flexible
+    loads: no device errors, ALADIN meets the centralized check, the generator sells the
+    steps priced below its bus's LMP (and none above), the battery's state of charge
+    follows its equation from its initial 0.25 MWh (the field simulator measures it), and
+    the summary reports both with their payments."""
+    from app.demo import BATTERY, GENERATOR_STEPS
+
+    n = 4
+    demo = run_demo(n, "11:00", 0.0, out=lambda _: None)
+    assert demo["errors"] == [] and demo["succeeded"] == n and demo["on_time"] == n
+    assert demo["max_deviation"] < 1e-6
+    soc = BATTERY["soc_initial_mwh"]
+    for c in demo["cleared"]:
+        gen, bat = sorted(c.devices.values(), key=lambda r: r["kind"])
+        assert (gen["kind"], bat["kind"]) == ("generator", "storage")
+        lmp = c.lmp[gen["bus"]]  # steps clearly below it whole, clearly above it none
+        whole = sum(x["mw"] for x in GENERATOR_STEPS if x["usd_per_mwh"] < lmp - 0.5)
+        some = sum(x["mw"] for x in GENERATOR_STEPS if x["usd_per_mwh"] <= lmp + 0.5)
+        assert whole - 1e-5 <= gen["p_mw"] <= some + 1e-5, (gen, lmp)
+        soc += (0.95 * bat["charge_mw"] - bat["discharge_mw"] / 0.95) * 5 / 60
+        assert abs(bat["soc_mwh"] - soc) < 1e-6
+    names = [d["name"] for d in demo["devices"]]
+    assert names == ["Hospital CHP", "Co-op battery"]
+    assert all(float(d["payment_usd"]) != 0 for d in demo["devices"])

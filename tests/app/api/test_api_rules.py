@@ -77,7 +77,8 @@ def bid_out(bid_id: int, participant_id: int, t: datetime | None, *, created: da
             "interval_start_local": None if t is None else local(t),
             "standing": t is None, "a_usd_per_mw2h": b["a_usd_per_mw2h"],
             "b_usd_per_mwh": b["b_usd_per_mwh"], "c_usd_per_h": b["c_usd_per_h"],
-            "p_flex_mw": b["p_flex_mw"], "segments": None, "status": status,
+            "p_flex_mw": b["p_flex_mw"], "segments": None, "p_max_mw": None,
+            "soc_target_mwh": None, "status": status,
             "created_at": iso(created),
             "replaced_by": replaced_by,
             "withdrawn_at": None if withdrawn_at is None else iso(withdrawn_at)}
@@ -599,7 +600,8 @@ def test_disabling_a_participant(tmp_path, database_url):
         run = m.clear()
         assert run["status"] == "succeeded", run
         inp = inputs_of(m, run["id"])
-        assert inp["participants"] == [{"participant_id": pb["id"], "bus": 3, "name": "bus 3"}]
+        assert inp["participants"] == [{"participant_id": pb["id"], "bus": 3, "name": "bus 3",
+                                        "kind": "flexible_load"}]
         assert {b["participant_id"] for b in inp["bids"]} == {pb["id"]}
         op = m.operator()
         listed = m.client.get("/v1/participants", params={"enabled": "false"}, headers=op)
