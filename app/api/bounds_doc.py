@@ -33,21 +33,43 @@ def document_bounds(doc: dict[str, Any], b: Bounds, feeder: Feeder) -> None:
     top_pv = max(pk.pv_p_mw.values(), default=0.0)
     days = f"{b.max_ahead.total_seconds() / 86400:g}"
     _field(doc, "BidIn", "b_usd_per_mwh", f"Within the offer floor and cap [{floor:g}, {cap:g}] "
-           "(DEMPC_OFFER_FLOOR_USD_PER_MWH, DEMPC_OFFER_CAP_USD_PER_MWH)", floor, cap)
+           "(DEMPC_OFFER_FLOOR_USD_PER_MWH, DEMPC_OFFER_CAP_USD_PER_MWH); a battery's wear "
+           "within [0, the cap]", floor, cap)
     _field(doc, "BidIn", "a_usd_per_mw2h", f"The marginal price b + 2 a P stays at most the cap "
            f"for P up to max(p_flex_mw, {MIN_CURVE_MW * 1000:g} kW)", 0.0, b.a_max_usd_per_mw2h)
     _field(doc, "BidIn", "c_usd_per_h", f"Within [0, {cap:g} x p_flex_mw] (the offer cap "
-           "times the offered MW)", 0.0)
+           "times the offered MW; a generator's: times its p_max_mw)", 0.0)
     _field(doc, "BidIn", "p_flex_mw", f"At most {b.p_flex_factor:g} x the largest load of the "
            "participant's bus in the feeder's data (DEMPC_P_FLEX_FACTOR; GET /v1/feeder lists "
            "the buses)", 0.0, b.p_flex_factor * top_load)
     _field(doc, "BidIn", "interval_start", f"At most {days} days ahead (DEMPC_MAX_DAYS_AHEAD)")
     _field(doc, "BidIn", "segments", f"The steps' MW together at most {b.p_flex_factor:g} x the "
-           "largest load of the participant's bus (DEMPC_P_FLEX_FACTOR)")
+           "largest load of the participant's bus (DEMPC_P_FLEX_FACTOR); a generator's within "
+           "its p_min_mw and p_max_mw")
     _field(doc, "BidStep", "usd_per_mwh", f"Within the offer floor and cap [{floor:g}, {cap:g}] "
            "(DEMPC_OFFER_FLOOR_USD_PER_MWH, DEMPC_OFFER_CAP_USD_PER_MWH)", floor, cap)
-    _field(doc, "BidStep", "mw", f"More than 0, at most {b.p_flex_factor:g} x the largest load "
-           "of the participant's bus", None, b.p_flex_factor * top_load)
+    device = b.device_rating_factor * feeder.peak_load_mw
+    _field(doc, "BidStep", "mw", f"More than 0; a flexible load's steps together at most "
+           f"{b.p_flex_factor:g} x the largest load of its bus, a generator's at most its "
+           "p_max_mw", None, max(b.p_flex_factor * top_load, device))
+    _field(doc, "BidIn", "p_max_mw", "Within the generator's p_min_mw and p_max_mw", 0.0,
+           device)
+    _field(doc, "BidIn", "soc_target_mwh", "Within the battery's soc_min_mwh and soc_max_mwh",
+           0.0, device * 24)
+    rating = (f"At most {b.device_rating_factor:g} x the feeder's peak load "
+              f"({feeder.peak_load_mw:g} MW; DEMPC_DEVICE_RATING_FACTOR)")
+    for name in ("p_max_mw", "p_min_mw", "s_max_mva", "charge_mw", "discharge_mw"):
+        _field(doc, "ParticipantIn", name, rating, 0.0, device)
+    for name in ("q_min_mvar", "q_max_mvar"):
+        _field(doc, "ParticipantIn", name, rating.replace("At most", "Within +-"), -device,
+               device)
+    _field(doc, "ParticipantIn", "ramp_mw_per_h", "More than 0", 0.0)
+    for name in ("energy_mwh", "soc_min_mwh", "soc_max_mwh", "soc_initial_mwh"):
+        _field(doc, "ParticipantIn", name, rating + " over 24 h", 0.0, device * 24)
+    for name in ("charge_efficiency", "discharge_efficiency"):
+        _field(doc, "ParticipantIn", name, "In (0, 1]", 0.0, 1.0)
+    _field(doc, "StorageStateIn", "soc_mwh", "Within [0, the battery's energy_mwh]", 0.0,
+           device * 24)
     fo, fp = b.operator_forecast_factor, b.participant_forecast_factor
     per_bus = (f"(a participant: {fp:g} x, DEMPC_PARTICIPANT_FORECAST_FACTOR; the operator: "
                f"{fo:g} x, DEMPC_OPERATOR_FORECAST_FACTOR)")

@@ -14,7 +14,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, load_only
 
 from app.clock import INTERVAL
-from app.enums import FINAL, RunStatus
+from app.enums import FINAL, ParticipantKind, RunStatus
 from app.models import (
     BusResult,
     ClearedVirtualGeneration,
@@ -144,14 +144,16 @@ def default_window(now: datetime) -> tuple[datetime, datetime]:
 
 
 def of_participant(db: Session, run_id: int, participant: Participant
-                   ) -> tuple[list[BusResult], list[ClearedVirtualGeneration]]:
-    """A run's prices at the participant's bus and its cleared virtual generation, by
-    interval (what the participant's event stream sends of each run)."""
+                   ) -> tuple[list[BusResult], list[ClearedVirtualGeneration | DeviceResult]]:
+    """A run's prices at the participant's bus and its cleared response by interval: a
+    flexible load's virtual generation, a generator's or a battery's dispatch (what the
+    participant's event stream sends of each run)."""
     prices = list(db.scalars(select(BusResult).where(
         BusResult.run_id == run_id, BusResult.bus == participant.bus
     ).order_by(BusResult.interval_start)))
-    vg = list(db.scalars(select(ClearedVirtualGeneration).where(
-        ClearedVirtualGeneration.run_id == run_id,
-        ClearedVirtualGeneration.participant_id == participant.id,
-    ).order_by(ClearedVirtualGeneration.interval_start)))
-    return prices, vg
+    table = (ClearedVirtualGeneration if participant.kind == ParticipantKind.FLEXIBLE_LOAD
+             else DeviceResult)
+    rows: list[ClearedVirtualGeneration | DeviceResult] = list(db.scalars(select(table).where(
+        table.run_id == run_id, table.participant_id == participant.id,
+    ).order_by(table.interval_start)))
+    return prices, rows

@@ -29,10 +29,10 @@ from app.api.common import AUTH_ERRORS, errors, local
 from app.api.deps import MarketDep, PrincipalDep, lookup_principal
 from app.auth import AuthError, Principal
 from app.clock import iso
-from app.enums import RunStatus
+from app.enums import ParticipantKind, RunStatus
 from app.market import announcements, results
 from app.market.state import Health, health
-from app.models import Participant, Run
+from app.models import ClearedVirtualGeneration, DeviceResult, Participant, Run
 from app.runtime import Market
 
 router = APIRouter(tags=["stream"])
@@ -102,6 +102,18 @@ def _run(r: Run, tz: Any) -> dict[str, Any]:
             "failure_reason": r.failure_reason}
 
 
+def _interval(v: ClearedVirtualGeneration | DeviceResult) -> dict[str, Any]:
+    """One interval of a participant's cleared response, with its kind's quantities."""
+    row = {"interval_start": iso(v.interval_start), "binding": v.binding}
+    if isinstance(v, ClearedVirtualGeneration):
+        return row | {"virtual_generation_mw": v.p_mw, "offered_mw": v.offered_mw,
+                      "lmp_usd_per_mwh": v.lmp_usd_per_mwh}
+    quantities = (("p_mw", "q_mvar", "offered_mw") if v.kind == ParticipantKind.GENERATOR
+                  else ("p_mw", "q_mvar", "charge_mw", "discharge_mw", "soc_mwh"))
+    return row | {n: getattr(v, n) for n in quantities} | {
+        "lmp_usd_per_mwh": v.lmp_usd_per_mwh}
+
+
 def _for_participant(market: Market, p: Participant, r: Run, eid: str
                      ) -> list[ServerSentEvent]:
     with market.factory() as db:
@@ -113,10 +125,8 @@ def _for_participant(market: Market, p: Participant, r: Run, eid: str
             {"interval_start": iso(b.interval_start), "binding": b.binding,
              "lmp_usd_per_mwh": b.lmp_usd_per_mwh} for b in prices]}),
         ServerSentEvent(event="dispatch", id=eid, data=head | {
-            "participant_id": p.id, "bus": p.bus, "intervals": [
-                {"interval_start": iso(v.interval_start), "binding": v.binding,
-                 "virtual_generation_mw": v.p_mw, "offered_mw": v.offered_mw,
-                 "lmp_usd_per_mwh": v.lmp_usd_per_mwh} for v in vg]}),
+            "participant_id": p.id, "kind": p.kind, "bus": p.bus,
+            "intervals": [_interval(v) for v in vg]}),
     ]
 
 

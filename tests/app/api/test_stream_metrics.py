@@ -189,3 +189,32 @@ def test_metrics_count_runs_bids_and_requests(tmp_path, method):
         assert s[("dempc_missed_intervals_total", (("status", "missed"),))] == 2
         assert s[("dempc_runs_total", (("price_source", "aladin"),
                                        ("status", "succeeded")))] == 2
+
+
+def test_a_batterys_stream_sends_its_own_dispatch_with_its_state_of_charge(tmp_path):
+    """A battery's dispatch event carries its kind and, per interval, its charge,
+    discharge and state of charge, as GET /v1/dispatch gives them."""
+    with live_market(tmp_path, method="centralized") as (base, m):
+        load = m.register(bus=3)
+        r = m.client.post("/v1/participants", headers=m.operator(), json={
+            "name": "battery", "bus": 9, "kind": "storage", "energy_mwh": 0.5,
+            "charge_mw": 0.25, "discharge_mw": 0.25, "charge_efficiency": 0.95,
+            "discharge_efficiency": 0.95})
+        assert r.status_code == 201, r.text
+        bat = r.json()
+        hb = m.login(bat)
+        assert m.client.post("/v1/bids", json=bid(None), headers=m.login(load)).status_code == 201
+        assert m.client.post("/v1/bids", json={"standing": True, "b_usd_per_mwh": 1.0},
+                             headers=hb).status_code == 201
+        listener = Listener(base, hb)
+        assert listener.status == 200
+        run = m.clear()
+        (_, pkind, prices), (_, dkind, dispatch) = listener.wait(2)
+        listener.close()
+        assert (pkind, dkind) == ("prices", "dispatch") and prices["bus"] == 9
+        assert dispatch["kind"] == "storage" and dispatch["participant_id"] == bat["id"]
+        rows = [x["participants"][0] for x in m.client.get(
+            "/v1/dispatch", headers=hb, params={"run_id": run["id"]}).json()["items"]]
+        assert [(x["charge_mw"], x["discharge_mw"], x["soc_mwh"]) for x in rows] == [
+            (x["charge_mw"], x["discharge_mw"], x["soc_mwh"]) for x in dispatch["intervals"]]
+        assert "virtual_generation_mw" not in dispatch["intervals"][0]
