@@ -5,7 +5,8 @@ It starts ``dempc serve --replay`` (a fresh temporary database, the centralized 
 then separate clients: the seven lebanon13 participants bid the shipped DC1..DC7 profiles
 (``p_flex_mw`` = 0.2 x their load's forecast), a 0.25 MW / 0.5 MWh battery bids its wear and
 a 0.3 MW generator offers three price steps (both left out with ``paper``: the paper's seven
-flexible loads alone), an operator feed posts the load, PV and wholesale-price forecasts,
+flexible loads alone; the battery values a stored MWh at the day's mean wholesale price,
+DEMPC_STORAGE_VALUE_USD_PER_MWH), an operator feed posts the load, PV and wholesale-price forecasts,
 and a field simulator (``solver.plant``) posts the measured state (the batteries' states of
 charge included) after each binding interval. It prints one line per cleared interval and a
 summary.
@@ -42,7 +43,7 @@ from solver.results import EmpcResult
 HORIZON = 5  # intervals ahead the devices post for
 # The demo's generator and battery (``dempc demo`` without ``--paper``): registration bodies
 # and what each bids every interval.
-GENERATOR = {"name": "Hospital CHP", "bus": 4, "kind": "generator", "p_min_mw": 0.05,
+GENERATOR = {"name": "Hospital CHP", "bus": 4, "kind": "generator", "p_min_mw": 0.0,
              "p_max_mw": 0.3, "q_min_mvar": -0.1, "q_max_mvar": 0.1, "ramp_mw_per_h": 3.6}
 GENERATOR_STEPS = [{"mw": 0.1, "usd_per_mwh": 55.0}, {"mw": 0.1, "usd_per_mwh": 70.0},
                    {"mw": 0.1, "usd_per_mwh": 90.0}]
@@ -351,6 +352,11 @@ def run_demo(intervals: int, start: str, speed: float, day: str = "2026-07-15",
         "DEMPC_CENTRALIZED_CHECK": "true", "DEMPC_RATE_LIMIT_PER_MINUTE": "0",
         "DEMPC_REPLAY_WAIT_FOR": "bids,prices,forecasts,measurements"}
     feeder = load_feeder(feeder_name, DEFAULT_TIMEZONE)
+    if feeder.profiles is not None and "DEMPC_STORAGE_VALUE_USD_PER_MWH" not in env:
+        # The battery values what it holds at the day's mean wholesale price (a 25-minute
+        # horizon's own mean would have it sell whenever its bus's price is above it).
+        env["DEMPC_STORAGE_VALUE_USD_PER_MWH"] = (
+            f"{float(np.mean(feeder.profiles.price_usd_per_mwh)):.2f}")
     svc = start_service(env, ["--replay", day, "--start", start, "--speed", f"{speed:g}"])
     stop = threading.Event()
     devices: list[threading.Thread] = []

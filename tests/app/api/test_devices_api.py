@@ -168,3 +168,24 @@ def test_registration_and_bids_of_another_kinds_form_are_422_naming_the_field(tm
             r = m.client.post("/v1/bids", json=body, headers=m.login(who))
             assert r.status_code == 422, r.text
             assert r.json()["errors"][0]["pointer"] == pointer, r.json()
+
+
+def test_a_generator_runs_at_least_p_min_while_it_offers_and_is_off_without_an_offer(tmp_path):
+    """An offer at 500 $/MWh, far above the market's price, for T0 only: in T0 it runs at
+    its p_min_mw (no unit commitment: offering means running), in the other intervals of
+    the horizon, without an offer, it is off (P = Q = 0) though its p_min_mw is 0.1."""
+    with market_client(tmp_path, method="centralized") as m:
+        load = m.register(bus=6)
+        gen = _register(m, GENERATOR | {"p_min_mw": 0.1})
+        _post(m, load, bid(None))
+        _post(m, gen, {"interval_start": iso(T0), "a_usd_per_mw2h": 0.0,
+                       "b_usd_per_mwh": 500.0, "c_usd_per_h": 0.0})
+        run = m.clear()
+        assert run["status"] == "succeeded", run["failure_reason"]
+        rows = [[r for r in x["participants"] if r["kind"] == "generator"][0]
+                for x in m.client.get("/v1/dispatch", params={"run_id": run["id"]},
+                                      headers=m.operator()).json()["items"]]
+        assert [r["offered_mw"] for r in rows] == [0.3, 0.0, 0.0, 0.0, 0.0]
+        assert rows[0]["p_mw"] == pytest.approx(0.1, abs=1e-6)
+        for r in rows[1:]:
+            assert abs(r["p_mw"]) < 1e-7 and abs(r["q_mvar"]) < 1e-7, r
