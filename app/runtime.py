@@ -88,12 +88,14 @@ class Market:
 
     def prepare(self) -> None:
         """Compile the solvers for the current participants, so the next run does not."""
-        from app.market.inputs import network_of, roster, solver_key
+        from app.market.inputs import network_of, roster, solver_key, steps_ahead
         from app.market.participants import active
 
         with self.factory() as db:
-            parts = roster(active(db, self.feeder))
-        self.engine.prepare(solver_key(parts), network_of(self.feeder, parts))
+            ps = active(db, self.feeder)
+            parts = roster(ps)
+            steps = steps_ahead(db, ps, self.clock.now())
+        self.engine.prepare(solver_key(parts, *steps), network_of(self.feeder, parts, *steps))
 
     def submit_run(self, run_id: int) -> Future:
         """Solve a queued run on the solver thread (the event loop keeps answering)."""

@@ -232,6 +232,19 @@ def generator_steps(rec: dict[str, Any]) -> int:
                             if kind_of(b) == GEN) else 0
 
 
+def steps_ahead(db: Session, participants: list[Participant], now: datetime
+                ) -> tuple[int, int]:
+    """The bid steps (of flexible loads, of generators) the next runs' solvers will have,
+    from the active step bids standing or for intervals from now on: what to compile ahead."""
+    kinds = {p.id: p.kind for p in participants}
+    stepped = set(db.scalars(select(Bid.participant_id).where(
+        Bid.participant_id.in_(list(kinds)), Bid.segments.is_not(None),
+        Bid.withdrawn_at.is_(None), Bid.replaced_by.is_(None),
+        or_(Bid.interval_start.is_(None), Bid.interval_start >= now - INTERVAL))))
+    return (MAX_STEPS if any(kinds[i] == FLEX for i in stepped) else 0,
+            MAX_STEPS if any(kinds[i] == GEN for i in stepped) else 0)
+
+
 def roster(participants: list[Participant]) -> list[dict[str, Any]]:
     """The record's participants: id, bus, name, kind, and a device's ratings."""
     out = []
