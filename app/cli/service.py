@@ -396,6 +396,8 @@ def rerun(
             typer.echo(f"  max |LMP - stored|: {diff:.3e} $/MWh (tolerance {tolerance:g})")
             typer.echo("  max |VG - stored|:  "
                        f"{rep['max_virtual_generation_difference_mw']:.3e} MW")
+            typer.echo("  max |generators' and batteries' dispatch - stored|: "
+                       f"{rep['max_device_difference_mw']:.3e} MW")
     if not rep["solved"]:
         fail(f"run {run_id}: the re-solve did not succeed ({rep['method']}: status "
               f"{rep['status']}), so there is no difference to report", 1)

@@ -18,8 +18,9 @@ from app.clock import intervals, iso
 from app.enums import PriceSource, RunStatus
 from app.feeder import Feeder
 from app.market import inputs as run_inputs
+from app.market.clearing import device_rows
 from app.market.errors import Invalid, NotFound
-from app.models import BusResult, ClearedVirtualGeneration, Run
+from app.models import BusResult, ClearedVirtualGeneration, DeviceResult, Run
 from solver.mpc import make_solver
 
 
@@ -27,7 +28,8 @@ def rerun(db: Session, feeder: Feeder, run_id: int, method: str | None = None
           ) -> dict[str, Any]:
     """Solve run ``run_id``'s inputs (cold start) with ``method`` (default: the method its
     stored prices came from) and report the largest differences from its stored LMPs
-    ($/MWh) and cleared virtual generation (MW); ``solved`` says whether the re-solve
+    ($/MWh), cleared virtual generation (MW) and generators' and batteries' dispatch (MW,
+    Mvar, MWh); ``solved`` says whether the re-solve
     succeeded (without it the differences are None)."""
     run = db.get(Run, run_id)
     if run is None or run.feeder_id != feeder.id:
@@ -58,18 +60,32 @@ def rerun(db: Session, feeder: Feeder, run_id: int, method: str | None = None
     if not res.ok:  # its numbers are no solution: no difference to report
         return out | {"max_lmp_difference_usd_per_mwh": None,
                       "max_virtual_generation_difference_mw": None,
+                      "max_device_difference_mw": None,
                       "objective_difference_usd_per_h": None}
     ts = intervals(run.interval_start, run.horizon)
     col = {int(b): j for j, b in enumerate(net.buses.ids)}
     # np.max, not max(): a NaN price is a difference, never hidden as 0.
     lmp_diff = np.max([abs(float(res.lmp_usd_per_mwh[ts.index(r.interval_start), col[r.bus]])
                            - r.lmp_usd_per_mwh) for r in stored])
-    part = {p["participant_id"]: j for j, p in enumerate(run.inputs["participants"])}
+    flex = [p for p in run.inputs["participants"]
+            if run_inputs.kind_of(p) == run_inputs.FLEX]
+    part = {p["participant_id"]: j for j, p in enumerate(flex)}
     vg_diff = np.max([0.0] + [
         abs(float(res.pvg_mw[ts.index(v.interval_start), part[v.participant_id]]) - v.p_mw)
         for v in db.scalars(select(ClearedVirtualGeneration).where(
             ClearedVirtualGeneration.run_id == run.id))])
+    # The generators' and batteries' dispatch: P, Q, charge, discharge, state of charge.
+    bids = {(b["interval_start"], b["participant_id"]): b for b in run.inputs["bids"]}
+    again = {(d.interval_start, d.participant_id): d for k, t in enumerate(ts)
+             for d in device_rows(run.inputs["participants"], res, net, k, t, run.id, bids)}
+    fields = ("p_mw", "q_mvar", "charge_mw", "discharge_mw", "soc_mwh")
+    dev_diff = np.max([0.0] + [
+        abs((getattr(again[(d.interval_start, d.participant_id)], f) or 0.0)
+            - (getattr(d, f) or 0.0))
+        for d in db.scalars(select(DeviceResult).where(DeviceResult.run_id == run.id))
+        for f in fields])
     return out | {"max_lmp_difference_usd_per_mwh": float(lmp_diff),
                   "max_virtual_generation_difference_mw": float(vg_diff),
+                  "max_device_difference_mw": float(dev_diff),
                   "objective_difference_usd_per_h": float(
                       np.abs(res.objective - (run.objective_usd_per_h or np.nan)))}

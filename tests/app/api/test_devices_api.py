@@ -189,3 +189,26 @@ def test_a_generator_runs_at_least_p_min_while_it_offers_and_is_off_without_an_o
         assert rows[0]["p_mw"] == pytest.approx(0.1, abs=1e-6)
         for r in rows[1:]:
             assert abs(r["p_mw"]) < 1e-7 and abs(r["q_mvar"]) < 1e-7, r
+
+
+def test_a_rerun_of_a_run_with_every_kind_reproduces_its_prices_and_dispatch(tmp_path):
+    """``dempc rerun``'s function on a run with a flexible load, a generator's step offer and
+    a battery: the same prices, virtual generation and devices' dispatch from its record."""
+    from app.db import session_factory
+    from app.market.rerun import rerun
+
+    with market_client(tmp_path, method="centralized") as m:
+        load = m.register(bus=6)
+        stepped, bat = _register(m, STEPPED), _register(m, BATTERY)
+        _post(m, load, {"standing": True, "segments": [{"mw": 0.05, "usd_per_mwh": 60.0},
+                                                        {"mw": 0.05, "usd_per_mwh": 90.0}]})
+        _post(m, stepped, {"standing": True, "segments": [{"mw": 0.1, "usd_per_mwh": 45.0}]})
+        _post(m, bat, {"standing": True, "b_usd_per_mwh": 2.0, "soc_target_mwh": 0.2})
+        run = m.clear()
+        assert run["status"] == "succeeded", run["failure_reason"]
+        market = m.app.state.market
+        with session_factory(market.factory.kw["bind"])() as db:
+            rep = rerun(db, market.feeder, run["id"])
+    assert rep["solved"] and rep["max_lmp_difference_usd_per_mwh"] < 1e-6, rep
+    assert rep["max_virtual_generation_difference_mw"] < 1e-6
+    assert rep["max_device_difference_mw"] < 1e-6
