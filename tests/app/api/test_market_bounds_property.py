@@ -150,3 +150,82 @@ def test_the_step_property_ran_on_accepted_and_refused_steps(market: dict[str, A
     seen = market.get("steps_accepted", [])
     assert len(seen) >= 10
     assert 1 <= sum(seen) <= len(seen) - 1, seen
+
+
+@pytest.fixture(scope="module")
+def devices(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    """A market with a flexible load, a generator (bus 4) and a battery (bus 9)."""
+    with market_client(tmp_path_factory.mktemp("devices"), rate_limit_per_minute=0) as m:
+        op = m.operator()
+        load = m.register(bus=6)
+        made = {}
+        for body in ({"name": "g", "bus": 4, "kind": "generator", "p_min_mw": 0.02,
+                      "p_max_mw": 0.3, "q_min_mvar": -0.1, "q_max_mvar": 0.1},
+                     {"name": "b", "bus": 9, "kind": "storage", "energy_mwh": 0.5,
+                      "charge_mw": 0.25, "discharge_mw": 0.25, "charge_efficiency": 0.9,
+                      "discharge_efficiency": 0.9}):
+            r = m.client.post("/v1/participants", json=body, headers=op)
+            assert r.status_code == 201, r.text
+            made[body["kind"]] = r.json()
+        assert _post(m, "/v1/bids", {"standing": True, "a_usd_per_mw2h": 40.0,
+                                     "b_usd_per_mwh": 35.0, "c_usd_per_h": 0.0,
+                                     "p_flex_mw": 0.1}, m.login(load))
+        yield {"m": m, "op": op, "g": m.login(made["generator"]),
+               "b": m.login(made["storage"]), "b_id": made["storage"]["id"]}
+
+
+@settings(max_examples=15, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(offer=st.one_of(
+           st.tuples(number(0, 400), number(-200, 2500), number(0, 100), number(0, 0.4)),
+           st.lists(st.tuples(number(0, 0.2), number(-150, 2000)), min_size=1, max_size=4)),
+       wear=number(-5, 2500), target=st.one_of(st.none(), number(0, 0.6)),
+       soc=number(-0.1, 0.7))
+@example(offer=(20.0, 40.0, 0.0, 0.25), wear=2.0, target=0.2, soc=0.3)  # accepted
+@example(offer=[(0.1, 50.0), (0.1, 40.0)], wear=-1.0, target=0.55, soc=0.6)  # refused
+def test_any_generator_offer_and_battery_bid_are_201_or_422_and_the_run_ends(
+        devices: dict[str, Any], offer: Any, wear: float, target: float | None,
+        soc: float) -> None:
+    """A generator's quadratic offer with a derate, or its steps; a battery's wear and
+    target; a measured state of charge: 201 or 422 naming the field, and the run ends with
+    finite prices or failed with its chain recorded."""
+    m: MarketClient = devices["m"]
+    op = devices["op"]
+    t = floor_grid(m.clock.now() + STEP)
+    if isinstance(offer, tuple):
+        a, b, c, p_max = offer
+        body: dict[str, Any] = {"a_usd_per_mw2h": a, "b_usd_per_mwh": b, "c_usd_per_h": c,
+                                "p_max_mw": p_max}
+    else:
+        body = {"segments": [{"mw": w, "usd_per_mwh": p} for w, p in offer]}
+    took = (_post(m, "/v1/bids", {"interval_start": iso(t)} | body, devices["g"]),
+            _post(m, "/v1/bids", {"interval_start": iso(t), "b_usd_per_mwh": wear} | (
+                {} if target is None else {"soc_target_mwh": target}), devices["b"]),
+            _post(m, "/v1/measurements", {
+        "interval_start": iso(t - 2 * STEP),
+        "buses": [{"bus": k, "energy_state_pu_h": 0.0} for k in range(13)],
+        "generators": [{"generator": "SUB", "p_mw": 4.0}],
+        "storage": [{"participant_id": devices["b_id"], "soc_mwh": soc}]}, op))
+    devices.setdefault("took", []).append(took)
+    r = m.client.post("/v1/runs", json={"interval_start": iso(t)}, headers=op)
+    assert r.status_code == 202, r.text
+    start = time.monotonic()
+    run = m.wait(r.json()["id"], timeout_s=RUN_WALL_LIMIT_S)
+    assert time.monotonic() - start < RUN_WALL_LIMIT_S
+    assert run["status"] in ("succeeded", "failed") and run["attempts"], run
+    if run["status"] == "succeeded":
+        prices = m.client.get("/v1/prices", headers=op, params={
+            "run_id": run["id"]}).json()["items"]
+        assert prices and all(abs(x["lmp_usd_per_mwh"]) < 1e6 for x in prices), run
+    devices.setdefault("succeeded", []).append(run["status"] == "succeeded")
+    m.clock.advance(STEP)
+
+
+def test_the_device_property_ran_runs_that_succeeded(devices: dict[str, Any]) -> None:
+    """Every accepted device input is solvable (the bounds leave nothing a solve cannot
+    take): every run of the property above succeeded."""
+    seen = devices.get("succeeded", [])
+    assert len(seen) >= 10 and all(seen), seen
+    for kind in range(3):  # each of the offer, the bid, the measurement taken and refused
+        took = [x[kind] for x in devices["took"]]
+        assert any(took) and not all(took), (kind, took)
