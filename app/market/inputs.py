@@ -372,7 +372,7 @@ def _storage_carried(db: Session, stores: list[Participant],
         if isinstance(before, Measurement):
             v = (before.storage_soc_mwh or {}).get(key)
             out[key] = ({"soc_mwh": float(v), "source": "measured"} if v is not None else
-                        {"soc_mwh": p.soc_initial_mwh, "source": "initial"})
+                        _planned_soc(db, p, before.interval_start))
             continue
         so_far = None if before is None else before.get(key)
         if p.id in planned:
@@ -386,6 +386,19 @@ def _storage_carried(db: Session, stores: list[Participant],
         else:
             out[key] = so_far or {"soc_mwh": p.soc_initial_mwh, "source": "initial"}
     return out
+
+
+def _planned_soc(db: Session, p: Participant, until: datetime) -> dict[str, Any]:
+    """A battery a measurement does not have: where the binding plans had it at the end of
+    interval ``until`` (the latest binding plan up to then), else its initial state."""
+    d = db.scalar(select(DeviceResult).join(Run, Run.id == DeviceResult.run_id).where(
+        DeviceResult.participant_id == p.id, DeviceResult.binding.is_(True),
+        DeviceResult.interval_start <= until, Run.status == RunStatus.SUCCEEDED,
+        DeviceResult.soc_mwh.is_not(None)).order_by(DeviceResult.interval_start.desc())
+        .limit(1))
+    if d is None:
+        return {"soc_mwh": p.soc_initial_mwh, "source": "initial"}
+    return {"soc_mwh": d.soc_mwh, "source": "previous_plan"}
 
 
 def _participant_pg(db: Session, feeder: Feeder, prev: datetime) -> dict[str, float]:

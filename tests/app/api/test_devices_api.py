@@ -212,3 +212,31 @@ def test_a_rerun_of_a_run_with_every_kind_reproduces_its_prices_and_dispatch(tmp
     assert rep["solved"] and rep["max_lmp_difference_usd_per_mwh"] < 1e-6, rep
     assert rep["max_virtual_generation_difference_mw"] < 1e-6
     assert rep["max_device_difference_mw"] < 1e-6
+
+
+def test_a_measurement_without_the_battery_keeps_it_where_the_plans_left_it(tmp_path):
+    """SCADA's measurement of the feeder without the battery's state of charge: the next run
+    starts the battery where the binding plan left it, not at its initial state."""
+    with market_client(tmp_path, method="centralized") as m:
+        load, bat = m.register(bus=6), _register(m, BATTERY)
+        _post(m, load, bid(None))
+        _post(m, bat, {"standing": True, "b_usd_per_mwh": 1.0})
+        op = m.operator()
+        run1 = m.clear()
+        assert run1["status"] == "succeeded", run1["failure_reason"]
+        (d,) = m.client.get("/v1/dispatch", params={"run_id": run1["id"], "binding": "true"},
+                            headers=op).json()["items"]
+        (row,) = [r for r in d["participants"] if r["kind"] == "storage"]
+        assert abs(row["soc_mwh"] - 0.3) > 1e-3  # it moved in T0
+        m.clock.advance(2 * STEP)  # T0 has ended
+        r = m.client.post("/v1/measurements", headers=op, json={
+            "interval_start": iso(T0),
+            "buses": [{"bus": b, "energy_state_pu_h": 0.0} for b in range(13)],
+            "generators": [{"generator": "SUB", "p_mw": 4.0}]})
+        assert r.status_code == 201, r.text
+        run2 = m.clear()
+        assert run2["status"] == "succeeded", run2["failure_reason"]
+        inputs = m.client.get(f"/v1/runs/{run2['id']}/inputs", headers=op).json()["inputs"]
+        assert inputs["state"]["source"] == "measured"
+        assert inputs["state"]["storage"][str(bat["id"])] == {
+            "soc_mwh": pytest.approx(row["soc_mwh"]), "source": "previous_plan"}
