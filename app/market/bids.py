@@ -88,33 +88,42 @@ def _check_form(bounds: Bounds, feeder: Feeder, p: Participant, b: BidIn, where:
         _check_flexible(bounds, feeder, p.bus, b, where)
 
 
+def _form(b: BidIn, quad: tuple[str, ...], what: str, where: str
+          ) -> list[tuple[float, float]] | None:
+    """A bid's steps (MW, $/MWh), or None for a quadratic one with every field of ``quad``:
+    one form or the other (Invalid naming the field otherwise; ``what``: "bid", "offer")."""
+    given = [n for n in quad if getattr(b, n) is not None]
+    if b.segments is not None:
+        if given:
+            raise Invalid(f"segments: a step {what} has no {given[0]} (quadratic or steps, "
+                          "not both)", f"{where}/segments")
+        return [(x.mw, x.usd_per_mwh) for x in b.segments]
+    missing = [n for n in quad if getattr(b, n) is None]
+    if missing:
+        raise Invalid(f"{missing[0]}: required for a quadratic {what} (or give segments "
+                      "instead)", f"{where}/{missing[0]}")
+    return None
+
+
 def _check_generator(bounds: Bounds, p: Participant, b: BidIn, where: str) -> None:
     """A generator's cost of producing up to its p_max_mw (or the bid's derate)."""
     assert p.p_max_mw is not None and p.p_min_mw is not None
     if b.p_max_mw is not None:
         within(b.p_max_mw, p.p_min_mw, p.p_max_mw, f"p_max_mw: the derate is within its "
-                f"p_min_mw and p_max_mw ({num(p.p_min_mw)} .. {num(p.p_max_mw)} MW):",
-                f"{where}/p_max_mw")
-    size = p.p_max_mw if b.p_max_mw is None else b.p_max_mw
-    quad = ("a_usd_per_mw2h", "b_usd_per_mwh", "c_usd_per_h")
-    if b.segments is not None:
-        given = [n for n in quad if getattr(b, n) is not None]
-        if given:
-            raise Invalid(f"segments: a step offer has no {given[0]} (an offer is quadratic "
-                          "or steps, not both)", f"{where}/segments")
-        steps = [(x.mw, x.usd_per_mwh) for x in b.segments]
+               f"p_min_mw and p_max_mw ({num(p.p_min_mw)} .. {num(p.p_max_mw)} MW):",
+               f"{where}/p_max_mw")
+    steps = _form(b, ("a_usd_per_mw2h", "b_usd_per_mwh", "c_usd_per_h"), "offer", where)
+    if steps is not None:
         check_steps(bounds, steps, where, MAX_STEPS, p.p_max_mw,
                     f"at most the generator's p_max_mw ({num(p.p_max_mw)} MW);")
         if sum(mw for mw, _ in steps) < p.p_min_mw:
             raise Invalid(f"segments: the steps' MW together are below the generator's "
-                          f"p_min_mw ({num(p.p_min_mw)} MW): it could not run", f"{where}/segments")
+                          f"p_min_mw ({num(p.p_min_mw)} MW): it could not run",
+                          f"{where}/segments")
         return
-    missing = [n for n in quad if getattr(b, n) is None]
-    if missing:
-        raise Invalid(f"{missing[0]}: required for a generator's quadratic offer (or give "
-                      "segments instead)", f"{where}/{missing[0]}")
     assert b.a_usd_per_mw2h is not None and b.b_usd_per_mwh is not None
     assert b.c_usd_per_h is not None
+    size = p.p_max_mw if b.p_max_mw is None else b.p_max_mw
     check_curve(bounds, b.a_usd_per_mw2h, b.b_usd_per_mwh, b.c_usd_per_h, size, "p_max",
                 where)
 
@@ -125,30 +134,22 @@ def _check_storage(bounds: Bounds, p: Participant, b: BidIn, where: str) -> None
         raise Invalid("b_usd_per_mwh: required for a battery's bid (the cost of a MWh "
                       "discharged, its wear; 0 for none)", f"{where}/b_usd_per_mwh")
     within(b.b_usd_per_mwh, 0.0, bounds.offer_cap_usd_per_mwh, "b_usd_per_mwh: a battery's "
-            "wear is within [0, the offer cap] (DEMPC_OFFER_CAP_USD_PER_MWH);",
-            f"{where}/b_usd_per_mwh")
+           "wear is within [0, the offer cap] (DEMPC_OFFER_CAP_USD_PER_MWH);",
+           f"{where}/b_usd_per_mwh")
     if b.soc_target_mwh is not None:
         assert p.soc_min_mwh is not None and p.soc_max_mwh is not None
         within(b.soc_target_mwh, p.soc_min_mwh, p.soc_max_mwh, "soc_target_mwh: within the "
-                f"battery's soc_min_mwh and soc_max_mwh ({num(p.soc_min_mwh)} .. "
-                f"{num(p.soc_max_mwh)} MWh):", f"{where}/soc_target_mwh")
+               f"battery's soc_min_mwh and soc_max_mwh ({num(p.soc_min_mwh)} .. "
+               f"{num(p.soc_max_mwh)} MWh):", f"{where}/soc_target_mwh")
 
 
 def _check_flexible(bounds: Bounds, feeder: Feeder, bus: int, b: BidIn, where: str) -> None:
     """One form or the other, each within the market's bounds."""
-    given = [n for n in QUADRATIC if getattr(b, n) is not None]
-    if b.segments is not None:
-        if given:
-            raise Invalid(f"segments: a step bid has no {given[0]} (a bid is quadratic or "
-                          "steps, not both)", f"{where}/segments")
+    steps = _form(b, QUADRATIC, "bid", where)
+    if steps is not None:
         most, why = flexible_step_limit(bounds, feeder, bus)
-        check_steps(bounds, [(x.mw, x.usd_per_mwh) for x in b.segments], where, MAX_STEPS,
-                    most, why)
+        check_steps(bounds, steps, where, MAX_STEPS, most, why)
         return
-    missing = [n for n in QUADRATIC if getattr(b, n) is None]
-    if missing:
-        raise Invalid(f"{missing[0]}: required for a quadratic bid (or give segments "
-                      "instead)", f"{where}/{missing[0]}")
     assert b.a_usd_per_mw2h is not None and b.b_usd_per_mwh is not None
     assert b.c_usd_per_h is not None and b.p_flex_mw is not None
     check_bid(bounds, feeder, bus, b.a_usd_per_mw2h, b.b_usd_per_mwh, b.c_usd_per_h,

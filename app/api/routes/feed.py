@@ -3,7 +3,7 @@ wholesale price, measurements; each created one readable at its ``Location``."""
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, TypeVar
 
 from fastapi import APIRouter, Body, Header, Query
 from fastapi.responses import JSONResponse
@@ -187,6 +187,19 @@ def post_prices(body: Annotated[WholesalePriceBody, Body(
                       produce, lambda made: f"/v1/prices/wholesale/{made['prices'][0]['id']}")
 
 
+K = TypeVar("K", int, str)
+
+
+def _once(items: list[tuple[K, float]], what: str, at: str, field: str) -> dict[K, float]:
+    """Each key once (Invalid at the second: ``at``/k/``field``)."""
+    out: dict[K, float] = {}
+    for k, (key, value) in enumerate(items):
+        if key in out:
+            raise Invalid(f"{what} {key!r} appears twice", f"{at}/{k}/{field}")
+        out[key] = value
+    return out
+
+
 @router.post(
     "/measurements", status_code=201, response_model=MeasurementOut,
     operation_id="post_measurement",
@@ -202,23 +215,12 @@ def post_measurement(body: MeasurementIn, db: DbDep, market: MarketDep, who: Ope
                      idempotency_key: Annotated[str | None, Header(max_length=255)] = None
                      ) -> JSONResponse:
     now = market.clock.now()
-    energy: dict[int, float] = {}
-    for k, b in enumerate(body.buses):
-        if b.bus in energy:
-            raise Invalid(f"bus {b.bus} appears twice", f"/buses/{k}/bus")
-        energy[b.bus] = b.energy_state_pu_h
-    gens: dict[str, float] = {}
-    for k, g in enumerate(body.generators):
-        if g.generator in gens:
-            raise Invalid(f"generator {g.generator!r} appears twice",
-                          f"/generators/{k}/generator")
-        gens[g.generator] = g.p_mw
-    soc: dict[int, float] = {}
-    for k, x in enumerate(body.storage):
-        if x.participant_id in soc:
-            raise Invalid(f"participant {x.participant_id} appears twice",
-                          f"/storage/{k}/participant_id")
-        soc[x.participant_id] = x.soc_mwh
+    energy = _once([(b.bus, b.energy_state_pu_h) for b in body.buses], "bus", "/buses",
+                   "bus")
+    gens = _once([(g.generator, g.p_mw) for g in body.generators], "generator",
+                 "/generators", "generator")
+    soc = _once([(x.participant_id, x.soc_mwh) for x in body.storage], "participant",
+                "/storage", "participant_id")
 
     def produce() -> MeasurementOut:
         m = svc.post_measurement(db, market.feeder, who, body.interval_start, energy, gens,

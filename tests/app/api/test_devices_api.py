@@ -33,6 +33,14 @@ def _post(m, p, body):
     return r.json()["bids"][0]
 
 
+def _binding_row(m, run_id: int, kind: str) -> dict:
+    """The run's binding dispatch row of its one participant of ``kind``."""
+    (d,) = m.client.get("/v1/dispatch", params={"run_id": run_id, "binding": "true"},
+                        headers=m.operator()).json()["items"]
+    (row,) = [r for r in d["participants"] if r["kind"] == kind]
+    return row
+
+
 def test_a_market_of_every_kind_clears_each_as_a_best_response(tmp_path):
     """A flexible load at bus 6, a generator at bus 4 with a quadratic offer (about 72
     $/MWh at bus 4 at 11:00 EDT: 2 a P + b = LMP inside its limits), a generator at bus 7
@@ -116,9 +124,7 @@ def test_a_batterys_state_is_measured_or_carried_through_the_plans(tmp_path):
         op = m.operator()
         run1 = m.clear()
         assert run1["status"] == "succeeded", run1["failure_reason"]
-        (d,) = m.client.get("/v1/dispatch", params={"run_id": run1["id"], "binding": "true"},
-                            headers=op).json()["items"]
-        (row,) = [r for r in d["participants"] if r["kind"] == "storage"]
+        row = _binding_row(m, run1["id"], "storage")
         m.clock.advance(STEP)
         run2 = m.clear()
         assert run2["status"] == "succeeded", run2["failure_reason"]
@@ -224,9 +230,7 @@ def test_a_measurement_without_the_battery_keeps_it_where_the_plans_left_it(tmp_
         op = m.operator()
         run1 = m.clear()
         assert run1["status"] == "succeeded", run1["failure_reason"]
-        (d,) = m.client.get("/v1/dispatch", params={"run_id": run1["id"], "binding": "true"},
-                            headers=op).json()["items"]
-        (row,) = [r for r in d["participants"] if r["kind"] == "storage"]
+        row = _binding_row(m, run1["id"], "storage")
         assert abs(row["soc_mwh"] - 0.3) > 1e-3  # it moved in T0
         m.clock.advance(2 * STEP)  # T0 has ended
         r = m.client.post("/v1/measurements", headers=op, json={

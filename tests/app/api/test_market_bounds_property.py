@@ -79,19 +79,7 @@ def test_any_finite_numbers_are_201_or_422_and_every_run_ends(
                       for k in range(13)],
             "generators": [{"generator": "SUB", "p_mw": pg}]}, op),
     ]
-    r = m.client.post("/v1/runs", json={"interval_start": iso(t)}, headers=op)
-    assert r.status_code == 202, r.text
-    start = time.monotonic()
-    run = m.wait(r.json()["id"], timeout_s=RUN_WALL_LIMIT_S)
-    assert time.monotonic() - start < RUN_WALL_LIMIT_S
-    assert run["status"] in ("succeeded", "failed"), run
-    assert run["attempts"], run  # the chain it took is recorded
-    if run["status"] == "failed":
-        assert run["price_source"] == "none" and run["failure_reason"]
-    else:  # prices a market can publish: finite, and within a wide sanity range
-        prices = m.client.get("/v1/prices", headers=op, params={
-            "run_id": run["id"]}).json()["items"]
-        assert prices and all(abs(x["lmp_usd_per_mwh"]) < 1e6 for x in prices), run
+    _run_ends(m, op, t)
     market["k"] += 1
     market.setdefault("accepted", []).append(accepted)
     clock.advance(STEP)
@@ -108,6 +96,25 @@ def test_the_property_ran_on_accepted_and_refused_inputs(market: dict[str, Any])
         took = sum(x[kind] for x in seen)
         print(f"input {kind}: {took} of {len(seen)} accepted")
         assert 3 <= took <= len(seen) - 1, (kind, took, len(seen))
+
+
+def _run_ends(m: MarketClient, op: dict[str, str], t: Any) -> dict[str, Any]:
+    """Clear interval t: the run ends in bounded time, the chain it took recorded, with
+    prices a market can publish (finite, within a wide sanity range) or failed with its
+    reason and no prices."""
+    r = m.client.post("/v1/runs", json={"interval_start": iso(t)}, headers=op)
+    assert r.status_code == 202, r.text
+    start = time.monotonic()
+    run = m.wait(r.json()["id"], timeout_s=RUN_WALL_LIMIT_S)
+    assert time.monotonic() - start < RUN_WALL_LIMIT_S
+    assert run["status"] in ("succeeded", "failed") and run["attempts"], run
+    if run["status"] == "failed":
+        assert run["price_source"] == "none" and run["failure_reason"]
+    else:
+        prices = m.client.get("/v1/prices", headers=op, params={
+            "run_id": run["id"]}).json()["items"]
+        assert prices and all(abs(x["lmp_usd_per_mwh"]) < 1e6 for x in prices), run
+    return run
 
 
 def _steps(draw_mw: list[float], draw_price: list[float], ordered: bool) -> list[dict]:
@@ -132,16 +139,7 @@ def test_any_step_bid_is_201_or_422_and_its_run_ends(market: dict[str, Any], mw:
     t = floor_grid(m.clock.now() + STEP)
     ok = _post(m, "/v1/bids", {"interval_start": iso(t), "segments": _steps(mw, price, ordered)},
                part)
-    r = m.client.post("/v1/runs", json={"interval_start": iso(t)}, headers=op)
-    assert r.status_code == 202, r.text
-    start = time.monotonic()
-    run = m.wait(r.json()["id"], timeout_s=RUN_WALL_LIMIT_S)
-    assert time.monotonic() - start < RUN_WALL_LIMIT_S
-    assert run["status"] in ("succeeded", "failed") and run["attempts"], run
-    if run["status"] == "succeeded":
-        prices = m.client.get("/v1/prices", headers=op, params={
-            "run_id": run["id"]}).json()["items"]
-        assert prices and all(abs(x["lmp_usd_per_mwh"]) < 1e6 for x in prices), run
+    _run_ends(m, op, t)
     market.setdefault("steps_accepted", []).append(ok)
     m.clock.advance(STEP)
 
@@ -207,16 +205,7 @@ def test_any_generator_offer_and_battery_bid_are_201_or_422_and_the_run_ends(
         "generators": [{"generator": "SUB", "p_mw": 4.0}],
         "storage": [{"participant_id": devices["b_id"], "soc_mwh": soc}]}, op))
     devices.setdefault("took", []).append(took)
-    r = m.client.post("/v1/runs", json={"interval_start": iso(t)}, headers=op)
-    assert r.status_code == 202, r.text
-    start = time.monotonic()
-    run = m.wait(r.json()["id"], timeout_s=RUN_WALL_LIMIT_S)
-    assert time.monotonic() - start < RUN_WALL_LIMIT_S
-    assert run["status"] in ("succeeded", "failed") and run["attempts"], run
-    if run["status"] == "succeeded":
-        prices = m.client.get("/v1/prices", headers=op, params={
-            "run_id": run["id"]}).json()["items"]
-        assert prices and all(abs(x["lmp_usd_per_mwh"]) < 1e6 for x in prices), run
+    run = _run_ends(m, op, t)
     devices.setdefault("succeeded", []).append(run["status"] == "succeeded")
     m.clock.advance(STEP)
 
