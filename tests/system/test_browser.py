@@ -512,3 +512,307 @@ def test_the_dashboard_shows_a_banner_while_the_market_is_degraded(
             assert page.inner_text("#market-degraded-reason") == ""
         finally:
             t.close()
+
+
+# ---------------------------------------------------------------- generators and batteries
+#
+# A market of their own (the scheduler of the module's market waits for every participant's
+# bid): a flexible load, a battery and a generator. The battery and the generator post their
+# bids through the portal's form (standing: the battery's wear, the generator's quadratic
+# offer); the operator then clears three intervals.
+
+BATTERY = {"name": "Co-op battery", "bus": 9, "kind": "storage", "energy_mwh": 0.5,
+           "charge_mw": 0.25, "discharge_mw": 0.25, "charge_efficiency": 0.95,
+           "discharge_efficiency": 0.95, "soc_min_mwh": 0.05}
+GENERATOR = {"name": "Hospital CHP", "bus": 4, "kind": "generator", "p_max_mw": 0.3,
+             "q_min_mvar": -0.1, "q_max_mvar": 0.1}
+DAY = {"start": "2026-07-15T04:00:00Z", "end": "2026-07-16T04:00:00Z"}  # 2026-07-15, EDT
+
+
+@dataclass
+class Devices:
+    live: Live
+    battery: dict[str, Any]
+    generator: dict[str, Any]
+
+    def headers(self, who: dict[str, Any]) -> dict[str, str]:
+        return self.live.m.login(who)
+
+    def binding(self, who: dict[str, Any]) -> list[dict[str, Any]]:
+        """Its own rows of the day's binding dispatch, as GET /v1/dispatch has them."""
+        items = self.live.api("/v1/dispatch", headers=self.headers(who), binding="true",
+                              limit=1000, **DAY)["items"]
+        return [p | {"interval_start": i["interval_start"]} for i in items
+                for p in i["participants"] if p["participant_id"] == who["id"]]
+
+
+def _post_through_the_form(tab: Page, who: dict[str, Any], fields: dict[str, str]) -> None:
+    """Its standing bid, through its portal's form (before any run: no prices yet)."""
+    tab.sign_in(who["client_id"], who["client_secret"])
+    tab.page.wait_for_url("**/portal")
+    page = tab.page
+    page.wait_for_selector("#bid-interval[data-filled]")
+    page.select_option("#bid-interval", "standing")
+    for selector, value in fields.items():
+        page.fill(selector, value)
+    page.click("#bid-submit")
+    page.wait_for_selector("#bid-result.ok")
+
+
+@pytest.fixture(scope="module")
+def devices(tmp_path_factory: pytest.TempPathFactory, browser: Any) -> Iterator[Devices]:
+    tmp = tmp_path_factory.mktemp("devices")
+    with live_market(tmp) as (url, m):
+        load = m.register(bus=2, name="Dartmouth dorm")
+        assert m.client.post("/v1/bids", json=bid(None), headers=m.login(load)).status_code == 201
+        made = []
+        for body in (BATTERY, GENERATOR):
+            r = m.client.post("/v1/participants", json=body, headers=m.operator())
+            assert r.status_code == 201, r.text
+            made.append(r.json())
+        live = Live(url, m, [load, *made], [], Scheduler(m.app.state.market))
+        d = Devices(live, *made)
+        for who, fields in ((d.battery, {"#bid-b": "4"}),
+                            (d.generator, {"#bid-a": "30", "#bid-b": "20", "#bid-c": "0"})):
+            t = Page(browser, live, DESKTOP)
+            try:
+                _post_through_the_form(t, who, fields)
+            finally:
+                t.close()
+        (wear,) = live.api("/v1/bids", headers=d.headers(d.battery))["items"]
+        assert (wear["standing"], wear["b_usd_per_mwh"], wear["soc_target_mwh"]) == (
+            True, 4.0, None)
+        (offer,) = live.api("/v1/bids", headers=d.headers(d.generator))["items"]
+        assert (offer["standing"], offer["a_usd_per_mw2h"], offer["b_usd_per_mwh"],
+                offer["c_usd_per_h"], offer["p_flex_mw"]) == (True, 30.0, 20.0, 0.0, None)
+        for k in range(3):  # 11:00, 11:05 and 11:10 EDT
+            if k:
+                m.clock.advance(STEP)
+            assert m.clear()["status"] == "succeeded"
+        yield d
+
+
+def _cleared(d: Devices) -> int:
+    """How many binding intervals the runs have cleared (every run succeeded)."""
+    return sum(r["status"] == "succeeded" for r in d.live.api("/v1/runs")["items"])
+
+
+def test_a_batterys_portal_charts_its_state_of_charge_per_binding_interval(
+        browser: Any, devices: Devices) -> None:
+    d = devices
+    t = Page(browser, d.live, DESKTOP)
+    try:
+        page = _portal(t, d.battery)
+        assert "battery" in page.inner_text("#portal-title")
+        # Its ratings; a form of its kind's fields (its wear, a target), none of a load's.
+        ratings = page.inner_text("#ratings")
+        assert "0.5 MWh" in ratings and "0.05 MWh" in ratings and "0.95" in ratings
+        assert page.locator("#bid-b").count() == 1 and page.locator("#bid-soc-target").count() == 1
+        assert page.locator("#bid-p, #bid-a, #bid-c").count() == 0
+        assert page.locator("#bid-form label[for='bid-soc-target']").count() == 1
+        # A target outside its state-of-charge limits: refused, the field marked.
+        page.fill("#bid-soc-target", "0.9")
+        page.click("#bid-submit")
+        page.wait_for_selector("#bid-result.bad")
+        assert "State of charge at the end" in page.inner_text("#bid-result")
+        assert page.get_attribute("#bid-soc-target", "aria-invalid") == "true"
+        assert "bid-soc-target-hint" in page.get_attribute("#bid-soc-target", "aria-describedby")
+        page.fill("#bid-soc-target", "")
+        # The state-of-charge chart: one point per binding interval cleared, the last one's
+        # value the dispatch's.
+        rows = d.binding(d.battery)
+        n = _cleared(d)
+        assert len(rows) == n >= 3
+        page.wait_for_function("n => document.querySelector('#chart-soc').dataset.points "
+                               "=== String(n)", arg=n)
+        chart = page.locator("#chart-soc")
+        assert chart.locator("canvas").count() == 1
+        legend = chart.locator(".u-legend .u-series")
+        assert legend.count() == 6  # time, the SOC, its two limits, charge and discharge
+        assert "least" in legend.nth(2).inner_text() and "most" in legend.nth(3).inner_text()
+        assert float(chart.get_attribute("data-soc-min-mwh")) == 0.05
+        assert float(chart.get_attribute("data-soc-max-mwh")) == 0.5
+        last = rows[-1]
+        assert chart.get_attribute("data-last-interval") == last["interval_start"]
+        assert float(chart.get_attribute("data-last-soc-mwh")) == pytest.approx(
+            last["soc_mwh"], abs=5e-4)
+        assert page.inner_text("#soc-last") == f"{last['soc_mwh']:.3f} MWh"
+        assert page.locator("#storage-table tbody tr").count() == n
+        newest = page.locator("#storage-table tbody tr").first.locator("td")
+        assert float(newest.nth(5).inner_text()) == pytest.approx(last["soc_mwh"], abs=5e-5)
+        assert float(newest.nth(2).inner_text()) == pytest.approx(last["discharge_mw"],
+                                                                  abs=5e-5)
+        # Its statement: energy out (discharged) and in (charged), per interval and the day's.
+        st = d.live.api("/v1/settlements", headers=d.headers(d.battery), day="2026-07-15")
+        (mine,) = st["participants"]
+        assert mine["kind"] == "storage"
+        assert page.inner_text("#settle-energy-out") == f"{float(mine['energy_out_mwh']):.4f} MWh"
+        assert page.inner_text("#settle-energy-in") == f"{float(mine['energy_in_mwh']):.4f} MWh"
+        head = page.locator("#settlements-table thead").inner_text()
+        assert "Out (discharged), MWh" in head and "In (charged), MWh" in head
+        row = page.locator("#settlements-table tbody tr").first.locator("td")
+        assert float(row.nth(2).inner_text()) == pytest.approx(
+            mine["intervals"][-1]["p_out_mw"] * 5 / 60, abs=5e-5)
+        assert float(row.nth(3).inner_text()) == pytest.approx(
+            mine["intervals"][-1]["p_in_mw"] * 5 / 60, abs=5e-5)
+        t.shot("portal-battery-1280.png")
+    finally:
+        t.close()
+
+
+def test_a_generators_portal_shows_its_output_next_to_its_lmp(
+        browser: Any, devices: Devices) -> None:
+    d = devices
+    t = Page(browser, d.live, DESKTOP)
+    try:
+        page = _portal(t, d.generator)
+        assert "generator" in page.inner_text("#portal-title")
+        assert "0.3 MW" in page.inner_text("#ratings")
+        assert page.locator("#bid-p, #bid-soc-target").count() == 0
+        rows = d.binding(d.generator)
+        n = _cleared(d)
+        assert len(rows) == n >= 3
+        page.wait_for_function("n => document.querySelector('#chart-output').dataset.points "
+                               "=== String(n)", arg=n)
+        assert page.locator("#chart-output canvas").count() == 1
+        last = rows[-1]
+        assert last["p_mw"] > 0.01  # it produced: its offer is below the feeder's prices
+        assert page.inner_text("#output-last-p") == f"{last['p_mw']:.3f} MW"
+        assert page.inner_text("#output-last-q") == f"{last['q_mvar']:.3f} Mvar"
+        table = page.locator("#output-table tbody tr")
+        assert table.count() == n
+        newest = table.first.locator("td")
+        assert newest.nth(0).inner_text().startswith(_local(last["interval_start"]))
+        assert float(newest.nth(1).inner_text()) == pytest.approx(last["p_mw"], abs=5e-5)
+        assert float(newest.nth(4).inner_text()) == pytest.approx(last["lmp_usd_per_mwh"],
+                                                                  abs=5e-3)
+        (offer,) = [b for b in d.live.api("/v1/bids", headers=d.headers(d.generator))["items"]
+                    if b["standing"]]
+        assert "standing" in page.locator(f'#bids-table tr[data-key="{offer["id"]}"]').inner_text()
+        st = d.live.api("/v1/settlements", headers=d.headers(d.generator), day="2026-07-15")
+        assert page.inner_text("#settle-energy-out") == \
+            f"{float(st['participants'][0]['energy_out_mwh']):.4f} MWh"
+        t.shot("portal-generator-1280.png")
+    finally:
+        t.close()
+
+
+def test_a_generators_step_offer_through_the_form(browser: Any, devices: Devices) -> None:
+    d = devices
+    t = Page(browser, d.live, DESKTOP)
+    try:
+        page = _portal(t, d.generator)
+        assert page.locator("#steps-fields").is_hidden()
+        # A derate above its rating: refused, the field named and marked.
+        page.fill("#bid-pmax", "5")
+        page.click("#bid-submit")
+        page.wait_for_selector("#bid-result.bad")
+        assert "Derate" in page.inner_text("#bid-result")
+        assert page.get_attribute("#bid-pmax", "aria-invalid") == "true"
+        assert page.evaluate("document.activeElement.id") == "bid-pmax"
+        page.fill("#bid-pmax", "")
+        # Steps, chosen by keyboard: prices that do not increase are refused at the step.
+        page.focus("#offer-quadratic")
+        page.keyboard.press("ArrowDown")
+        assert page.is_checked("#offer-steps")
+        assert page.locator("#quadratic-fields").is_hidden()
+        interval = page.locator("#bid-interval option").nth(2).get_attribute("value")
+        page.select_option("#bid-interval", interval)
+        for k, (mw, usd) in enumerate((("0.1", "30"), ("0.15", "25"))):
+            page.fill(f"#bid-step-{k}-mw", mw)
+            page.fill(f"#bid-step-{k}-usd", usd)
+        page.click("#bid-submit")
+        page.wait_for_selector("#bid-result.bad")
+        assert page.get_attribute("#bid-step-1-usd", "aria-invalid") == "true"
+        assert "Step 2, $/MWh" in page.inner_text("#bid-result")
+        assert page.get_attribute("#bid-pmax", "aria-invalid") is None
+        page.fill("#bid-step-1-usd", "55")
+        page.click("#add-step")  # a fourth row (an empty one is no step)
+        assert page.evaluate("document.activeElement.id") == "bid-step-3-mw"
+        page.click("#bid-submit")
+        page.wait_for_selector("#bid-result.ok")
+        stored = max(d.live.api("/v1/bids", headers=d.headers(d.generator))["items"],
+                     key=lambda b: b["id"])
+        assert stored["interval_start"] == interval and stored["a_usd_per_mw2h"] is None
+        assert stored["segments"] == [{"mw": 0.1, "usd_per_mwh": 30.0},
+                                      {"mw": 0.15, "usd_per_mwh": 55.0}]
+        row = page.locator(f'#bids-table tr[data-key="{stored["id"]}"]')
+        assert "0.100 MW at 30.00, 0.150 MW at 55.00" in row.inner_text()
+        t.shot("portal-generator-steps.png", full=False)
+    finally:
+        t.close()
+
+
+def test_the_dashboard_lists_each_kind_and_follows_the_devices_dispatch(
+        browser: Any, devices: Devices) -> None:
+    d = devices
+    t = Page(browser, d.live, DESKTOP)
+    try:
+        page = _dashboard(t)
+        kinds = {r.get_attribute("data-key"): r.get_attribute("data-kind")
+                 for r in page.locator("#participants-table tbody tr").all()}
+        assert kinds == {str(d.live.participants[0]["id"]): "flexible_load",
+                         str(d.battery["id"]): "storage", str(d.generator["id"]): "generator"}
+        text = page.inner_text("#participants-table")
+        assert "flexible load" in text and "battery" in text and "generator" in text
+        page.wait_for_selector("#devices-table tbody tr")
+        rows = page.locator("#devices-table tbody tr")
+        assert rows.count() == 2
+        bat = page.locator(f'#devices-table tr[data-key="{d.battery["id"]}"]')
+        gen = page.locator(f'#devices-table tr[data-key="{d.generator["id"]}"]')
+        assert bat.get_attribute("data-kind") == "storage" and "battery" in bat.inner_text()
+        assert gen.get_attribute("data-kind") == "generator" and "generator" in gen.inner_text()
+        assert "Co-op battery" in bat.inner_text() and "Hospital CHP" in gen.inner_text()
+
+        def check() -> int:
+            n = _cleared(d)
+            page.wait_for_function(
+                "n => [...document.querySelectorAll('#devices-table tbody tr')].every("
+                "r => r.dataset.points === String(n)) && document.querySelector("
+                "'#chart-device-soc').dataset.points === String(n)", arg=n, timeout=60_000)
+            soc = d.binding(d.battery)[-1]["soc_mwh"]
+            assert float(bat.get_attribute("data-last-soc-mwh")) == pytest.approx(soc, abs=5e-4)
+            assert f"{soc:.3f}" in bat.inner_text()
+            p = d.binding(d.generator)[-1]["p_mw"]
+            assert float(gen.get_attribute("data-last-p-mw")) == pytest.approx(p, abs=5e-4)
+            return n
+
+        before = check()
+        for chart, series in (("chart-device-soc", 1), ("chart-device-output", 2)):
+            assert page.locator(f"#{chart} canvas").count() == 1
+            assert page.locator(f"#{chart} .u-legend .u-series").count() == series + 1
+        t.shot("dashboard-devices-1280.png")
+        # The next run: the panel follows it, without a reload.
+        page.evaluate("window.__same_page = true")
+        d.live.m.clock.advance(STEP)
+        assert d.live.m.clear()["status"] == "succeeded"
+        assert check() == before + 1
+        assert page.evaluate("window.__same_page") is True
+    finally:
+        t.close()
+
+
+def test_a_phone_width_fits_the_battery_and_generator_pages(
+        browser: Any, devices: Devices) -> None:
+    d = devices
+    for who, name in ((d.battery, "portal-battery-390.png"),
+                      (d.generator, "portal-generator-390.png"),
+                      (None, "dashboard-devices-390.png")):
+        t = Page(browser, d.live, PHONE)
+        try:
+            if who is None:
+                _dashboard(t)
+                t.page.wait_for_selector("#chart-device-soc canvas")
+            else:
+                _portal(t, who)
+                t.page.wait_for_selector("#chart-soc canvas, #chart-output canvas")
+            t.page.wait_for_timeout(300)  # the charts follow the width
+            page = t.page
+            assert page.evaluate("document.documentElement.scrollWidth") <= PHONE["width"]
+            for chart in page.locator(".chart canvas").all():
+                box = chart.bounding_box()
+                assert box is not None and box["x"] >= 0
+                assert box["x"] + box["width"] <= PHONE["width"] + 1
+            t.shot(name)
+        finally:
+            t.close()

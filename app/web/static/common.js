@@ -61,14 +61,21 @@ const Market = (() => {
 
   function badge(kind, text) { return el("span", { class: "badge " + kind, text: text || kind }); }
 
-  function fillTable(table, rows) {  // rows: arrays of cells (text or nodes), or {cells, class}
+  /* rows: arrays of cells (text or nodes), or {cells, class, key, data} (data: the row's
+     data-* attributes, as dataset names: {lastSocMwh: 0.2} is data-last-soc-mwh). */
+  function fillTable(table, rows) {
     const tbody = table.tBodies[0];
     tbody.replaceChildren(...rows.map((row) => {
       const spec = Array.isArray(row) ? { cells: row } : row;
-      return el("tr", { class: spec.class, "data-key": spec.key },
+      const tr = el("tr", { class: spec.class, "data-key": spec.key },
         ...spec.cells.map((c) => el("td", typeof c === "number" ? { class: "num" } : {}, c instanceof Node ? c : String(c))));
+      for (const [k, v] of Object.entries(spec.data || {})) if (v !== null && v !== undefined) tr.dataset[k] = String(v);
+      return tr;
     }));
   }
+
+  const KINDS = { flexible_load: "flexible load", generator: "generator", storage: "battery" };
+  const kindLabel = (kind) => KINDS[kind] || kind;
 
   function announce(text) { document.getElementById("live").textContent = text; }
 
@@ -88,7 +95,9 @@ const Market = (() => {
     const width = Math.max(node.clientWidth, 280);
     const height = window.innerWidth < 600 ? 200 : 240;
     const old = charts.get(id);
-    if (old && old.series.length === series.length + 1) {
+    const same = old && old.series.length === series.length + 1 &&
+      series.every((x, k) => x.label === old.series[k + 1].label);
+    if (same) {
       old.setData(data);
       return old;
     }
@@ -134,6 +143,6 @@ const Market = (() => {
     return () => { clearTimeout(timer); timer = setTimeout(fn, ms); };
   }
 
-  return { api, ApiError, tz, hhmm, span, localDay, num, sci, usd, el, badge, fillTable,
+  return { api, ApiError, tz, hhmm, span, localDay, num, sci, usd, el, badge, fillTable, kindLabel,
     announce, showClock, chart, palette, stream, debounce };
 })();

@@ -1,12 +1,12 @@
 /* The operator's dashboard: the one-line diagram, the day's charts, the runs and their
-   convergence, the participants; refreshed whenever the event stream announces a run. A
+   convergence, the participants and the generators' and batteries' dispatch; refreshed whenever the event stream announces a run. A
    banner says when the market is degraded (a run of fallbacks), with the reason. */
 "use strict";
 
 (() => {
   const M = Market;
   const SVG = "http://www.w3.org/2000/svg";
-  const state = { feeder: null, overview: null, runs: [], selectedRun: null };
+  const state = { feeder: null, overview: null, runs: [], selectedRun: null, participants: [] };
 
   function svg(tag, attrs = {}, text) {
     const e = document.createElementNS(SVG, tag);
@@ -245,24 +245,93 @@
   async function showParticipants() {
     const o = state.overview;
     const [list, st] = await Promise.all([M.api("/v1/participants?limit=1000"), M.api(`/v1/settlements?day=${o.day}`)]);
+    state.participants = list.items;
     const by = new Map(st.participants.map((p) => [p.participant_id, p]));
     const k = current();
-    let vgNow = new Map();
+    let now = new Map();  // each participant's P in the binding interval
     if (k >= 0) {
       const end = new Date(Date.parse(o.intervals[k]) + 300000).toISOString();
       const d = await M.api(`/v1/dispatch?start=${encodeURIComponent(o.intervals[k])}&end=${encodeURIComponent(end)}`);
-      vgNow = new Map(((d.items[0] || {}).virtual_generation || []).map((v) => [v.participant_id, v.p_mw]));
+      now = new Map(((d.items[0] || {}).participants || []).map((v) => [v.participant_id, v.kind === "flexible_load" ? v.virtual_generation_mw : v.p_mw]));
     }
     document.getElementById("participants-day").textContent = `· ${o.day}`;
     const table = document.getElementById("participants-table");
     M.fillTable(table, list.items.map((p) => {
       const s = by.get(p.id) || {};
-      return { key: p.id, class: p.enabled ? "" : "disabled", cells: [p.name + (p.enabled ? "" : " (disabled)"), p.bus,
-        vgNow.has(p.id) ? M.num(vgNow.get(p.id), 4) : "—", s.virtual_generation_mwh === undefined ? "0.0000" : M.num(s.virtual_generation_mwh, 4),
-        M.usd(s.payment_usd ?? 0), M.usd(s.cost_usd ?? 0), M.usd(s.surplus_usd ?? 0)] };
+      return { key: p.id, class: p.enabled ? "" : "disabled", cells: [p.name + (p.enabled ? "" : " (disabled)"),
+        M.el("span", { class: "kind", "data-kind": p.kind, text: M.kindLabel(p.kind) }), p.bus,
+        now.has(p.id) ? M.num(now.get(p.id), 4) : "—", M.num(s.energy_out_mwh ?? s.virtual_generation_mwh ?? 0, 4), M.num(s.energy_in_mwh ?? 0, 4),
+        M.usd(s.payment_usd ?? 0), M.usd(s.cost_usd ?? 0), M.usd(s.surplus_usd ?? 0)], data: { kind: p.kind } };
     }));
-    table.tFoot.replaceChildren(M.el("tr", {}, M.el("th", { scope: "row", text: "Day total" }), M.el("td"), M.el("td"), M.el("td"),
+    table.tFoot.replaceChildren(M.el("tr", {}, M.el("th", { scope: "row", text: "Day total" }), M.el("td"), M.el("td"), M.el("td"), M.el("td"), M.el("td"),
       M.el("td", { text: M.usd(st.payment_usd) }), M.el("td", { text: M.usd(st.cost_usd) }), M.el("td", { text: M.usd(st.surplus_usd) })));
+  }
+
+  /* The day's binding dispatch of the generators and batteries. Kept between refreshes: an
+     interval's binding dispatch is final once its interval has begun, so each refresh asks
+     only for the last hour known and what follows (one request, the operator's). */
+  const deviceDay = { day: null, items: new Map() };  // interval start -> its participants rows
+  async function dayDispatch(o) {
+    if (deviceDay.day !== o.day) { deviceDay.day = o.day; deviceDay.items = new Map(); }
+    const known = [...deviceDay.items.keys()].map(Date.parse);
+    const from = known.length ? Math.max(Date.parse(o.start), Math.max(...known) - 3600e3) : Date.parse(o.start);
+    const start = new Date(from).toISOString();
+    const d = await M.api(`/v1/dispatch?binding=true&start=${encodeURIComponent(start)}&end=${encodeURIComponent(o.end)}&limit=1000`);
+    for (const t of [...deviceDay.items.keys()]) if (Date.parse(t) >= from) deviceDay.items.delete(t);
+    for (const it of d.items) deviceDay.items.set(it.interval_start, it.participants || []);
+    return [...deviceDay.items.entries()].sort((a, b) => Date.parse(a[0]) - Date.parse(b[0]));
+  }
+
+  function ratingsText(p) {
+    const n = (v) => M.num(v, 3).replace(/\.?0+$/, "");
+    if (p.kind === "generator") {
+      return `${n(p.p_min_mw ?? 0)} to ${n(p.p_max_mw)} MW` + (p.q_min_mvar || p.q_max_mvar ? `, ${n(p.q_min_mvar ?? 0)} to ${n(p.q_max_mvar ?? 0)} Mvar` : "") +
+        (p.ramp_mw_per_h ? `, ramp ${n(p.ramp_mw_per_h)} MW/h` : "") + (p.s_max_mva ? `, ${n(p.s_max_mva)} MVA` : "");
+    }
+    return `${n(p.energy_mwh)} MWh (SOC ${n(p.soc_min_mwh)} to ${n(p.soc_max_mwh)}), charge ${n(p.charge_mw)} MW, discharge ${n(p.discharge_mw)} MW` +
+      (p.s_max_mva ? `, ${n(p.s_max_mva)} MVA` : "");
+  }
+
+  async function showDevices() {
+    const o = state.overview;
+    const devices = (state.participants || []).filter((p) => p.kind !== "flexible_load");
+    const batteries = devices.filter((p) => p.kind === "storage"), generators = devices.filter((p) => p.kind === "generator");
+    document.getElementById("devices-day").textContent = `· ${o.day}`;
+    document.getElementById("devices-none").hidden = devices.length > 0;
+    document.getElementById("devices-wrap").hidden = devices.length === 0;
+    document.getElementById("devices-soc-figure").hidden = batteries.length === 0;
+    document.getElementById("devices-output-figure").hidden = devices.length === 0;
+    if (!devices.length) return;
+    const day = await dayDispatch(o);
+    const ids = new Set(devices.map((p) => p.id));
+    const rows = day.map(([t, ps]) => [t, new Map(ps.filter((r) => ids.has(r.participant_id)).map((r) => [r.participant_id, r]))])
+      .filter(([, by]) => by.size > 0);
+    const latest = rows.length ? rows.at(-1)[0] : null;
+    const table = document.getElementById("devices-table");
+    M.fillTable(table, devices.map((p) => {
+      const mine = rows.filter(([, by]) => by.has(p.id)).map(([t, by]) => ({ t, ...by.get(p.id) }));
+      const last = mine.at(-1);
+      const nowRow = last && last.t === latest ? last : null;
+      return { key: p.id, cells: [p.name + (p.enabled ? "" : " (disabled)"), M.badge(p.kind, M.kindLabel(p.kind)), p.bus, ratingsText(p),
+        mine.length, nowRow ? M.num(nowRow.p_mw, 4) : "—", p.kind === "storage" && last ? M.num(last.soc_mwh, 3) : "—"],
+      data: { kind: p.kind, points: mine.length, lastInterval: last ? last.t : null, lastPMw: last ? last.p_mw : null,
+        lastSocMwh: last && p.kind === "storage" ? last.soc_mwh : null } };
+    }));
+    // Over the whole day, as the day's other charts (null: no binding dispatch of it).
+    const at = new Map(rows);
+    const series = (p, field) => o.intervals.map((t) => { const r = (at.get(t) || new Map()).get(p.id); return r ? r[field] : null; });
+    const colour = (p) => M.palette[devices.indexOf(p) % M.palette.length];  // one per device
+    if (batteries.length) {
+      document.getElementById("chart-device-soc").dataset.points = String(rows.filter(([, by]) => batteries.some((p) => by.has(p.id))).length);
+      M.chart("chart-device-soc", batteries.map((p) => ({ label: p.name, stroke: colour(p), width: 2 })),
+        // at each interval's end, from the day's start (none there) as the day's other charts
+        [[Date.parse(o.start) / 1000, ...o.intervals.map((t) => Date.parse(t) / 1000 + 300)], ...batteries.map((p) => [null, ...series(p, "soc_mwh")])],
+        { scales: { y: { range: (u, lo, hi) => [0, Math.max(hi ?? 0, ...batteries.map((p) => p.energy_mwh || 0)) * 1.05 || 1] } } });
+    }
+    document.getElementById("chart-device-output").dataset.points = String(rows.length);
+    M.chart("chart-device-output", [...generators, ...batteries].map((p) => (p.kind === "storage"
+      ? { label: `${p.name} (net)`, stroke: colour(p), width: 2, dash: [5, 3] } : { label: p.name, stroke: colour(p), width: 2 })),
+    [o.intervals.map((t) => Date.parse(t) / 1000), ...[...generators, ...batteries].map((p) => series(p, "p_mw"))]);
   }
 
   /* The centralized check of an ALADIN run is solved after the run is published: ask for
@@ -311,6 +380,7 @@
     showRuns();
     awaitCheck();
     await showParticipants();
+    await showDevices();
     document.body.dataset.refreshedAt = new Date().toISOString();
     document.body.dataset.lastRun = state.runs.length ? String(state.runs[0].id) : "";
   }

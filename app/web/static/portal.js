@@ -120,7 +120,8 @@
       { label: "LMP, $/MWh", stroke: "#d62728", width: 1.5, scale: "usd" },
     ], [rows.map((r) => Date.parse(r.t) / 1000), rows.map((r) => r.p_mw), rows.map((r) => r.q_mvar), rows.map((r) => r.lmp_usd_per_mwh)], {
       scales: { mw: { range: (u, lo, hi) => [Math.min(0, lo ?? 0, rating("q_min_mvar") ?? 0), Math.max(hi ?? 0, rating("p_max_mw") ?? 0) * 1.05 || 1] } },
-      axes: [{ space: 80 }, { scale: "mw", size: 55 }, { scale: "usd", side: 1, size: 55, grid: { show: false } }],
+      axes: [{ space: 80 }, { scale: "mw", size: 60, label: "MW, Mvar", labelSize: 20 },
+        { scale: "usd", side: 1, size: 60, label: "$/MWh", labelSize: 20, grid: { show: false } }],
     });
     M.fillTable(document.getElementById("output-table"), [...rows].reverse().map((r, k) => ({
       key: r.t, class: k === 0 ? "current" : "",
@@ -145,20 +146,31 @@
         ["In the interval", M.el("span", { id: "soc-doing", text: doing })],
         ["Binding intervals today", M.el("span", { id: "soc-points", text: String(rows.length) })]]);
     } else box.textContent = "No binding interval cleared yet today.";
-    // The state of charge at each interval's end (so at its start + 5 min), charging and
-    // discharging drawn over the interval (a step ending there).
-    const x = rows.map((r) => Date.parse(r.t) / 1000 + 300);
+    // The state of charge at each interval's end (its start + 5 min), charging and
+    // discharging drawn over the interval (a step ending there). Where the interval before
+    // is not among them (the day's first, after a gap), a point at its start begins the step
+    // (no state of charge there: the line breaks across a gap).
+    const x = [], soc = [], charge = [], discharge = [];
+    rows.forEach((r, k) => {
+      const t = Date.parse(r.t) / 1000;
+      if (k === 0 || Date.parse(rows[k - 1].t) / 1000 + 300 !== t) {
+        x.push(t); soc.push(null); charge.push(r.charge_mw); discharge.push(r.discharge_mw);
+      }
+      x.push(t + 300); soc.push(r.soc_mwh); charge.push(r.charge_mw); discharge.push(r.discharge_mw);
+    });
     const step = uPlot.paths.stepped({ align: -1 });
+    const most = Math.max(rating("charge_mw") ?? 0, rating("discharge_mw") ?? 0) || 1;
     M.chart("chart-soc", [
       { label: "state of charge, MWh", stroke: "#0b5cad", width: 2.5, scale: "mwh", points: { show: true, size: 6 } },
       { label: "least, MWh", stroke: "#b3261e", width: 1, dash: [6, 4], scale: "mwh", points: { show: false } },
       { label: "most, MWh", stroke: "#b3261e", width: 1, dash: [6, 4], scale: "mwh", points: { show: false } },
       { label: "charge, MW", stroke: "#2ca02c", width: 1.5, fill: "rgba(44,160,44,0.12)", scale: "mw", paths: step, points: { show: false } },
       { label: "discharge, MW", stroke: "#ff7f0e", width: 1.5, fill: "rgba(255,127,14,0.12)", scale: "mw", paths: step, points: { show: false } },
-    ], [x, rows.map((r) => r.soc_mwh), rows.map(() => lo), rows.map(() => hi), rows.map((r) => r.charge_mw), rows.map((r) => r.discharge_mw)], {
-      scales: { mwh: { range: () => [0, (rating("energy_mwh") ?? hi) * 1.05] },
-        mw: { range: () => [0, Math.max(rating("charge_mw") ?? 0, rating("discharge_mw") ?? 0) * 1.05 || 1] } },
-      axes: [{ space: 80 }, { scale: "mwh", size: 55 }, { scale: "mw", side: 1, size: 55, grid: { show: false } }],
+    ], [x, soc, x.map(() => lo), x.map(() => hi), charge, discharge], {
+      // The power in the chart's lower half, under the state of charge's limits.
+      scales: { mwh: { range: () => [0, (rating("energy_mwh") ?? hi) * 1.05] }, mw: { range: () => [0, most * 2.1] } },
+      axes: [{ space: 80 }, { scale: "mwh", size: 60, label: "MWh", labelSize: 20 },
+        { scale: "mw", side: 1, size: 60, label: "MW", labelSize: 20, grid: { show: false } }],
     });
     M.fillTable(document.getElementById("storage-table"), [...rows].reverse().map((r, k) => ({
       key: r.t, class: k === 0 ? "current" : "",
