@@ -115,10 +115,12 @@ def _prices_body(market: Market, start: datetime | None, end: datetime | None,
 @router.get(
     "/dispatch", response_model=Page[DispatchOut], operation_id="list_dispatch",
     summary="Dispatch per interval",
-    description="The operator sees the whole feeder (|V|, angles, generators, losses, every "
-    "participant's cleared virtual generation); a participant only its own cleared virtual "
-    "generation. `participant_id`: that participant's cleared virtual generation only (a "
-    "participant naming another is 403).",
+    description="The operator sees the whole feeder (|V|, angles, the case's generators, "
+    "losses, and every participant's cleared response); a participant only its own. "
+    "`participants` has one row per participant with its kind's quantities: a flexible "
+    "load's virtual generation, a generator's P and Q, a battery's charge, discharge, net P, "
+    "Q and state of charge; `virtual_generation` lists the flexible loads' as before. "
+    "`participant_id`: that participant's rows only (a participant naming another is 403).",
     responses=errors(*AUTH_ERRORS, 422),
 )
 def dispatch(db: DbDep, market: MarketDep, who: PrincipalDep,
@@ -126,7 +128,7 @@ def dispatch(db: DbDep, market: MarketDep, who: PrincipalDep,
              end: Annotated[Time | None, Query()] = None, binding: bool | None = None,
              run_id: Annotated[Id | None, Query(description="One run's own dispatch")] = None,
              participant_id: Annotated[Id | None, Query(
-                 description="One participant's cleared virtual generation (the operator; a "
+                 description="One participant's cleared response (the operator; a "
                  "participant: only its own, another's is 403)")] = None,
              limit: Annotated[int, Query(ge=1, le=1000)] = 100,
              cursor: str | None = None) -> Page[DispatchOut]:
