@@ -6,6 +6,7 @@ sold and paying for what it bought, a battery's state of charge measured (POST
 
 from __future__ import annotations
 
+import time
 from decimal import Decimal
 
 import pytest
@@ -244,3 +245,29 @@ def test_a_measurement_without_the_battery_keeps_it_where_the_plans_left_it(tmp_
         assert inputs["state"]["source"] == "measured"
         assert inputs["state"]["storage"][str(bat["id"])] == {
             "soc_mwh": pytest.approx(row["soc_mwh"]), "source": "previous_plan"}
+
+
+def test_aladin_clears_a_market_of_every_kind_as_the_centralized_solve_does(tmp_path):
+    """The market's method (ALADIN, each area's agent owning its own devices: the
+    generators at buses 4 (area 1) and 7 (area 2), the battery at 9 (area 2)) with the
+    centralized check on: within 1e-6 of the centralized objective and 1e-3 $/MWh of its
+    LMPs."""
+    with market_client(tmp_path, method="aladin", centralized_check=True) as m:
+        load = m.register(bus=2)
+        gen, stepped, bat = (_register(m, b) for b in (GENERATOR, STEPPED, BATTERY))
+        _post(m, load, {"standing": True, "segments": [{"mw": 0.05, "usd_per_mwh": 50.0},
+                                                        {"mw": 0.05, "usd_per_mwh": 80.0}]})
+        _post(m, gen, {"standing": True, "a_usd_per_mw2h": 100.0, "b_usd_per_mwh": 50.0,
+                       "c_usd_per_h": 0.0})
+        _post(m, stepped, {"standing": True, "segments": [{"mw": 0.1, "usd_per_mwh": 45.0}]})
+        _post(m, bat, {"standing": True, "b_usd_per_mwh": 2.0})
+        run = m.clear()
+        assert run["status"] == "succeeded" and run["price_source"] == "aladin", run
+        deadline = time.monotonic() + 60
+        while run["centralized_check"] is None and time.monotonic() < deadline:
+            time.sleep(0.2)  # the check follows the publication
+            run = m.client.get(f"/v1/runs/{run['id']}", headers=m.operator()).json()
+        check = run["centralized_check"]
+        assert check["status"] == "optimal", check
+        assert check["relative_deviation"] < 1e-6, check
+        assert check["max_lmp_deviation_usd_per_mwh"] < 1e-3, check
