@@ -69,11 +69,14 @@ def upgrade(url: str, revision: str = "head", attempts: int = 5) -> None:
     import time
 
     from alembic import command
+    from alembic.util import CommandError
 
     for k in range(attempts):
         try:
             command.upgrade(alembic_config(url), revision)
             return
+        except CommandError:  # a revision that does not exist: no race, no retry
+            raise
         except Exception:
             if k == attempts - 1:
                 raise

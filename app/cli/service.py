@@ -147,6 +147,7 @@ def _open_existing(s: Settings) -> Engine:
 def db_upgrade(revision: Annotated[str, typer.Argument(help="Alembic revision")] = "head"
                ) -> None:
     """Apply the database migrations (an empty database gets every table)."""
+    from alembic.util import CommandError
     from sqlalchemy.exc import OperationalError
 
     from app.db import upgrade
@@ -156,6 +157,9 @@ def db_upgrade(revision: Annotated[str, typer.Argument(help="Alembic revision")]
         upgrade(s.database_url, revision)
     except OperationalError as exc:
         _database_error(s, exc)
+    except CommandError as exc:
+        fail(f"db upgrade {revision}: {exc} (the revisions: migrations/versions, "
+             "or head)", 2)
     typer.echo(f"dempc: database at revision {revision}: {_safe_url(s.database_url)}")
 
 

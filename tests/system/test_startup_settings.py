@@ -95,3 +95,10 @@ def test_a_ray_address_nobody_answers_at(tmp_path):
         port = s.getsockname()[1]
     assert_refused(tmp_path, {"DEMPC_RAY_ADDRESS": f"127.0.0.1:{port}"}, "DEMPC_RAY_ADDRESS",
                    (SERVE, SCHEDULER, DEMO))
+
+
+def test_db_upgrade_to_a_revision_that_does_not_exist_is_one_line_not_a_traceback(tmp_path):
+    out = _run(tmp_path, {}, ("db", "upgrade", "BADREV"))
+    assert out.returncode == 2, out.stderr
+    assert "Traceback" not in out.stderr and len(out.stderr.splitlines()) == 1, out.stderr
+    assert out.stderr.startswith("dempc: db upgrade BADREV: Can't locate revision"), out.stderr
