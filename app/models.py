@@ -434,16 +434,30 @@ class OadrReport(Base):
     modified_at: Mapped[datetime] = mapped_column(UtcDateTime)
 
 
-class UsageMeasurement(Base):
-    """A participant's measured energy use in one interval (from an OpenADR USAGE report).
-    The latest report for (participant, interval) is the measurement."""
+class MeterReading(Base):
+    """A participant's metered energy in one 5-minute interval: imported and exported kWh.
+    A reading of a longer interval (15 or 60 minutes) is spread over its 5-minute intervals
+    pro rata (``interval_minutes`` says what was posted). A later reading of an interval
+    that has one is a revision: a new row with the next ``version``, the earlier one kept
+    with ``superseded_at``. ``source``: ``api`` (POST /v1/meter-readings) or ``usage_report``
+    (an OpenADR USAGE report, ``report_id``)."""
 
-    __tablename__ = "usage_measurements"
-    __table_args__ = (Index("ix_usage_lookup", "participant_id", "interval_start"),)
+    __tablename__ = "meter_readings"
+    __table_args__ = (
+        UniqueConstraint("participant_id", "interval_start", "version",
+                         name="uq_meter_reading_version"),
+        Index("ix_meter_readings_lookup", "feeder_id", "participant_id", "interval_start"),
+    )
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     feeder_id: Mapped[str] = mapped_column(String(100))
     participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id"))
     interval_start: Mapped[datetime] = mapped_column(UtcDateTime)
-    energy_kwh: Mapped[float] = mapped_column(Float)
-    report_id: Mapped[int] = mapped_column(ForeignKey("oadr_reports.id"))
+    import_kwh: Mapped[float] = mapped_column(Float)
+    export_kwh: Mapped[float] = mapped_column(Float)
+    interval_minutes: Mapped[int] = mapped_column(Integer)  # 5, or 15 / 60 spread pro rata
+    version: Mapped[int] = mapped_column(Integer)  # 1, then each revision the next
+    source: Mapped[str] = mapped_column(String(20))
+    report_id: Mapped[int | None] = mapped_column(ForeignKey("oadr_reports.id"), nullable=True)
+    posted_by: Mapped[str] = mapped_column(String(100))  # the client id
     created_at: Mapped[datetime] = mapped_column(UtcDateTime)
+    superseded_at: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)

@@ -118,6 +118,10 @@ class Settings(BaseSettings):
     max_days_ahead: float = Field(
         7.0, gt=0, le=366, allow_inf_nan=False, description="Bids, forecasts, prices and "
         "runs at most this many days ahead of now")
+    correction_window_days: float = Field(
+        7.0, gt=0, le=366, allow_inf_nan=False, description="Meter readings (and their "
+        "revisions) for intervals that ended at most this many days ago; a statement is "
+        "final after it")
     degraded_after_fallbacks: int = Field(
         3, ge=1, description="This many runs in a row without the market method's own "
         "prices (fallbacks or failures) put the market in the degraded state")

@@ -253,7 +253,7 @@ def default_bounds() -> Any:
                   wholesale_floor_usd_per_mwh=-1000.0,
                   wholesale_cap_usd_per_mwh=10000.0, participant_forecast_factor=3.0,
                   operator_forecast_factor=10.0, measurement_tolerance=0.1,
-                  max_ahead=timedelta(days=7))
+                  max_ahead=timedelta(days=7), correction_window=timedelta(days=7))
 
 
 def is_sqlite(url: str) -> bool:

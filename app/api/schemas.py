@@ -819,6 +819,80 @@ DisableBody = Annotated[DisableIn | None, _NullAsOmitted()]
 EnableBody = Annotated[EnableIn | None, _NullAsOmitted()]
 
 
+# ------------------------------------------------------------------------ meter readings
+
+_READING = {"interval_start": "2026-07-15T14:55:00Z", "interval_minutes": 5,
+            "import_kwh": 41.5, "export_kwh": 0.0}
+
+
+class MeterReadingIn(Strict):
+    """A meter's imported and exported energy over one interval of 5, 15 or 60 minutes (a
+    longer one is spread over its 5-minute intervals pro rata)."""
+
+    participant_id: BodyId | None = Field(
+        None, description="Whose meter: the operator names it; a participant omits it (or "
+        "gives its own)")
+    interval_start: Time = Field(description="The interval's start, on its grid (every "
+                                 "interval_minutes from the hour); the interval has ended")
+    interval_minutes: Literal[5, 15, 60] = Field(5, description="The reading's interval")
+    import_kwh: NonNegative = Field(description="Energy taken from the feeder, kWh")
+    export_kwh: NonNegative = Field(0.0, description="Energy put into the feeder, kWh")
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [_READING]})
+
+
+class MeterReadingBatchIn(Strict):
+    readings: list[MeterReadingIn] = Field(min_length=1, description="All accepted or none")
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"readings": [
+        _READING, _READING | {"interval_start": "2026-07-15T14:00:00Z",
+                              "interval_minutes": 60, "import_kwh": 480.0}]}]})
+
+
+class MeterReadingOut(BaseModel):
+    """One 5-minute interval's reading (a version of it)."""
+
+    id: int
+    participant_id: int
+    interval_start: datetime
+    interval_start_local: datetime
+    import_kwh: float
+    export_kwh: float
+    interval_minutes: int = Field(description="The posted reading's interval (15 or 60: "
+                                  "this is its share, pro rata)")
+    version: int = Field(description="1, and each revision the next")
+    current: bool = Field(description="False: a later version revised it")
+    source: Literal["api", "usage_report"]
+    posted_by: str
+    created_at: datetime
+    superseded_at: datetime | None = None
+
+    model_config = _examples(_READING | {
+        "id": 31, "participant_id": 3, "interval_start_local": "2026-07-15T10:55:00-04:00",
+        "version": 1, "current": True, "source": "api", "posted_by": "participant-3-3fa2c9d1",
+        "created_at": "2026-07-15T15:01:10Z", "superseded_at": None})
+
+
+class MeterReadingsOut(BaseModel):
+    readings: list[MeterReadingOut]
+
+
+class MeterGapOut(BaseModel):
+    participant_id: int
+    intervals: list[datetime] = Field(description="Binding intervals it was settled in "
+                                      "without a reading (counted as no delivery)")
+
+
+class MeterGapsOut(BaseModel):
+    start: datetime
+    end: datetime
+    participants: list[MeterGapOut]
+
+    model_config = _examples({"start": "2026-07-15T04:00:00Z", "end": "2026-07-16T04:00:00Z",
+                              "participants": [{"participant_id": 3, "intervals": [
+                                  "2026-07-15T15:00:00Z"]}]})
+
+
 # ------------------------------------------------------------------------ one or a batch
 
 
@@ -832,6 +906,9 @@ BidBody = Annotated[Annotated[BidIn, Tag("One")] | Annotated[BidBatchIn, Tag("Ba
                     _one_or_batch("bids")]
 ForecastBody = Annotated[Annotated[ForecastIn, Tag("One")]
                          | Annotated[ForecastBatchIn, Tag("Batch")], _one_or_batch("forecasts")]
+MeterReadingBody = Annotated[Annotated[MeterReadingIn, Tag("One")]
+                             | Annotated[MeterReadingBatchIn, Tag("Batch")],
+                             _one_or_batch("readings")]
 WholesalePriceBody = Annotated[Annotated[WholesalePriceIn, Tag("One")]
                                | Annotated[WholesalePriceBatchIn, Tag("Batch")],
                                _one_or_batch("prices")]

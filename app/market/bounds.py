@@ -18,8 +18,11 @@ every way in calls (the API, batches, OpenADR reports, the demo's devices over H
 - **Measurements**: of an interval that ended within the last day; each bus's energy state
   and each generator's P within its limits plus ``measurement_tolerance`` of their span; a
   battery's state of charge within [0, its capacity].
-- **USAGE reports** (OpenADR): kWh of one interval within [0, participant factor x the bus's
-  largest load x 5 min].
+- **Meter readings** (posted, or OpenADR USAGE reports): imported and exported kWh within
+  [0, factor x the meter's largest power x the interval] (a flexible load's bus's largest
+  load or PV rating, a generator's p_max_mw, a battery's larger rating; the participant's
+  factor or the operator's), of an interval that has ended, at most the correction window
+  old.
 - **The horizon window**: bids, forecasts, prices and runs at most ``max_days_ahead`` ahead.
 
 The values are settings (``app.settings.Settings``: DEMPC_OFFER_CAP_USD_PER_MWH, ...); the
@@ -32,7 +35,7 @@ import math
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
-from app.clock import DT_H, INTERVAL, iso
+from app.clock import INTERVAL, iso
 from app.feeder import Feeder
 from app.market.errors import Conflict, Invalid
 from app.settings import Settings
@@ -53,6 +56,7 @@ class Bounds:
     operator_forecast_factor: float
     measurement_tolerance: float
     max_ahead: timedelta
+    correction_window: timedelta  # how old a meter reading may be
 
     @classmethod
     def of(cls, s: Settings) -> Bounds:
@@ -60,7 +64,8 @@ class Bounds:
                    s.device_rating_factor, s.wholesale_floor_usd_per_mwh,
                    s.wholesale_cap_usd_per_mwh,
                    s.participant_forecast_factor, s.operator_forecast_factor,
-                   s.measurement_tolerance, timedelta(days=s.max_days_ahead))
+                   s.measurement_tolerance, timedelta(days=s.max_days_ahead),
+                   timedelta(days=s.correction_window_days))
 
     @property
     def a_max_usd_per_mw2h(self) -> float:
@@ -300,9 +305,26 @@ def check_soc(soc_mwh: float, energy_mwh: float, pointer: str) -> None:
            "its energy_mwh]:", pointer)
 
 
-def check_usage(b: Bounds, feeder: Feeder, bus: int, kwh: float, pointer: str) -> None:
-    """A metered USAGE of one 5-minute interval at a participant's bus."""
-    high = b.participant_forecast_factor * feeder.peaks.load_p_mw.get(bus, 0.0) * DT_H * 1000
-    within(kwh, 0.0, high, f"USAGE kWh: bus {bus}'s largest load over 5 minutes times "
-            f"{num(b.participant_forecast_factor)} (DEMPC_PARTICIPANT_FORECAST_FACTOR) is the "
-            "most;", pointer)
+def meter_peak_mw(feeder: Feeder, kind: str, bus: int, p_max_mw: float | None,
+                  charge_mw: float | None, discharge_mw: float | None) -> float:
+    """The largest power a participant's meter can see, MW: a flexible load's bus's largest
+    load or PV rating, a generator's p_max_mw, a battery's larger rating."""
+    if kind == "generator":
+        return float(p_max_mw or 0.0)
+    if kind == "storage":
+        return float(max(charge_mw or 0.0, discharge_mw or 0.0))
+    pk = feeder.peaks
+    return max(pk.load_p_mw.get(bus, 0.0), pk.pv_p_mw.get(bus, 0.0))
+
+
+def check_reading(b: Bounds, peak_mw: float, minutes: int, kwh: float, operator: bool,
+                  what: str, pointer: str) -> None:
+    """A meter reading's imported or exported kWh (``what``) over ``minutes``: within
+    [0, factor x the meter's largest power (``meter_peak_mw``) x the interval], the factor
+    the participant's or (larger) the operator's, as forecasts are bounded."""
+    f = b.operator_forecast_factor if operator else b.participant_forecast_factor
+    setting = "DEMPC_OPERATOR_FORECAST_FACTOR" if operator else \
+        "DEMPC_PARTICIPANT_FORECAST_FACTOR"
+    high = f * peak_mw * minutes / 60 * 1000
+    within(kwh, 0.0, high, f"{what}: the meter's largest power is {num(peak_mw)} MW, so over "
+           f"{minutes} minutes at most {num(f)} x that ({setting});", pointer)

@@ -12,7 +12,7 @@
 - **VENs and resources**: a participant is a VEN (``ven-<id>``, targets its bus) with one
   resource, its flexible load (``resource-<id>``).
 - **Reports**: a VEN reports its measured ``USAGE`` (kWh per 5-minute interval) against one
-  of its events; each value is stored as a :class:`UsageMeasurement`.
+  of its events; each value is stored as a meter reading (``app.market.meters.usage``).
 - **Subscriptions**: a client's webhooks, called when a run creates new events.
 
 A participant's VEN sees only its own VEN, resource, reports, subscriptions and the events
@@ -32,7 +32,8 @@ from app.auth import Principal
 from app.clock import INTERVAL, on_grid
 from app.enums import RunStatus
 from app.feeder import Feeder
-from app.market.bounds import Bounds, check_usage
+from app.market import meters
+from app.market.bounds import Bounds
 from app.market.errors import Forbidden, Invalid, NotFound
 from app.models import (
     BusResult,
@@ -41,7 +42,6 @@ from app.models import (
     OadrSubscription,
     Participant,
     Run,
-    UsageMeasurement,
 )
 from app.openadr3.callbacks import refusal
 from app.openadr3.schemas import (
@@ -376,8 +376,10 @@ def create_report(db: Session, feeder: Feeder, who: Principal, body: ReportIn,
     except NotFound as exc:
         raise Invalid(f"no event {body.eventID!r} for this VEN", "/eventID") from exc
     values = usage_of(body, resource_name(p.id), now)
-    for _, kwh, pointer in values:
-        check_usage(bounds, feeder, p.bus, kwh, pointer)
+    for k, (t, _, pointer) in enumerate(values):  # one value an interval
+        if any(t == u for u, _, _ in values[:k]):
+            raise Invalid(f"interval {t.isoformat()} has two USAGE values in this report",
+                          pointer)
     stored = body.model_dump(mode="json", exclude_none=True,
                              exclude={"id", "createdDateTime", "modificationDateTime"})
     stored |= {"objectType": "REPORT", "programID": program_id(feeder),
@@ -386,9 +388,7 @@ def create_report(db: Session, feeder: Feeder, who: Principal, body: ReportIn,
                    body=stored, created_at=now, modified_at=now)
     db.add(r)
     db.flush()
-    for t, kwh, _ in values:
-        db.add(UsageMeasurement(feeder_id=feeder.id, participant_id=p.id, interval_start=t,
-                                energy_kwh=kwh, report_id=r.id, created_at=now))
+    meters.usage(db, feeder, who, p, values, now, bounds, r.id)
     return _report_out(r)
 
 

@@ -17,6 +17,7 @@ from app.api.routes import (
     feeder,
     health,
     market,
+    meters,
     metrics,
     openadr3,
     participants,
@@ -30,8 +31,8 @@ from app.api.routes import (
 def include(app: FastAPI) -> None:
     app.include_router(health.router)
     app.include_router(metrics.router)
-    for r in (auth, participants, bids, feed, runs, results, settlements, market, audit,
-              stream, feeder):
+    for r in (auth, participants, bids, feed, meters, runs, results, settlements, market,
+              audit, stream, feeder):
         app.include_router(r.router, prefix="/v1", dependencies=[BODY_MEDIA_TYPE])
     app.include_router(openadr3.router, dependencies=[BODY_MEDIA_TYPE])
     app.include_router(docs.router)  # /docs and /redoc on the vendored assets (not in it)

@@ -25,7 +25,7 @@ from openadr3.entities import raw
 from sqlalchemy import select
 
 from app.clock import iso
-from app.models import UsageMeasurement
+from app.models import MeterReading
 
 RAW = {"PROGRAM": raw.RawProgram, "EVENT": raw.RawEvent, "VEN": raw.RawVen,
        "RESOURCE": raw.RawResource, "REPORT": raw.RawReport,
@@ -192,8 +192,10 @@ def test_a_ven_reads_its_prices_posts_usage_and_is_notified(market):
         assert [x.id for x in ven_a.reports()] == [rep.id]
         assert ven_b.reports() == [] and ven_b.get_report_by_id(rep.id).status_code == 404
         with m.app.state.market.factory() as db:
-            [u] = db.scalars(select(UsageMeasurement)).all()
-        assert (u.participant_id, u.interval_start, u.energy_kwh) == (a["id"], T0, 41.5)
+            [u] = db.scalars(select(MeterReading)).all()
+        assert (u.participant_id, u.interval_start, u.import_kwh, u.export_kwh, u.source,
+                u.version, u.report_id) == (a["id"], T0, 41.5, 0.0, "usage_report", 1,
+                                            int(rep.id.removeprefix("report-")))
 
         # Reports that cannot be measurements are refused, naming the field.
         future = json.loads(json.dumps(body))
