@@ -122,6 +122,14 @@ class Settings(BaseSettings):
         7.0, gt=0, le=366, allow_inf_nan=False, description="Meter readings (and their "
         "revisions) for intervals that ended at most this many days ago; a statement is "
         "final after it")
+    penalty_factor: float = Field(
+        0.5, ge=0, allow_inf_nan=False, description="A deviation from the instruction "
+        "beyond its band costs this times |LMP| a MWh")
+    penalty_band_fraction: float = Field(
+        0.1, ge=0, allow_inf_nan=False, description="The band a deviation is free within: "
+        "this fraction of |cleared MW| ...")
+    penalty_band_floor_mw: float = Field(
+        0.01, ge=0, allow_inf_nan=False, description="... and at least this many MW")
     degraded_after_fallbacks: int = Field(
         3, ge=1, description="This many runs in a row without the market method's own "
         "prices (fallbacks or failures) put the market in the degraded state")

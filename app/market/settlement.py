@@ -22,6 +22,7 @@ from sqlalchemy.orm import Session
 
 from app.market.bids import taken
 from app.models import Participant, Settlement
+from app.settings import Settings
 
 HOURS = Decimal(5) / Decimal(60)
 CENT = Decimal("0.01")
@@ -63,6 +64,70 @@ def storage_amounts(lmp_usd_per_mwh: float, charge_mw: float, discharge_mw: floa
                ).quantize(STORED)
     cost = (dec(wear_usd_per_mwh) * dec(discharge_mw) * HOURS).quantize(STORED)
     return Amounts(payment, cost, payment - cost)
+
+
+@dataclass(frozen=True)
+class PenaltySettings:
+    """The penalty for deviating from the instruction beyond a band: ``factor`` x |LMP| x
+    the MW outside max(``band_fraction`` x |cleared|, ``band_floor_mw``) x 5/60 h."""
+
+    factor: float
+    band_fraction: float
+    band_floor_mw: float
+
+    @classmethod
+    def of(cls, s: Settings) -> PenaltySettings:
+        return cls(s.penalty_factor, s.penalty_band_fraction, s.penalty_band_floor_mw)
+
+
+@dataclass(frozen=True)
+class DeliveryLine:
+    """A binding interval's settlement on metered delivery (exact decimals): what was
+    cleared, the baseline (a flexible load's; None for the other kinds, or when none could
+    be had), what the meter read (None: no reading), what was delivered, and the money."""
+
+    cleared_mw: Decimal
+    baseline_mw: Decimal | None
+    metered_mw: Decimal | None
+    delivered_mw: Decimal
+    rt_usd: Decimal
+    penalty_usd: Decimal
+    total_usd: Decimal
+
+
+def metered_mw(kind: str, import_kwh: float, export_kwh: float) -> Decimal:
+    """A 5-minute reading as MW over the interval: a flexible load's net import, a
+    generator's or a battery's net export."""
+    net = dec(import_kwh) - dec(export_kwh)
+    mw = net / Decimal(1000) / HOURS
+    return mw if kind == "flexible_load" else -mw
+
+
+def delivery_line(kind: str, lmp_usd_per_mwh: float, cleared_mw: float,
+                  baseline_mw: float | None, reading: tuple[float, float] | None,
+                  s: PenaltySettings) -> DeliveryLine:
+    """One participant's binding interval: a flexible load delivered baseline - metered
+    where it was dispatched (cleared > 0), else 0 (performance is measured only when
+    dispatched); a generator or a battery delivered what its meter exported net. A missing
+    reading (``reading`` None: (import kWh, export kWh)) is no delivery, never full
+    delivery, and so is a dispatched flexible load without a baseline.
+    rt = LMP x delivered x 5/60 h; penalty = factor x |LMP| x max(0, |delivered - cleared| -
+    band) x 5/60 h with band = max(band_fraction x |cleared|, band_floor_mw); total = rt -
+    penalty. Amounts kept to 1e-12 $."""
+    lmp, cleared = dec(lmp_usd_per_mwh), dec(cleared_mw)
+    metered = None if reading is None else metered_mw(kind, *reading)
+    base = None if baseline_mw is None or kind != "flexible_load" else dec(baseline_mw)
+    if metered is None:
+        delivered = Decimal(0)
+    elif kind == "flexible_load":
+        delivered = base - metered if cleared > 0 and base is not None else Decimal(0)
+    else:
+        delivered = metered
+    rt = (lmp * delivered * HOURS).quantize(STORED)
+    band = max(dec(s.band_fraction) * abs(cleared), dec(s.band_floor_mw))
+    outside = max(Decimal(0), abs(delivered - cleared) - band)
+    penalty = (dec(s.factor) * abs(lmp) * outside * HOURS).quantize(STORED)
+    return DeliveryLine(cleared, base, metered, delivered, rt, penalty, rt - penalty)
 
 
 def step_cost_usd_per_h(p_mw: Decimal, steps: list[dict[str, float]]) -> Decimal:
