@@ -447,16 +447,21 @@ def test_a_phone_width_fits_both_pages(browser: Any, live: Live) -> None:
                 _dashboard(t)
             else:
                 _portal(t, who)
-            t.page.wait_for_timeout(300)  # the charts follow the width
-            page = t.page
-            assert page.evaluate("document.documentElement.scrollWidth") <= PHONE["width"]
-            for chart in page.locator(".chart canvas").all():
-                box = chart.bounding_box()
-                assert box is not None and box["x"] >= 0
-                assert box["x"] + box["width"] <= PHONE["width"] + 1
-            t.shot(name)
+            _fits_the_phone(t, name)
         finally:
             t.close()
+
+
+def _fits_the_phone(t: Any, name: str) -> None:
+    """The page is no wider than the phone, nor is any of its charts; a screenshot."""
+    t.page.wait_for_timeout(300)  # the charts follow the width
+    page = t.page
+    assert page.evaluate("document.documentElement.scrollWidth") <= PHONE["width"]
+    for chart in page.locator(".chart canvas").all():
+        box = chart.bounding_box()
+        assert box is not None and box["x"] >= 0
+        assert box["x"] + box["width"] <= PHONE["width"] + 1
+    t.shot(name)
 
 
 def test_signing_out_ends_the_session(tab: Page, live: Live) -> None:
@@ -806,13 +811,6 @@ def test_a_phone_width_fits_the_battery_and_generator_pages(
             else:
                 _portal(t, who)
                 t.page.wait_for_selector("#chart-soc canvas, #chart-output canvas")
-            t.page.wait_for_timeout(300)  # the charts follow the width
-            page = t.page
-            assert page.evaluate("document.documentElement.scrollWidth") <= PHONE["width"]
-            for chart in page.locator(".chart canvas").all():
-                box = chart.bounding_box()
-                assert box is not None and box["x"] >= 0
-                assert box["x"] + box["width"] <= PHONE["width"] + 1
-            t.shot(name)
+            _fits_the_phone(t, name)
         finally:
             t.close()

@@ -42,6 +42,17 @@ def _binding_row(m, run_id: int, kind: str) -> dict:
     return row
 
 
+def _a_battery_cleared(m) -> tuple[dict, dict, dict, dict]:
+    """A flexible load at bus 6 and the battery, standing bids, T0 cleared: the load, the
+    battery, the run and the battery's binding row."""
+    load, bat = m.register(bus=6), _register(m, BATTERY)
+    _post(m, load, bid(None))
+    _post(m, bat, {"standing": True, "b_usd_per_mwh": 1.0})
+    run = m.clear()
+    assert run["status"] == "succeeded", run["failure_reason"]
+    return load, bat, run, _binding_row(m, run["id"], "storage")
+
+
 def test_a_market_of_every_kind_clears_each_as_a_best_response(tmp_path):
     """A flexible load at bus 6, a generator at bus 4 with a quadratic offer (about 72
     $/MWh at bus 4 at 11:00 EDT: 2 a P + b = LMP inside its limits), a generator at bus 7
@@ -118,14 +129,8 @@ def test_a_batterys_state_is_measured_or_carried_through_the_plans(tmp_path):
     it; a posted measurement of its state of charge replaces that; a measurement naming a
     participant that is no battery, or a state outside [0, energy_mwh], is 422."""
     with market_client(tmp_path, method="centralized") as m:
-        load = m.register(bus=6)
-        bat = _register(m, BATTERY)
-        _post(m, load, bid(None))
-        _post(m, bat, {"standing": True, "b_usd_per_mwh": 1.0})
+        load, bat, run1, row = _a_battery_cleared(m)
         op = m.operator()
-        run1 = m.clear()
-        assert run1["status"] == "succeeded", run1["failure_reason"]
-        row = _binding_row(m, run1["id"], "storage")
         m.clock.advance(STEP)
         run2 = m.clear()
         assert run2["status"] == "succeeded", run2["failure_reason"]
@@ -225,13 +230,8 @@ def test_a_measurement_without_the_battery_keeps_it_where_the_plans_left_it(tmp_
     """SCADA's measurement of the feeder without the battery's state of charge: the next run
     starts the battery where the binding plan left it, not at its initial state."""
     with market_client(tmp_path, method="centralized") as m:
-        load, bat = m.register(bus=6), _register(m, BATTERY)
-        _post(m, load, bid(None))
-        _post(m, bat, {"standing": True, "b_usd_per_mwh": 1.0})
+        load, bat, run1, row = _a_battery_cleared(m)
         op = m.operator()
-        run1 = m.clear()
-        assert run1["status"] == "succeeded", run1["failure_reason"]
-        row = _binding_row(m, run1["id"], "storage")
         assert abs(row["soc_mwh"] - 0.3) > 1e-3  # it moved in T0
         m.clock.advance(2 * STEP)  # T0 has ended
         r = m.client.post("/v1/measurements", headers=op, json={
