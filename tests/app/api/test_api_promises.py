@@ -184,7 +184,8 @@ def test_every_operation_with_a_body_documents_415(tmp_path):
 
 # ------------------------------------------------------------------------ 4. participant_id
 
-SCOPED_QUERIES = {"/v1/bids": {}, "/v1/settlements": {"day": DAY}, "/v1/dispatch": {}}
+SCOPED_QUERIES = {"/v1/bids": {}, "/v1/settlements": {"day": DAY}, "/v1/dispatch": {},
+                  "/v1/meter-readings": {}, "/v1/meter-readings/gaps": {}}
 
 
 def test_naming_another_participant_in_a_query_is_403(tmp_path):
