@@ -4,6 +4,7 @@ that speak HTTP only, reproduces ``dempc simulate`` of the same day and start.""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from conftest import run_cli
 
 from app.demo import run_demo
@@ -40,6 +41,7 @@ def test_dempc_demo_checks_its_options():
     assert out.returncode == 2 and "--intervals" in out.stderr
 
 
+@pytest.mark.slow  # about 35 s on 2 busy cores: the demo's own devices, run by pytest -m slow
 def test_the_demos_battery_and_generator_bid_over_http_and_are_settled():
     """Without --paper the demo's battery (0.25 MW / 0.5 MWh at bus 9) and generator (three
     0.1 MW steps at 55, 70 and 90 $/MWh at bus 4) bid through HTTP with the seven flexible
