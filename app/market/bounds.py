@@ -201,14 +201,14 @@ def check_ratings(b: Bounds, feeder: Feeder, kind: str, given: dict[str, float |
         if r["p_max_mw"] <= 0:
             raise Invalid("p_max_mw: a generator produces more than 0 MW at most", "/p_max_mw")
         r["p_min_mw"] = 0.0 if r["p_min_mw"] is None else r["p_min_mw"]
-        rating("p_min_mw", 0.0, r["p_max_mw"], "at least 0 and at most p_max_mw")
+        rating("p_min_mw", 0.0, r["p_max_mw"], "at least 0 and at most p_max_mw;")
         r["q_min_mvar"] = 0.0 if r["q_min_mvar"] is None else r["q_min_mvar"]
         r["q_max_mvar"] = 0.0 if r["q_max_mvar"] is None else r["q_max_mvar"]
         rating("q_min_mvar", -mw, 0.0 if r["q_max_mvar"] < 0 else r["q_max_mvar"],
                f"at most q_max_mvar, and {what}")
         rating("q_max_mvar", r["q_min_mvar"], mw, f"at least q_min_mvar, and {what}")
         if r["ramp_mw_per_h"] is not None:
-            rating("ramp_mw_per_h", 0.0, math.inf, "more than 0 MW/h")
+            rating("ramp_mw_per_h", 0.0, math.inf, "more than 0 MW/h;")
             if r["ramp_mw_per_h"] <= 0:
                 raise Invalid("ramp_mw_per_h: more than 0 MW/h (leave it out: no limit)",
                               "/ramp_mw_per_h")
@@ -224,18 +224,18 @@ def check_ratings(b: Bounds, feeder: Feeder, kind: str, given: dict[str, float |
     if e <= 0:
         raise Invalid("energy_mwh: a battery holds more than 0 MWh", "/energy_mwh")
     for name in ("charge_efficiency", "discharge_efficiency"):
-        rating(name, 0.0, 1.0, "in (0, 1]")
+        rating(name, 0.0, 1.0, "an efficiency is in (0, 1];")
         if r[name] == 0:
             raise Invalid(f"{name}: in (0, 1], got 0", f"/{name}")
     r["soc_min_mwh"] = 0.0 if r["soc_min_mwh"] is None else r["soc_min_mwh"]
-    rating("soc_min_mwh", 0.0, e, "within [0, energy_mwh]")
+    rating("soc_min_mwh", 0.0, e, "within [0, energy_mwh];")
     r["soc_max_mwh"] = e if r["soc_max_mwh"] is None else r["soc_max_mwh"]
-    rating("soc_max_mwh", r["soc_min_mwh"], e, "within [soc_min_mwh, energy_mwh]")
+    rating("soc_max_mwh", r["soc_min_mwh"], e, "within [soc_min_mwh, energy_mwh];")
     assert r["soc_max_mwh"] is not None and r["soc_min_mwh"] is not None
     if r["soc_initial_mwh"] is None:
         r["soc_initial_mwh"] = (r["soc_min_mwh"] + r["soc_max_mwh"]) / 2
     rating("soc_initial_mwh", r["soc_min_mwh"], r["soc_max_mwh"],
-           "within [soc_min_mwh, soc_max_mwh]")
+           "within [soc_min_mwh, soc_max_mwh];")
     return r
 
 

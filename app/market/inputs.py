@@ -14,7 +14,8 @@
   binding plans of the runs since; without one, the last run's plan; else zero (a battery:
   its ``soc_initial_mwh``);
 - what a MWh left in a battery at the horizon's end is worth: DEMPC_STORAGE_VALUE_USD_PER_MWH,
-  else the mean wholesale price of the horizon (none where the last interval has a target).
+  else the mean wholesale price of the horizon (a target is a floor besides: what is above
+  it keeps its value, so a battery with a standing target does not sell its energy for less).
 The record is plain JSON, stored with the run, so ``to_empc`` (a rerun) rebuilds exactly the
 same problem.
 """
@@ -552,7 +553,7 @@ def _generator_offers(rec: dict[str, Any], gens: list[dict[str, Any]],
 def _storage_inputs(rec: dict[str, Any], pos: dict[datetime, int]) -> StorageInputs:
     """The batteries' measured states, wear, targets and availability (a battery without a
     bid in an interval is idle there); what is left at the end is worth the record's value,
-    except where the horizon's last interval has a target."""
+    its targets floors besides (what is above a target keeps its value)."""
     stores = _of(rec["participants"], STORE)
     T, n = len(pos), len(stores)
     col = {p["participant_id"]: j for j, p in enumerate(stores)}
@@ -571,4 +572,4 @@ def _storage_inputs(rec: dict[str, Any], pos: dict[datetime, int]) -> StorageInp
     return StorageInputs(
         soc0_mwh=np.array([state[str(p["participant_id"])]["soc_mwh"] for p in stores], float),
         wear_usd_per_mwh=wear, soc_target_mwh=target, available=available,
-        value_usd_per_mwh=np.where(np.isnan(target[-1]), value, 0.0))
+        value_usd_per_mwh=np.full(n, value))

@@ -198,7 +198,8 @@ def test_a_runs_inputs_take_each_kinds_offer_and_the_batterys_state(db):
     st = inp.storage
     assert st is not None and st.soc0_mwh.tolist() == [0.275]
     np.testing.assert_allclose(st.soc_target_mwh, [[0.2], [0.2]])
-    assert st.value_usd_per_mwh.tolist() == [0.0]  # the last interval has a target
+    # What is above the target keeps its value (the target is a floor, not a price).
+    assert st.value_usd_per_mwh.tolist() == [pytest.approx(mean)]
     key = solver_key(rec["participants"])
     assert [d[0] for d in key.devices] == ["generator", "generator", "storage"]
 
