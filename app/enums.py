@@ -1,6 +1,6 @@
 """The market's named values, one definition each: a run's status and where its prices came
-from (docs/market.md, "Run status"), a participant's kind. String enums: stored, compared and
-serialized as their values."""
+from (docs/market.md, "Run status"), a participant's kind and its baseline method. String
+enums: stored, compared and serialized as their values."""
 
 from __future__ import annotations
 
@@ -34,3 +34,12 @@ class ParticipantKind(StrEnum):
     FLEXIBLE_LOAD = "flexible_load"  # a load at a bus that bids to reduce (docs/market.md)
     GENERATOR = "generator"  # dispatchable generation at a bus that offers to produce
     STORAGE = "storage"  # a battery at a bus that charges and discharges
+
+
+class BaselineMethod(StrEnum):
+    """How a flexible load's baseline is had (``app.market.baselines``), the operator's
+    choice for each participant (never the participant's own)."""
+
+    X_OF_Y = "x_of_y"  # the default: the X highest of the last Y like days, adjusted
+    METER_BEFORE = "meter_before"  # the interval before the dispatch, held
+    DECLARED = "declared"  # the participant's own forecast at gate closure

@@ -30,7 +30,7 @@ from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 from sqlalchemy.types import TypeDecorator
 
-from app.enums import ParticipantKind
+from app.enums import BaselineMethod, ParticipantKind
 
 
 class UtcDateTime(TypeDecorator[datetime]):
@@ -104,6 +104,8 @@ class Participant(Base):
     charge_efficiency: Mapped[float | None] = mapped_column(Float, nullable=True)
     discharge_efficiency: Mapped[float | None] = mapped_column(Float, nullable=True)
     soc_initial_mwh: Mapped[float | None] = mapped_column(Float, nullable=True)
+    # How a flexible load's delivery is measured (the operator's choice; app.enums).
+    baseline: Mapped[str] = mapped_column(String(20), default=BaselineMethod.X_OF_Y)
     enabled: Mapped[bool] = mapped_column(Boolean, default=True)
     created_at: Mapped[datetime] = mapped_column(UtcDateTime)
     disabled_at: Mapped[datetime | None] = mapped_column(UtcDateTime, nullable=True)

@@ -22,7 +22,7 @@ from pydantic.fields import FieldInfo
 
 from app.auth import MIN_SECRET_LENGTH
 from app.clock import on_grid
-from app.enums import ParticipantKind, RunStatus
+from app.enums import BaselineMethod, ParticipantKind, RunStatus
 from app.market.bids import MAX_STEPS
 from app.timestamps import MAX_YEAR, MIN_YEAR, Time
 
@@ -227,6 +227,8 @@ class ParticipantOut(Ratings):
     name: str
     bus: int
     kind: ParticipantKind
+    baseline: BaselineMethod = Field(BaselineMethod.X_OF_Y, description="How its delivery "
+                                     "is measured (a flexible load's; the operator's choice)")
     enabled: bool
     client_id: str
     created_at: datetime
@@ -262,7 +264,8 @@ def _patched(field: str) -> Any:
 def _patch_schema(schema: dict[str, Any]) -> None:
     for member in schema["properties"].values():
         member.pop("default", None)  # left out means unchanged, not null (null is refused)
-    schema["examples"] = [{"name": "Lebanon High School (gym)"}, {"bus": 6}]
+    schema["examples"] = [{"name": "Lebanon High School (gym)"}, {"bus": 6},
+                          {"baseline": "meter_before"}]
 
 
 class ParticipantPatch(Strict):
@@ -271,10 +274,14 @@ class ParticipantPatch(Strict):
 
     name: str = _patched("name")
     bus: int = _patched("bus")
+    baseline: BaselineMethod = Field(
+        None, description="How a flexible load's delivery is measured: x_of_y (the default: "
+        "the X highest of the last Y like days, adjusted), meter_before (the interval before "
+        "the dispatch), declared (its own forecast at gate closure); the operator's choice")
 
     model_config = ConfigDict(extra="forbid", json_schema_extra=_patch_schema)
 
-    @field_validator("name", "bus", mode="before")
+    @field_validator("name", "bus", "baseline", mode="before")
     @classmethod
     def _kept(cls, v: Any) -> Any:
         if v is None:

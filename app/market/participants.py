@@ -18,7 +18,7 @@ from app.auth import (
     rotate_secret,
     secret_matches,
 )
-from app.enums import ParticipantKind
+from app.enums import BaselineMethod, ParticipantKind
 from app.feeder import Feeder
 from app.market.audit import audit
 from app.market.bounds import RATINGS, Bounds, check_ratings
@@ -100,15 +100,25 @@ def listing(db: Session, feeder: Feeder, who: Principal, after: int, limit: int,
 
 
 def edit(db: Session, feeder: Feeder, actor: Principal, participant_id: int, now: datetime,
-         name: str | None = None, bus: int | None = None) -> Participant:
-    """Change a participant's name or bus (None: left as it is). A run takes its
-    participants when it starts, so a new bus counts from the next run that starts: a run
-    under way, and the results and settlements of earlier runs, keep the old one. Audited
-    when something changed (each field from and to)."""
+         name: str | None = None, bus: int | None = None, baseline: str | None = None
+         ) -> Participant:
+    """Change a participant's name, bus or baseline method (None: left as it is). A run
+    takes its participants when it starts, so a new bus counts from the next run that
+    starts: a run under way, and the results and settlements of earlier runs, keep the old
+    one. A baseline method is a flexible load's (``BaselineMethod``). Audited when something
+    changed (each field from and to)."""
     p = get(db, feeder, actor, participant_id)
     if bus is not None:
         check_bus(feeder, bus, p.kind)
-    changes = {k: {"from": getattr(p, k), "to": v} for k, v in (("name", name), ("bus", bus))
+    if baseline is not None:
+        methods = [m.value for m in BaselineMethod]
+        if baseline not in methods:
+            raise Invalid(f"baseline must be one of {', '.join(methods)}", "/baseline")
+        if p.kind != ParticipantKind.FLEXIBLE_LOAD:
+            raise Invalid(f"baseline: a {p.kind} delivers what its meter exports; only a "
+                          "flexible load has a baseline", "/baseline")
+    changes = {k: {"from": getattr(p, k), "to": v}
+               for k, v in (("name", name), ("bus", bus), ("baseline", baseline))
                if v is not None and v != getattr(p, k)}
     for k, change in changes.items():
         setattr(p, k, change["to"])

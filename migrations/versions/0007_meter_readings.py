@@ -1,4 +1,5 @@
-"""meter readings: a participant's imported and exported kWh per 5-minute interval, with
+"""meter readings and baselines: a participant's baseline method (the operator's choice,
+x_of_y for all so far); its imported and exported kWh per 5-minute interval, with
 versions (a revision keeps the reading it replaces); OpenADR USAGE reports land there too
 (the usage_measurements of revision 0006 become version-numbered readings of source
 usage_report: the latest of an interval current, the earlier ones superseded)
@@ -19,6 +20,9 @@ depends_on = None
 
 
 def upgrade() -> None:
+    with op.batch_alter_table("participants") as batch:
+        batch.add_column(sa.Column("baseline", sa.String(length=20), nullable=False,
+                                   server_default="x_of_y"))
     op.create_table(
         "meter_readings",
         sa.Column("id", sa.Integer(), primary_key=True),
@@ -94,3 +98,5 @@ def downgrade() -> None:
                "ORDER BY id")
     op.drop_index("ix_meter_readings_lookup", table_name="meter_readings")
     op.drop_table("meter_readings")
+    with op.batch_alter_table("participants") as batch:
+        batch.drop_column("baseline")

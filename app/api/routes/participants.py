@@ -31,7 +31,7 @@ MERGE_PATCH = "application/merge-patch+json"  # RFC 7396
 def out(p: Participant, c: Client) -> ParticipantOut:
     return ParticipantOut(id=p.id, name=p.name, bus=p.bus, kind=p.kind, enabled=p.enabled,
                           client_id=c.client_id, created_at=p.created_at,
-                          disabled_at=p.disabled_at, **svc.ratings(p))
+                          disabled_at=p.disabled_at, baseline=p.baseline, **svc.ratings(p))
 
 
 @router.post("/participants", status_code=201, response_model=ParticipantCredentials,
@@ -77,19 +77,21 @@ def one(participant_id: Id, db: DbDep, market: MarketDep, who: PrincipalDep
 
 @router.patch("/participants/{participant_id}", response_model=ParticipantOut,
               operation_id="edit_participant",
-              summary="Edit a participant's name or bus (operator)",
+              summary="Edit a participant's name, bus or baseline method (operator)",
               description="A JSON merge patch (RFC 7396, `application/merge-patch+json`; "
               "`application/json` is taken too): the members sent change, those left out "
               "stay, `null` is 422 (a participant always has a name and a bus). The bus must "
               "be one of the feeder's with load, as at registration. A run takes its "
               "participants when it starts, so a new bus counts from the next run that "
               "starts; a run under way and the results and settlements of earlier runs keep "
-              "the old one. Each change goes to the audit log.",
+              "the old one. `baseline` (a flexible load's) says how its delivery is "
+              "measured, the operator's choice, never the participant's. Each change goes to "
+              "the audit log.",
               responses=errors(*AUTH_ERRORS, 404, 413, 422))
 def edit(participant_id: Id, body: Annotated[ParticipantPatch, Body(media_type=MERGE_PATCH)],
          db: DbDep, market: MarketDep, who: OperatorDep) -> ParticipantOut:
     p = svc.edit(db, market.feeder, who, participant_id, market.clock.now(), body.name,
-                 body.bus)
+                 body.bus, body.baseline)
     return out(p, svc.client_of(db, p.id))
 
 

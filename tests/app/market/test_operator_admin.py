@@ -80,6 +80,30 @@ def entries(db: Session, action: str) -> list[AuditEntry]:
 # ------------------------------------------------------------------------ editing
 
 
+def test_the_operator_chooses_a_flexible_loads_baseline_method(tmp_path):
+    """x_of_y for every participant at first; the operator sets meter_before (audited, from
+    and to); a participant cannot (403), and a battery has none (422: it delivers what its
+    meter exports)."""
+    with market_client(tmp_path, **FAST) as m:
+        p = m.register(bus=2)
+        assert p["baseline"] == "x_of_y"
+        op = m.operator()
+        url = f"/v1/participants/{p['id']}"
+        r = m.client.patch(url, json={"baseline": "meter_before"}, headers=op)
+        assert r.status_code == 200 and r.json()["baseline"] == "meter_before", r.text
+        assert m.client.get(url, headers=m.login(p)).json()["baseline"] == "meter_before"
+        assert m.client.patch(url, json={"baseline": "declared"},
+                              headers=m.login(p)).status_code == 403
+        (edit,) = audit_log(m, "participant.edit")
+        assert edit["detail"] == {"baseline": {"from": "x_of_y", "to": "meter_before"}}
+        r = m.client.post("/v1/participants", headers=op, json={
+            "name": "b", "bus": 9, "kind": "storage", "energy_mwh": 0.5, "charge_mw": 0.2,
+            "discharge_mw": 0.2, "charge_efficiency": 0.9, "discharge_efficiency": 0.9})
+        assert r.status_code == 201, r.text
+        problem(m.client.patch(f"/v1/participants/{r.json()['id']}",
+                               json={"baseline": "declared"}, headers=op), 422, "/baseline")
+
+
 def test_the_operator_edits_a_participants_name_and_bus(tmp_path, database_url):
     with market_client(tmp_path, database_url=database_url, **FAST) as m:
         p = m.register(bus=2, name="Lebanon High School")
@@ -126,6 +150,8 @@ def test_the_operator_edits_a_participants_name_and_bus(tmp_path, database_url):
     pytest.param({"name": "a\x01b"}, "/name", id="name-control-character"),
     pytest.param({"name": "x" * 201}, "/name", id="name-too-long"),
     pytest.param({"name": "ok", "kind": "battery"}, "/kind", id="unknown-member"),
+    pytest.param({"baseline": "average"}, "/baseline", id="baseline-unknown"),
+    pytest.param({"baseline": None}, "/baseline", id="baseline-null"),
 ])
 def test_a_bad_edit_is_422_naming_the_field_and_changes_nothing(tmp_path, body, pointer):
     with market_client(tmp_path, **FAST) as m:
