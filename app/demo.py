@@ -297,8 +297,8 @@ def _plan(net: Any, inp: Any, d: dict[str, Any], rec: dict[str, Any]) -> EmpcRes
         pg[0, gi[g["generator"]]], qg[0, gi[g["generator"]]] = g["pg_mw"], g["qg_mvar"]
     rows = {r["participant_id"]: r for r in d["participants"]}
     gens = [p["participant_id"] for p in rec["participants"] if p.get("kind") == "generator"]
-    for j, pid in enumerate(gens):
-        pg[0, gi[f"B{j}"]], qg[0, gi[f"B{j}"]] = rows[pid]["p_mw"], rows[pid]["q_mvar"]
+    for i, pid in zip(net.gens.bidding, gens, strict=True):  # the participants' generators
+        pg[0, i], qg[0, i] = rows[pid]["p_mw"], rows[pid]["q_mvar"]
     stores = [rows[p["participant_id"]] for p in rec["participants"]
               if p.get("kind") == "storage"]
     ch = np.array([[r["charge_mw"] for r in stores]]).reshape(1, len(stores))

@@ -9,6 +9,7 @@ started, else the participant's standing bid, else no offer."""
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 from datetime import datetime
 from decimal import Decimal
@@ -168,6 +169,11 @@ def taken(widths: list[N], total: N) -> list[N]:
     return out
 
 
+def step_dicts(steps: Iterable[Step]) -> list[dict[str, float]]:
+    """Steps as stored and recorded: [{"mw", "usd_per_mwh"}, ...]."""
+    return [{"mw": x.mw, "usd_per_mwh": x.usd_per_mwh} for x in steps]
+
+
 def steps_of(b: Bid) -> list[Step] | None:
     """A stored bid's steps (None: a quadratic bid)."""
     if b.segments is None:
@@ -219,8 +225,7 @@ def submit(db: Session, feeder: Feeder, who: Principal, bids: list[BidIn], now: 
                a_usd_per_mw2h=b.a_usd_per_mw2h, b_usd_per_mwh=b.b_usd_per_mwh,
                c_usd_per_h=b.c_usd_per_h, p_flex_mw=b.p_flex_mw, created_at=now,
                p_max_mw=b.p_max_mw, soc_target_mwh=b.soc_target_mwh,
-               segments=None if b.segments is None else [
-                   {"mw": x.mw, "usd_per_mwh": x.usd_per_mwh} for x in b.segments])
+               segments=None if b.segments is None else step_dicts(b.segments))
            for b in bids]
     db.add_all(out)
     db.flush()

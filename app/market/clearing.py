@@ -33,7 +33,7 @@ from app.market.audit import audit
 from app.market.bounds import Bounds, check_ahead
 from app.market.errors import Conflict, GateClosed, NotFound
 from app.market.gate import cancelled_runs, gate_open, next_open, run_for
-from app.market.inputs import FLEX, GEN, STORE, SolverKey, kind_of
+from app.market.inputs import FLEX, GEN, STORE, SolverKey, kind_of, of_kind
 from app.market.participants import active
 from app.market.results import MAX_HORIZON
 from app.market.settlement import interval_amounts, storage_amounts
@@ -341,7 +341,7 @@ class _Started:
     @property
     def key(self) -> SolverKey:  # which compiled solver
         return run_inputs.solver_key(self.rec["participants"], run_inputs.bid_steps(self.rec),
-                                     run_inputs.generator_steps(self.rec))
+                                     run_inputs.bid_steps(self.rec, GEN))
 
 
 @dataclass
@@ -637,6 +637,7 @@ def persist_results(db: Session, feeder: Feeder, run: Run, rec: dict[str, Any], 
     g = net.gens
     parts = rec["participants"]
     bids = {(b["interval_start"], b["participant_id"]): b for b in rec["bids"]}
+    flex = of_kind(parts, FLEX)
     for k, t in enumerate(ts):
         binding = k == 0
         for j, b in enumerate(bus_ids):
@@ -652,7 +653,6 @@ def persist_results(db: Session, feeder: Feeder, run: Run, rec: dict[str, Any], 
         db.add(IntervalResult(run_id=run.id, interval_start=t, binding=binding,
                               losses_mw=float(res.losses_mw[k]), demand_mw=float(res.demand_mw[k]),
                               virtual_generation_mw=float(res.pvg_mw[k].sum())))
-        flex = [p for p in parts if kind_of(p) == FLEX]
         for j, p in enumerate(flex):
             bid = bids[(iso(t), p["participant_id"])]
             lmp = float(res.lmp_usd_per_mwh[k, bus_ids.index(p["bus"])])
@@ -677,18 +677,16 @@ def device_rows(parts: list[dict[str, Any]], res: EmpcResult, net: Network, k: i
     and Q (its column after the case's generators), a battery's charge, discharge, Q and
     its state of charge at the interval's end."""
     bus_ids = [int(b) for b in net.buses.ids]
-    n_case = net.gens.n - net.gens.bidding.size
+    gen = net.gens.bidding  # the participants' generators' columns
     rows = []
-    gens = [p for p in parts if kind_of(p) == GEN]
-    for j, p in enumerate(gens):
+    for j, p in enumerate(of_kind(parts, GEN)):
         bid = bids[(iso(t), p["participant_id"])]
         rows.append(DeviceResult(
             run_id=run_id, interval_start=t, participant_id=p["participant_id"], kind=GEN,
-            binding=k == 0, bus=p["bus"], p_mw=float(res.pg_mw[k, n_case + j]),
-            q_mvar=float(res.qg_mvar[k, n_case + j]), offered_mw=float(bid["offered_mw"]),
+            binding=k == 0, bus=p["bus"], p_mw=float(res.pg_mw[k, gen[j]]),
+            q_mvar=float(res.qg_mvar[k, gen[j]]), offered_mw=float(bid["offered_mw"]),
             lmp_usd_per_mwh=float(res.lmp_usd_per_mwh[k, bus_ids.index(p["bus"])])))
-    stores = [p for p in parts if kind_of(p) == STORE]
-    for j, p in enumerate(stores):
+    for j, p in enumerate(of_kind(parts, STORE)):
         ch, dis = float(res.storage_charge_mw[k, j]), float(res.storage_discharge_mw[k, j])
         rows.append(DeviceResult(
             run_id=run_id, interval_start=t, participant_id=p["participant_id"], kind=STORE,

@@ -33,7 +33,7 @@ from sqlalchemy.orm import Session
 from app.clock import DT_H, INTERVAL, intervals, iso
 from app.enums import ParticipantKind, RunStatus
 from app.feeder import Feeder
-from app.market.bids import MAX_STEPS, bid_for, steps_of, taken
+from app.market.bids import MAX_STEPS, bid_for, step_dicts, steps_of, taken
 from app.market.participants import ratings
 from app.models import (
     Bid,
@@ -167,14 +167,12 @@ def _bids(db: Session, participants: list[Participant], t: datetime, as_of: date
         else:
             steps = steps_of(b)
             recs.append(rec | {
-                "bid_id": b.id, "source": "standing" if b.interval_start is None
-                else "interval", "a_usd_per_mw2h": b.a_usd_per_mw2h,
+                "bid_id": b.id, "source": _source(b), "a_usd_per_mw2h": b.a_usd_per_mw2h,
                 "b_usd_per_mwh": b.b_usd_per_mwh, "c_usd_per_h": b.c_usd_per_h,
                 "p_flex_mw": b.p_flex_mw if steps is None else sum(x.mw for x in steps),
-                "segments": None if steps is None else [
-                    {"mw": x.mw, "usd_per_mwh": x.usd_per_mwh} for x in steps]})
+                "segments": None if steps is None else step_dicts(steps)})
     # Flexible loads at one bus share its forecast load in proportion to their offers.
-    flex = [r for r in recs if kind_of(r) == FLEX]
+    flex = of_kind(recs, FLEX)
     for bus in {r["bus"] for r in flex}:
         at = [r for r in flex if r["bus"] == bus]
         total = sum(r["p_flex_mw"] for r in at)
@@ -187,6 +185,11 @@ def _bids(db: Session, participants: list[Participant], t: datetime, as_of: date
     return recs
 
 
+def _source(b: Bid) -> str:
+    """Where a run's bid came from: the interval's own, or the standing bid."""
+    return "standing" if b.interval_start is None else "interval"
+
+
 def _device_bid(rec: dict[str, Any], p: Participant, b: Bid | None) -> dict[str, Any]:
     """A generator's offer (what it may produce: its rating, the bid's derate, its steps'
     MW) or a battery's bid (its wear and target); without a bid, none (off, idle)."""
@@ -196,16 +199,14 @@ def _device_bid(rec: dict[str, Any], p: Participant, b: Bid | None) -> dict[str,
             return rec | {"a_usd_per_mw2h": 0.0, "c_usd_per_h": 0.0, "p_max_mw": None,
                           "segments": None, "offered_mw": 0.0}
         return rec | {"soc_target_mwh": None}
-    rec |= {"bid_id": b.id, "source": "standing" if b.interval_start is None else "interval",
-            "b_usd_per_mwh": b.b_usd_per_mwh}
+    rec |= {"bid_id": b.id, "source": _source(b), "b_usd_per_mwh": b.b_usd_per_mwh}
     if p.kind == STORE:
         return rec | {"soc_target_mwh": b.soc_target_mwh}
     assert p.p_max_mw is not None
     cap = p.p_max_mw if b.p_max_mw is None else min(b.p_max_mw, p.p_max_mw)
     steps = steps_of(b)
     rec |= {"a_usd_per_mw2h": b.a_usd_per_mw2h, "c_usd_per_h": b.c_usd_per_h,
-            "p_max_mw": b.p_max_mw, "segments": None if steps is None else [
-                {"mw": x.mw, "usd_per_mwh": x.usd_per_mwh} for x in steps]}
+            "p_max_mw": b.p_max_mw, "segments": None if steps is None else step_dicts(steps)}
     if steps is None:
         return rec | {"offered_mw": cap}
     rec["offered_mw"] = min(cap, sum(x.mw for x in steps))
@@ -220,17 +221,12 @@ def offered_steps(steps: list[dict[str, float]], offered_mw: float) -> list[dict
             for mw, x in zip(cut, steps, strict=True)]
 
 
-def bid_steps(rec: dict[str, Any]) -> int:
-    """K, the steps per flexible load the run's solver has: ``MAX_STEPS`` if any flexible
-    load's bid of the record is a step bid, else 0 (the paper's model)."""
+def bid_steps(rec: dict[str, Any], kind: ParticipantKind = FLEX) -> int:
+    """K, the steps per participant of ``kind`` (flexible loads' bids, generators' offers)
+    the run's solver has: ``MAX_STEPS`` if any such bid of the record has steps, else 0 (for
+    flexible loads: the paper's model)."""
     return MAX_STEPS if any(b.get("segments") for b in rec["bids"]
-                            if kind_of(b) == FLEX) else 0
-
-
-def generator_steps(rec: dict[str, Any]) -> int:
-    """The steps per participant generator the run's solver has (0: quadratic offers only)."""
-    return MAX_STEPS if any(b.get("segments") for b in rec["bids"]
-                            if kind_of(b) == GEN) else 0
+                            if kind_of(b) == kind) else 0
 
 
 def steps_ahead(db: Session, participants: list[Participant], now: datetime
@@ -263,7 +259,8 @@ def solver_key(parts: list[dict[str, Any]], steps: int = 0, gen_steps: int = 0) 
                      devices, gen_steps)
 
 
-def _of(parts: list[dict[str, Any]], kind: ParticipantKind) -> list[dict[str, Any]]:
+def of_kind(parts: list[dict[str, Any]], kind: ParticipantKind) -> list[dict[str, Any]]:
+    """The records (participants or bids) of one kind, in their order."""
     return [p for p in parts if kind_of(p) == kind]
 
 
@@ -272,28 +269,30 @@ def network_of(feeder: Feeder, parts: list[dict[str, Any]], steps: int = 0,
     """The feeder's network with the roster's resources: one controllable demand per
     flexible load, one dispatchable generator per generator participant, one battery per
     storage participant (each kind in the roster's order)."""
-    net = feeder.with_participants([p["bus"] for p in _of(parts, FLEX)], steps=steps)
-    gens = [p["ratings"] | {"bus": p["bus"]} for p in _of(parts, GEN)]
+    net = feeder.with_participants([p["bus"] for p in of_kind(parts, FLEX)], steps=steps)
+    gens = of_kind(parts, GEN)
     if gens:
-        def col(name: str, absent: float) -> np.ndarray:
-            return np.array([absent if g[name] is None else g[name] for g in gens], float)
-
         net = net.with_bid_generators(
-            np.array([net.bus_index(g["bus"]) for g in gens]), col("q_min_mvar", 0.0),
-            col("q_max_mvar", 0.0), col("s_max_mva", np.inf), col("ramp_mw_per_h", np.inf),
+            np.array([net.bus_index(g["bus"]) for g in gens]),
+            _rating_column(gens, "q_min_mvar", 0.0), _rating_column(gens, "q_max_mvar", 0.0),
+            _rating_column(gens, "s_max_mva", np.inf),
+            _rating_column(gens, "ramp_mw_per_h", np.inf),
             **({"segments": gen_steps} if gen_steps else {}))
-    st = [p["ratings"] | {"bus": p["bus"]} for p in _of(parts, STORE)]
+    st = of_kind(parts, STORE)
     if st:
-        def arr(name: str, absent: float = np.nan) -> np.ndarray:
-            return np.array([absent if x[name] is None else x[name] for x in st], float)
-
+        names = ("soc_min_mwh", "soc_max_mwh", "charge_mw", "discharge_mw",
+                 "charge_efficiency", "discharge_efficiency")
         net = replace(net, storage=Storage(
-            bus=np.array([net.bus_index(x["bus"]) for x in st]), soc_min_mwh=arr("soc_min_mwh"),
-            soc_max_mwh=arr("soc_max_mwh"), charge_mw=arr("charge_mw"),
-            discharge_mw=arr("discharge_mw"), charge_efficiency=arr("charge_efficiency"),
-            discharge_efficiency=arr("discharge_efficiency"),
-            s_max_mva=arr("s_max_mva", np.inf)))
+            bus=np.array([net.bus_index(x["bus"]) for x in st]),
+            s_max_mva=_rating_column(st, "s_max_mva", np.inf),
+            **{n: _rating_column(st, n, np.nan) for n in names}))
     return net
+
+
+def _rating_column(parts: list[dict[str, Any]], name: str, absent: float) -> np.ndarray:
+    """One rating of each device of a roster, ``absent`` where it has none."""
+    return np.array([absent if p["ratings"][name] is None else p["ratings"][name]
+                     for p in parts], float)
 
 
 def _state(db: Session, feeder: Feeder, participants: list[Participant], t: datetime,
@@ -312,7 +311,7 @@ def _state(db: Session, feeder: Feeder, participants: list[Participant], t: date
     if m is not None:
         x = {b: float(m.energy_state_pu_h[str(b)]) for b in buses}
         pg: dict[str, float | None] = {g: float(m.generator_p_mw[g]) for g in gens}
-        soc = _storage_carried(db, stores, m, None)
+        soc = _storage_measured(db, stores, m)
         known, source = m.interval_start, "measured"
         carried = []
         for r in db.scalars(runs_q.where(Run.interval_start > m.interval_start)
@@ -355,37 +354,42 @@ def _devices(soc: dict[str, Any], generators: dict[str, float]) -> dict[str, Any
         {"participant_p_mw": generators} if generators else {})
 
 
-def _storage_carried(db: Session, stores: list[Participant],
-                     before: Measurement | dict[str, dict[str, Any]] | None, r: Run | None
-                     ) -> dict[str, dict[str, Any]]:
-    """Each battery's state of charge, {id: {"soc_mwh", "source"}}: from a measurement
-    (``before`` a Measurement), or carried through run r's binding plan (``before`` the
-    states so far: soc + what r's plan changed; a battery r did not know takes r's plan, or
-    keeps its state), or a battery's initial one."""
+def _storage_measured(db: Session, stores: list[Participant], m: Measurement
+                      ) -> dict[str, dict[str, Any]]:
+    """Each battery's state of charge at the end of measurement m's interval, {id:
+    {"soc_mwh", "source"}}: measured, else where the binding plans had it then."""
     out: dict[str, dict[str, Any]] = {}
-    planned = {} if r is None else {d.participant_id: d.soc_mwh for d in db.scalars(
-        select(DeviceResult).where(DeviceResult.run_id == r.id,
-                                   DeviceResult.interval_start == r.interval_start,
-                                   DeviceResult.soc_mwh.is_not(None)))}
-    was = {} if r is None else (r.inputs or {}).get("state", {}).get("storage", {})
+    for p in stores:
+        v = (m.storage_soc_mwh or {}).get(str(p.id))
+        out[str(p.id)] = ({"soc_mwh": float(v), "source": "measured"} if v is not None else
+                          _planned_soc(db, p, m.interval_start))
+    return out
+
+
+def _storage_carried(db: Session, stores: list[Participant],
+                     so_far: dict[str, dict[str, Any]] | None, r: Run
+                     ) -> dict[str, dict[str, Any]]:
+    """Each battery's state of charge carried through run r's binding plan: the state so
+    far plus what r's plan changed; a battery without a state so far (or only its initial
+    one) takes r's plan; one r did not plan keeps its state (else its initial one)."""
+    planned = {d.participant_id: d.soc_mwh for d in db.scalars(select(DeviceResult).where(
+        DeviceResult.run_id == r.id, DeviceResult.interval_start == r.interval_start,
+        DeviceResult.soc_mwh.is_not(None)))}
+    was = (r.inputs or {}).get("state", {}).get("storage", {})
+    out: dict[str, dict[str, Any]] = {}
     for p in stores:
         key = str(p.id)
-        if isinstance(before, Measurement):
-            v = (before.storage_soc_mwh or {}).get(key)
-            out[key] = ({"soc_mwh": float(v), "source": "measured"} if v is not None else
-                        _planned_soc(db, p, before.interval_start))
+        now = None if so_far is None else so_far.get(key)
+        if p.id not in planned:
+            out[key] = now or {"soc_mwh": p.soc_initial_mwh, "source": "initial"}
             continue
-        so_far = None if before is None else before.get(key)
-        if p.id in planned:
-            start = was.get(key, {}).get("soc_mwh")
-            if so_far is not None and start is not None and so_far["source"] != "initial":
-                v = so_far["soc_mwh"] + planned[p.id] - start
-                out[key] = {"soc_mwh": v, "source": "measured_carried_forward"
-                            if so_far["source"].startswith("measured") else "previous_plan"}
-            else:
-                out[key] = {"soc_mwh": planned[p.id], "source": "previous_plan"}
+        start = was.get(key, {}).get("soc_mwh")
+        if now is not None and start is not None and now["source"] != "initial":
+            out[key] = {"soc_mwh": now["soc_mwh"] + planned[p.id] - start,
+                        "source": "measured_carried_forward"
+                        if now["source"].startswith("measured") else "previous_plan"}
         else:
-            out[key] = so_far or {"soc_mwh": p.soc_initial_mwh, "source": "initial"}
+            out[key] = {"soc_mwh": planned[p.id], "source": "previous_plan"}
     return out
 
 
@@ -473,7 +477,7 @@ def resolve(db: Session, feeder: Feeder, participants: list[Participant], t: dat
 def to_empc(feeder: Feeder, rec: dict[str, Any]) -> tuple[Network, EmpcInputs]:
     """The network (the participants' resources of every kind) and the solver's inputs of a
     run's record."""
-    K, KG = bid_steps(rec), generator_steps(rec)
+    K, KG = bid_steps(rec), bid_steps(rec, GEN)
     parts = rec["participants"]
     net = network_of(feeder, parts, K, KG)
     ts = [_parse(s) for s in rec["intervals"]]
@@ -493,7 +497,7 @@ def to_empc(feeder: Feeder, rec: dict[str, Any]) -> tuple[Network, EmpcInputs]:
             w = nom[at] / nom[at].sum() if nom[at].sum() > 0 else np.full(at.size, 1 / at.size)
             (load_p if f["quantity"] == "load_p_mw" else load_q)[k, at] = v * w
     price = np.array([p["price_usd_per_mwh"] for p in rec["wholesale_prices"]], float)
-    col = {p["participant_id"]: j for j, p in enumerate(_of(parts, FLEX))}
+    col = {p["participant_id"]: j for j, p in enumerate(of_kind(parts, FLEX))}
     bid = {n: np.zeros((T, nd)) for n in ("a", "b", "c", "cap")}
     seg_mw, seg_price = np.zeros((T, nd, K)), np.zeros((T, nd, K))
     for b in rec["bids"]:
@@ -510,17 +514,19 @@ def to_empc(feeder: Feeder, rec: dict[str, Any]) -> tuple[Network, EmpcInputs]:
         bid["cap"][k, j] = b["offered_mw"]
     st = rec["state"]
     x0 = np.array([st["energy_state_pu_h"][str(int(b))] for b in net.buses.ids], float)
-    gens = _of(parts, GEN)
-    pg_of = st["generator_p_mw"] | {f"B{j}": st.get("participant_p_mw", {}).get(
-        str(p["participant_id"])) for j, p in enumerate(gens)}
-    pg = np.array([np.nan if pg_of.get(g) is None else pg_of[g] for g in net.gens.ids], float)
+    gens = of_kind(parts, GEN)
+    pg = np.array([np.nan if st["generator_p_mw"].get(g) is None else st["generator_p_mw"][g]
+                   for g in net.gens.ids], float)
+    for i, p in zip(net.gens.bidding, gens, strict=True):  # the participants' generators
+        last = st.get("participant_p_mw", {}).get(str(p["participant_id"]))
+        pg[i] = np.nan if last is None else last
     inp = EmpcInputs(dt_h=rec["dt_h"], load_p_mw=load_p, load_q_mvar=load_q,
                      solar_p_mw=solar, price_usd_per_mwh=price, bid_a=bid["a"],
                      bid_b=bid["b"], bid_c=bid["c"], x0_pu_h=x0, pg_prev_mw=pg,
                      vg_max_mw=bid["cap"], seg_mw=seg_mw if K else None,
                      seg_price_usd_per_mwh=seg_price if K else None,
                      gen_offers=_generator_offers(rec, gens, pos, KG) if gens else None,
-                     storage=_storage_inputs(rec, pos) if _of(parts, STORE) else None)
+                     storage=_storage_inputs(rec, pos) if of_kind(parts, STORE) else None)
     return net, inp
 
 
@@ -554,7 +560,7 @@ def _storage_inputs(rec: dict[str, Any], pos: dict[datetime, int]) -> StorageInp
     """The batteries' measured states, wear, targets and availability (a battery without a
     bid in an interval is idle there); what is left at the end is worth the record's value,
     its targets floors besides (what is above a target keeps its value)."""
-    stores = _of(rec["participants"], STORE)
+    stores = of_kind(rec["participants"], STORE)
     T, n = len(pos), len(stores)
     col = {p["participant_id"]: j for j, p in enumerate(stores)}
     wear, target = np.zeros((T, n)), np.full((T, n), np.nan)

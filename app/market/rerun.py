@@ -67,9 +67,8 @@ def rerun(db: Session, feeder: Feeder, run_id: int, method: str | None = None
     # np.max, not max(): a NaN price is a difference, never hidden as 0.
     lmp_diff = np.max([abs(float(res.lmp_usd_per_mwh[ts.index(r.interval_start), col[r.bus]])
                            - r.lmp_usd_per_mwh) for r in stored])
-    flex = [p for p in run.inputs["participants"]
-            if run_inputs.kind_of(p) == run_inputs.FLEX]
-    part = {p["participant_id"]: j for j, p in enumerate(flex)}
+    part = {p["participant_id"]: j for j, p in enumerate(run_inputs.of_kind(
+        run.inputs["participants"], run_inputs.FLEX))}
     vg_diff = np.max([0.0] + [
         abs(float(res.pvg_mw[ts.index(v.interval_start), part[v.participant_id]]) - v.p_mw)
         for v in db.scalars(select(ClearedVirtualGeneration).where(
